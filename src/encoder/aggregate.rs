@@ -1,0 +1,139 @@
+//! Aggregators: from backbone features to one L2-normalised descriptor per image.
+
+use anyhow::bail;
+use candle_core::{D, Tensor};
+
+use super::Features;
+
+/// Clamp floor before GeM's power, so negative activations (ViT tokens) cannot produce NaN.
+const GEM_EPS: f64 = 1e-6;
+
+/// How a backbone's features become a global descriptor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Aggregator {
+    /// Global average pooling over positions (GAP).
+    Mean,
+    /// Generalised mean pooling with exponent `p` (3 by default; learnable in training).
+    Gem { p: f32 },
+    /// The transformer's class token.
+    Cls,
+    /// The class token and GeM over the patch tokens, each normalised, concatenated.
+    ClsGem { p: f32 },
+}
+
+impl Aggregator {
+    pub const DEFAULT_GEM_P: f32 = 3.0;
+
+    pub fn parse(name: &str) -> anyhow::Result<Self> {
+        Ok(match name {
+            "mean" | "gap" => Self::Mean,
+            "gem" => Self::Gem { p: Self::DEFAULT_GEM_P },
+            "cls" => Self::Cls,
+            "cls+gem" => Self::ClsGem { p: Self::DEFAULT_GEM_P },
+            other => bail!("unknown aggregator {other:?}; use mean, gem, cls or cls+gem"),
+        })
+    }
+
+    /// The name used in descriptor ids; GeM names a non-default exponent.
+    pub fn id(&self) -> String {
+        let gem = |p: f32| if p == Self::DEFAULT_GEM_P { String::new() } else { format!("{p}") };
+        match *self {
+            Self::Mean => "mean".into(),
+            Self::Gem { p } => format!("gem{}", gem(p)),
+            Self::Cls => "cls".into(),
+            Self::ClsGem { p } => format!("cls+gem{}", gem(p)),
+        }
+    }
+
+    /// The descriptor length for a backbone of `channels` features.
+    pub fn dim(&self, channels: usize) -> usize {
+        match self {
+            Self::ClsGem { .. } => 2 * channels,
+            _ => channels,
+        }
+    }
+
+    /// Whether this aggregator needs a class token (CNN feature maps have none).
+    pub fn needs_cls(&self) -> bool {
+        matches!(self, Self::Cls | Self::ClsGem { .. })
+    }
+
+    /// Pools `features` into [B, dim] L2-normalised descriptors.
+    pub fn apply(&self, features: &Features) -> anyhow::Result<Tensor> {
+        let pooled = match (self, features) {
+            (Self::Mean, Features::Map(map)) => map.flatten_from(2)?.mean(D::Minus1)?,
+            (Self::Gem { p }, Features::Map(map)) => gem(&map.flatten_from(2)?, *p, D::Minus1)?,
+            (Self::Mean, Features::Tokens { patches, .. }) => patches.mean(1)?,
+            (Self::Gem { p }, Features::Tokens { patches, .. }) => gem(patches, *p, 1)?,
+            (Self::Cls, Features::Tokens { cls, .. }) => cls.clone(),
+            (Self::ClsGem { p }, Features::Tokens { cls, patches, .. }) => {
+                Tensor::cat(&[l2_normalise(cls)?, l2_normalise(&gem(patches, *p, 1)?)?], 1)?
+            }
+            (Self::Cls | Self::ClsGem { .. }, Features::Map(_)) => {
+                bail!("aggregator {} needs a class token; CNN backbones have none", self.id())
+            }
+        };
+        l2_normalise(&pooled)
+    }
+}
+
+/// GeM over dimension `dim`: (mean(max(x, eps)^p))^(1/p).
+fn gem<Dim: candle_core::shape::Dim>(x: &Tensor, p: f32, dim: Dim) -> candle_core::Result<Tensor> {
+    let p = f64::from(p);
+    x.clamp(GEM_EPS, f64::INFINITY)?.powf(p)?.mean(dim)?.powf(1.0 / p)
+}
+
+/// Divides each row of a [B, D] tensor by its L2 norm.
+pub fn l2_normalise(x: &Tensor) -> anyhow::Result<Tensor> {
+    let norm = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
+    Ok(x.broadcast_div(&norm)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+
+    use super::*;
+
+    fn rows(t: &Tensor) -> Vec<Vec<f32>> {
+        t.to_vec2().unwrap()
+    }
+
+    #[test]
+    fn mean_and_gem_on_a_feature_map() {
+        // One image, two channels of 2x2: channel 0 constant 2, channel 1 = [1, 2, 3, 4].
+        let map = Tensor::new(&[[[[2f32, 2.], [2., 2.]], [[1., 2.], [3., 4.]]]], &Device::Cpu).unwrap();
+        let mean = Aggregator::Mean.apply(&Features::Map(map.clone())).unwrap();
+        let n = (2f32 * 2. + 2.5 * 2.5).sqrt();
+        let got = rows(&mean);
+        assert!((got[0][0] - 2. / n).abs() < 1e-6 && (got[0][1] - 2.5 / n).abs() < 1e-6, "{got:?}");
+
+        let gem = Aggregator::Gem { p: 3.0 }.apply(&Features::Map(map)).unwrap();
+        let g1 = ((1f32 + 8. + 27. + 64.) / 4.).cbrt();
+        let n = (4. + g1 * g1).sqrt();
+        let got = rows(&gem);
+        assert!((got[0][0] - 2. / n).abs() < 1e-5 && (got[0][1] - g1 / n).abs() < 1e-5, "{got:?}");
+    }
+
+    #[test]
+    fn cls_gem_concatenates_normalised_parts() {
+        let cls = Tensor::new(&[[3f32, 4.]], &Device::Cpu).unwrap();
+        let patches = Tensor::new(&[[[1f32, 0.], [1., 0.]]], &Device::Cpu).unwrap();
+        let features = Features::Tokens { cls, patches, grid: (1, 2) };
+        let d = rows(&Aggregator::ClsGem { p: 3.0 }.apply(&features).unwrap());
+        let s = std::f32::consts::FRAC_1_SQRT_2;
+        let want = [0.6 * s, 0.8 * s, s, 1e-6 * s];
+        for (g, w) in d[0].iter().zip(want) {
+            assert!((g - w).abs() < 1e-4, "{d:?}");
+        }
+        assert!(Aggregator::Cls.apply(&Features::Map(Tensor::zeros((1, 2, 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap())).is_err());
+    }
+
+    #[test]
+    fn ids_round_trip() {
+        for name in ["mean", "gem", "cls", "cls+gem"] {
+            assert_eq!(Aggregator::parse(name).unwrap().id(), name);
+        }
+        assert!(Aggregator::parse("max").is_err());
+    }
+}

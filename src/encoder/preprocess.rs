@@ -1,0 +1,197 @@
+//! From image bytes to the normalised tensor a backbone eats.
+//!
+//! Decoding applies the EXIF orientation and refuses images beyond a pixel budget before any
+//! pixel is allocated. Resizing uses a stated filter (bilinear with antialiasing by default, like
+//! Pillow's `BILINEAR`, which produced the reference tensors) and keeps the whole image unless a
+//! centre crop is asked for.
+
+use std::io::Cursor;
+use std::path::Path;
+
+use anyhow::{Context, bail};
+use candle_core::{Device, Tensor};
+use fast_image_resize::{FilterType, ResizeAlg, ResizeOptions, Resizer, images::Image as FirImage};
+use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
+
+/// ImageNet statistics, applied after scaling pixels to [0, 1].
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Decoded images above this many pixels are refused (a 30k x 30k PNG header must not allocate).
+pub const DEFAULT_MAX_PIXELS: u64 = 64 * 1024 * 1024;
+
+/// The resampling filter used to reach the model's input size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ResizeFilter {
+    /// Triangle filter with support scaled on downsampling (Pillow's `BILINEAR`).
+    #[default]
+    Bilinear,
+    /// Bicubic, a = -0.5 (Catmull-Rom), support scaled on downsampling.
+    Bicubic,
+    /// Lanczos with 3 lobes, support scaled on downsampling.
+    Lanczos3,
+}
+
+impl ResizeFilter {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Bilinear => "bilinear",
+            Self::Bicubic => "bicubic",
+            Self::Lanczos3 => "lanczos3",
+        }
+    }
+
+    fn algorithm(self) -> ResizeAlg {
+        ResizeAlg::Convolution(match self {
+            Self::Bilinear => FilterType::Bilinear,
+            Self::Bicubic => FilterType::CatmullRom,
+            Self::Lanczos3 => FilterType::Lanczos3,
+        })
+    }
+}
+
+/// How an image becomes a model input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Preprocess {
+    pub width: u32,
+    pub height: u32,
+    pub filter: ResizeFilter,
+    /// Crop the largest centred region of the target aspect first, instead of stretching.
+    pub center_crop: bool,
+}
+
+impl Preprocess {
+    /// Resizes (and optionally crops) `image` to the model input, as RGB8.
+    pub fn resize(&self, image: &RgbImage) -> anyhow::Result<RgbImage> {
+        if image.width() == 0 || image.height() == 0 {
+            bail!("image is empty ({}x{})", image.width(), image.height());
+        }
+        let src = FirImage::from_vec_u8(
+            image.width(),
+            image.height(),
+            image.as_raw().clone(),
+            fast_image_resize::PixelType::U8x3,
+        )?;
+        let mut dst = FirImage::new(self.width, self.height, fast_image_resize::PixelType::U8x3);
+        let mut options = ResizeOptions::new().resize_alg(self.filter.algorithm());
+        if self.center_crop {
+            let (left, top, w, h) = centre_crop_box(image.width(), image.height(), self.width, self.height);
+            options = options.crop(left, top, w, h);
+        }
+        Resizer::new().resize(&src, &mut dst, &options)?;
+        RgbImage::from_raw(self.width, self.height, dst.into_vec()).context("resized buffer has the wrong size")
+    }
+
+    /// Resizes each image and stacks them into a normalised [B, 3, H, W] f32 tensor.
+    pub fn batch(&self, images: &[RgbImage], device: &Device) -> anyhow::Result<Tensor> {
+        let plane = (self.width * self.height) as usize;
+        let mut data = vec![0f32; images.len() * 3 * plane];
+        for (image, out) in images.iter().zip(data.chunks_exact_mut(3 * plane)) {
+            let resized = self.resize(image)?;
+            normalise_into(&resized, out);
+        }
+        let shape = (images.len(), 3, self.height as usize, self.width as usize);
+        Ok(Tensor::from_vec(data, shape, device)?)
+    }
+}
+
+/// The largest box of aspect `tw:th` centred in a `w x h` image, as (left, top, width, height).
+fn centre_crop_box(w: u32, h: u32, tw: u32, th: u32) -> (f64, f64, f64, f64) {
+    let (w, h) = (w as f64, h as f64);
+    let target = tw as f64 / th as f64;
+    let (cw, ch) = if w / h > target { (h * target, h) } else { (w, w / target) };
+    ((w - cw) / 2.0, (h - ch) / 2.0, cw, ch)
+}
+
+/// Writes `image` as CHW planes, scaled to [0, 1] then ImageNet-normalised.
+fn normalise_into(image: &RgbImage, out: &mut [f32]) {
+    let plane = (image.width() * image.height()) as usize;
+    let (r, rest) = out.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    let scale: [f32; 3] = std::array::from_fn(|c| 1.0 / (255.0 * IMAGENET_STD[c]));
+    let shift: [f32; 3] = std::array::from_fn(|c| IMAGENET_MEAN[c] / IMAGENET_STD[c]);
+    for (i, px) in image.as_raw().chunks_exact(3).enumerate() {
+        r[i] = px[0] as f32 * scale[0] - shift[0];
+        g[i] = px[1] as f32 * scale[1] - shift[1];
+        b[i] = px[2] as f32 * scale[2] - shift[2];
+    }
+}
+
+/// Decodes an encoded image (JPEG or PNG), applies its EXIF orientation and converts it to RGB.
+///
+/// Refuses images whose header declares more than `max_pixels` before decoding any pixel.
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> anyhow::Result<RgbImage> {
+    let reader = ImageReader::new(Cursor::new(bytes)).with_guessed_format().context("reading image")?;
+    decode_with(reader, max_pixels)
+}
+
+/// Reads and decodes an image file; see [`decode_image`].
+pub fn open_image(path: &Path, max_pixels: u64) -> anyhow::Result<RgbImage> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    decode_image(&bytes, max_pixels).with_context(|| format!("decoding {}", path.display()))
+}
+
+fn decode_with<R: std::io::BufRead + std::io::Seek>(reader: ImageReader<R>, max_pixels: u64) -> anyhow::Result<RgbImage> {
+    if reader.format().is_none() {
+        bail!("not a JPEG or PNG image");
+    }
+    let mut decoder = reader.into_decoder().context("not a decodable image")?;
+    let (w, h) = decoder.dimensions();
+    if w == 0 || h == 0 {
+        bail!("image has no pixels ({w}x{h})");
+    }
+    if u64::from(w) * u64::from(h) > max_pixels {
+        bail!("image is {w}x{h}, more than the limit of {max_pixels} pixels");
+    }
+    let orientation = decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut image = DynamicImage::from_decoder(decoder).context("decoding image")?;
+    image.apply_orientation(orientation);
+    Ok(image.into_rgb8())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png_bytes(image: &RgbImage) -> Vec<u8> {
+        let mut out = Vec::new();
+        image.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+        out
+    }
+
+    #[test]
+    fn normalisation_matches_imagenet_formula() {
+        let image = RgbImage::from_pixel(2, 1, image::Rgb([255, 128, 0]));
+        let mut out = vec![0f32; 6];
+        normalise_into(&image, &mut out);
+        let expect = |v: f32, c: usize| (v / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        for (got, want) in out.iter().zip([expect(255., 0), expect(255., 0), expect(128., 1), expect(128., 1), expect(0., 2), expect(0., 2)]) {
+            assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn centre_crop_keeps_the_middle() {
+        assert_eq!(centre_crop_box(400, 200, 224, 224), (100.0, 0.0, 200.0, 200.0));
+        assert_eq!(centre_crop_box(200, 400, 224, 224), (0.0, 100.0, 200.0, 200.0));
+    }
+
+    #[test]
+    fn batch_has_model_shape() {
+        let pre = Preprocess { width: 32, height: 16, filter: ResizeFilter::Bilinear, center_crop: false };
+        let images = vec![RgbImage::from_pixel(100, 50, image::Rgb([10, 20, 30])); 3];
+        let t = pre.batch(&images, &Device::Cpu).unwrap();
+        assert_eq!(t.dims(), &[3, 3, 16, 32]);
+    }
+
+    #[test]
+    fn decode_refuses_garbage_and_oversized_images() {
+        assert!(decode_image(b"", DEFAULT_MAX_PIXELS).is_err());
+        assert!(decode_image(b"definitely not an image", DEFAULT_MAX_PIXELS).is_err());
+        let png = png_bytes(&RgbImage::new(64, 64));
+        assert!(decode_image(&png[..png.len() / 2], DEFAULT_MAX_PIXELS).is_err(), "truncated PNG");
+        let err = decode_image(&png, 1000).unwrap_err();
+        assert!(err.to_string().contains("more than the limit"), "{err}");
+        assert_eq!(decode_image(&png, DEFAULT_MAX_PIXELS).unwrap().dimensions(), (64, 64));
+    }
+}

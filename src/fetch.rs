@@ -1,0 +1,172 @@
+//! Pinned downloads: fetch a URL to a file, check its sha256, and publish it atomically.
+//!
+//! Every file panoloc fetches is pinned by size and sha256. A download streams into a `.part`
+//! file beside its destination and is renamed into place only once its hash is right, so an
+//! interrupted or corrupted download never leaves a file that looks complete.
+
+use std::fs::{self, File};
+use std::io::{self, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use sha2::{Digest, Sha256};
+
+/// A file pinned by its content.
+#[derive(Debug, Clone, Copy)]
+pub struct Pin {
+    pub url: &'static str,
+    pub file_name: &'static str,
+    pub size: u64,
+    pub sha256: &'static str,
+}
+
+/// The sha256 of everything `reader` yields, as lowercase hex.
+pub fn sha256_hex(mut reader: impl Read) -> io::Result<String> {
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = reader.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hex(&hasher.finalize()))
+}
+
+/// The sha256 of a file on disk.
+pub fn sha256_file(path: &Path) -> anyhow::Result<String> {
+    let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    sha256_hex(BufReader::new(file)).with_context(|| format!("reading {}", path.display()))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Checks that `actual` is the pinned hash, naming the file when it is not.
+pub fn check_sha256(what: &str, actual: &str, expected: &str) -> anyhow::Result<()> {
+    if actual != expected {
+        bail!("sha256 mismatch for {what}: expected {expected}, got {actual}");
+    }
+    Ok(())
+}
+
+/// Returns `dir/pin.file_name`, downloading it first unless a verified copy is already there.
+pub fn fetch_pinned(pin: &Pin, dir: &Path) -> anyhow::Result<PathBuf> {
+    let dest = dir.join(pin.file_name);
+    if dest.exists() {
+        let actual = sha256_file(&dest)?;
+        if actual == pin.sha256 {
+            return Ok(dest);
+        }
+        tracing::warn!(file = %dest.display(), "cached download has the wrong sha256; fetching it again");
+        fs::remove_file(&dest).with_context(|| format!("removing {}", dest.display()))?;
+    }
+    fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    tracing::info!(url = pin.url, bytes = pin.size, "downloading");
+    let response = ureq::get(pin.url).call().with_context(|| format!("GET {}", pin.url))?;
+    let body = response.into_body().into_reader();
+    write_verified(&dest, body, pin.sha256, pin.url)?;
+    Ok(dest)
+}
+
+/// Streams `reader` into `dest` through a `.part` file, then renames it into place if the
+/// content hashes to `expected_sha256`. On any failure the `.part` file is removed.
+pub fn write_verified(
+    dest: &Path,
+    reader: impl Read,
+    expected_sha256: &str,
+    what: &str,
+) -> anyhow::Result<()> {
+    let part = part_path(dest);
+    let result = (|| {
+        let mut file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
+        let mut hashing = HashingReader { inner: reader, hasher: Sha256::new() };
+        io::copy(&mut hashing, &mut file).with_context(|| format!("writing {}", part.display()))?;
+        check_sha256(what, &hex(&hashing.hasher.finalize()), expected_sha256)?;
+        file.sync_all()?;
+        Ok(())
+    })();
+    if let Err(err) = result {
+        let _ = fs::remove_file(&part);
+        return Err(err);
+    }
+    publish(&part, dest)
+}
+
+/// Writes `bytes` to `dest` atomically: a `.part` file, fsync, rename, fsync of the directory.
+pub fn write_atomic(dest: &Path, write: impl FnOnce(&mut File) -> anyhow::Result<()>) -> anyhow::Result<()> {
+    let part = part_path(dest);
+    let result = (|| {
+        let mut file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
+        write(&mut file)?;
+        file.flush()?;
+        file.sync_all()?;
+        Ok(())
+    })();
+    if let Err(err) = result {
+        let _ = fs::remove_file(&part);
+        return Err(err);
+    }
+    publish(&part, dest)
+}
+
+fn part_path(dest: &Path) -> PathBuf {
+    let mut name = dest.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{}.part", std::process::id()));
+    dest.with_file_name(name)
+}
+
+fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
+    fs::rename(part, dest).with_context(|| format!("renaming {} to {}", part.display(), dest.display()))?;
+    if let Some(dir) = dest.parent() {
+        // Make the rename itself durable.
+        File::open(dir).and_then(|d| d.sync_all()).ok();
+    }
+    Ok(())
+}
+
+struct HashingReader<R> {
+    inner: R,
+    hasher: Sha256,
+}
+
+impl<R: Read> Read for HashingReader<R> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        self.hasher.update(&buf[..n]);
+        Ok(n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HELLO_SHA256: &str = "2cf24dba5fb0a30e26e83b2ac5b9e29e1b161e5c1fa7425e73043362938b9824";
+
+    #[test]
+    fn sha256_of_known_string() {
+        assert_eq!(sha256_hex(&b"hello"[..]).unwrap(), HELLO_SHA256);
+    }
+
+    #[test]
+    fn verified_write_publishes_good_content() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("hello.txt");
+        write_verified(&dest, &b"hello"[..], HELLO_SHA256, "hello").unwrap();
+        assert_eq!(fs::read(&dest).unwrap(), b"hello");
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 1, "no .part file left");
+    }
+
+    #[test]
+    fn wrong_hash_is_an_error_and_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("bad.txt");
+        let err = write_verified(&dest, &b"tampered"[..], HELLO_SHA256, "bad.txt").unwrap_err();
+        assert!(err.to_string().contains("sha256 mismatch for bad.txt"), "{err}");
+        assert!(!dest.exists());
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 0, "no .part file left");
+    }
+}

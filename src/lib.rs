@@ -1,0 +1,11 @@
+//! panoloc: perspective-to-equirectangular visual place recognition (PanoVPR) as a service.
+//!
+//! The pipeline, one module each (see ARCHITECTURE.md): `weights` fetches and converts pretrained
+//! networks, `encoder` turns images into descriptors.
+
+pub mod demo_data;
+pub mod encoder;
+pub mod fetch;
+pub mod home;
+pub mod weights;
+pub mod windows;

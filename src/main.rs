@@ -1,0 +1,57 @@
+//! The `panoloc` command line: one subcommand per job, each a thin layer over the library.
+
+mod commands;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "panoloc", version, about = "Localize a photo against geotagged 360° panoramas (PanoVPR).")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Manage pretrained model weights.
+    Models {
+        #[command(subcommand)]
+        command: commands::models::ModelsCommand,
+    },
+    /// Encode images into descriptors and print (json) or write (npy) them.
+    Embed(commands::embed::EmbedArgs),
+    /// Benchmarks that print figures.
+    Bench {
+        #[command(subcommand)]
+        command: commands::bench::BenchCommand,
+    },
+    /// Fetch the models and the demo panoramas, then encode sample photos.
+    Demo(commands::demo::DemoArgs),
+}
+
+fn main() -> ExitCode {
+    init_tracing();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Models { command } => commands::models::run(command),
+        Command::Embed(args) => commands::embed::run(args),
+        Command::Bench { command } => commands::bench::run(command),
+        Command::Demo(args) => commands::demo::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Logs go to stderr, so stdout stays machine-readable; `PANOLOC_LOG` sets the filter.
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("PANOLOC_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
