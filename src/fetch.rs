@@ -65,10 +65,17 @@ pub fn fetch_pinned(pin: &Pin, dir: &Path) -> anyhow::Result<PathBuf> {
     }
     fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     tracing::info!(url = pin.url, bytes = pin.size, "downloading");
-    let response = ureq::get(pin.url).call().with_context(|| format!("GET {}", pin.url))?;
+    let response = agent().get(pin.url).call().with_context(|| format!("GET {}", pin.url))?;
     let body = response.into_body().into_reader();
     write_verified(&dest, body, pin.sha256, pin.url)?;
     Ok(dest)
+}
+
+/// An HTTP agent that trusts the platform's certificate store (and `SSL_CERT_FILE`), so that
+/// registries behind an organisation's TLS proxy work as they do for pip.
+fn agent() -> ureq::Agent {
+    let tls = ureq::tls::TlsConfig::builder().root_certs(ureq::tls::RootCerts::PlatformVerifier).build();
+    ureq::Agent::config_builder().tls_config(tls).build().into()
 }
 
 /// Streams `reader` into `dest` through a `.part` file, then renames it into place if the

@@ -6,6 +6,7 @@
 pub mod demo_data;
 pub mod encoder;
 pub mod fetch;
+pub mod gallery;
 pub mod home;
 pub mod weights;
 pub mod windows;

@@ -88,6 +88,14 @@ fn non_square_inputs_give_their_own_grid() {
 }
 
 #[test]
+fn the_native_37x37_grid_runs_without_interpolation() {
+    let inputs = common::fixture("inputs.npy").narrow(0, 0, 1).unwrap().upsample_nearest2d(518, 518).unwrap();
+    // One block is enough to exercise the embedding path.
+    let (cls, patches, grid) = model().forward_tokens(&inputs, Some(1)).unwrap();
+    assert_eq!((cls.dims(), patches.dims(), grid), (&[1, EMBED_DIM][..], &[1, 37 * 37, EMBED_DIM][..], (37, 37)));
+}
+
+#[test]
 fn sides_that_are_not_multiples_of_14_are_rejected() {
     for (height, width) in [(225, 224), (224, 230), (13, 14)] {
         let images = Tensor::zeros((1, 3, height, width), candle_core::DType::F32, &Device::Cpu).unwrap();

@@ -146,7 +146,7 @@ impl Dinov2 {
         if channels != 3 || height == 0 || width == 0 {
             bail!("DINOv2 expects an RGB batch [B, 3, H, W], got {:?}", x.dims());
         }
-        if height % PATCH_SIZE != 0 || width % PATCH_SIZE != 0 {
+        if !height.is_multiple_of(PATCH_SIZE) || !width.is_multiple_of(PATCH_SIZE) {
             bail!("DINOv2 needs image sides that are multiples of {PATCH_SIZE}, got {height}x{width}");
         }
         let grid = (height / PATCH_SIZE, width / PATCH_SIZE);

@@ -50,30 +50,18 @@ impl MbConv {
         expansion: usize,
     ) -> Result<Self> {
         let hidden = in_channels * expansion;
+        let layer =
+            |conv: &str, bn: &str, spec, activation| ConvBnAct::load(vb.pp(conv), vb.pp(bn), spec, BN_EPS, activation);
         let expand = if expansion == 1 {
             None
         } else {
-            let spec = ConvSpec::pointwise(in_channels, hidden);
-            Some(ConvBnAct::load(vb.pp("_expand_conv"), vb.pp("_bn0"), spec, BN_EPS, Activation::Relu6)?)
+            Some(layer("_expand_conv", "_bn0", ConvSpec::pointwise(in_channels, hidden), Activation::Relu6)?)
         };
         let depthwise_spec = ConvSpec::depthwise(hidden, kernel, stride, PaddingMode::TfSame);
-        let project_spec = ConvSpec::pointwise(hidden, out_channels);
         Ok(Self {
             expand,
-            depthwise: ConvBnAct::load(
-                vb.pp("_depthwise_conv"),
-                vb.pp("_bn1"),
-                depthwise_spec,
-                BN_EPS,
-                Activation::Relu6,
-            )?,
-            project: ConvBnAct::load(
-                vb.pp("_project_conv"),
-                vb.pp("_bn2"),
-                project_spec,
-                BN_EPS,
-                Activation::Identity,
-            )?,
+            depthwise: layer("_depthwise_conv", "_bn1", depthwise_spec, Activation::Relu6)?,
+            project: layer("_project_conv", "_bn2", ConvSpec::pointwise(hidden, out_channels), Activation::Identity)?,
             skip: stride == 1 && in_channels == out_channels,
         })
     }

@@ -38,24 +38,18 @@ impl InvertedResidual {
         let conv = vb.pp("conv");
         // The layers sit in an nn.Sequential with a ReLU6 after each BatchNorm but the last: conv
         // and BN at 0/1, 3/4 and 6/7, where an expansion of 1 leaves out the expanding pair.
+        let layer = |index: usize, spec, activation| {
+            ConvBnAct::load(conv.pp(index), conv.pp(index + 1), spec, BN_EPS, activation)
+        };
         let (expand, depthwise_index) = if expansion == 1 {
             (None, 0)
         } else {
-            let spec = ConvSpec::pointwise(in_channels, hidden);
-            (Some(ConvBnAct::load(conv.pp(0), conv.pp(1), spec, BN_EPS, Activation::Relu6)?), 3)
+            (Some(layer(0, ConvSpec::pointwise(in_channels, hidden), Activation::Relu6)?), 3)
         };
-        let depthwise_spec = ConvSpec::depthwise(hidden, 3, stride, PAD_3X3);
-        let (i, j) = (depthwise_index, depthwise_index + 3);
         Ok(Self {
             expand,
-            depthwise: ConvBnAct::load(conv.pp(i), conv.pp(i + 1), depthwise_spec, BN_EPS, Activation::Relu6)?,
-            project: ConvBnAct::load(
-                conv.pp(j),
-                conv.pp(j + 1),
-                ConvSpec::pointwise(hidden, out_channels),
-                BN_EPS,
-                Activation::Identity,
-            )?,
+            depthwise: layer(depthwise_index, ConvSpec::depthwise(hidden, 3, stride, PAD_3X3), Activation::Relu6)?,
+            project: layer(depthwise_index + 3, ConvSpec::pointwise(hidden, out_channels), Activation::Identity)?,
             residual: stride == 1 && in_channels == out_channels,
         })
     }

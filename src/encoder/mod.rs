@@ -145,8 +145,8 @@ impl Encoder {
         let vb = weights::var_builder(config.model, device)?;
         let backbone: Box<dyn Backbone> = match config.model {
             ModelKind::Dinov2S14 => Box::new(dinov2::Dinov2::load(vb, config.block)?),
-            // TEMPORARY until the CNN model files land.
-            ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => bail!("{} not wired yet", config.model),
+            ModelKind::MobileNetV2 => Box::new(mobilenetv2::MobileNetV2::load(vb)?),
+            ModelKind::EfficientNetLite0 => Box::new(efficientnet_lite0::EfficientNetLite0::load(vb)?),
         };
         Ok(Self { config, id: config.id(), backbone, device: device.clone() })
     }

@@ -19,6 +19,7 @@ pub enum Activation {
 }
 
 impl Activation {
+    #[inline(always)]
     fn apply(self, values: &mut [f32]) {
         if self == Self::Relu6 {
             values.iter_mut().for_each(|v| *v = v.clamp(0.0, 6.0));
@@ -54,7 +55,7 @@ impl Padding {
 
     fn output_size(&self, height: usize, width: usize, kernel: usize, stride: usize) -> Result<(usize, usize)> {
         let padded = (height + self.top + self.bottom, width + self.left + self.right);
-        if padded.0 < kernel || padded.1 < kernel || stride == 0 {
+        if height == 0 || width == 0 || padded.0 < kernel || padded.1 < kernel || stride == 0 {
             bail!("a {height}x{width} input padded by {self:?} is too small for a {kernel}x{kernel}/{stride} kernel");
         }
         Ok(((padded.0 - kernel) / stride + 1, (padded.1 - kernel) / stride + 1))
@@ -118,61 +119,177 @@ impl CustomOp3 for DepthwiseConv2d {
         let bias = f32_slice(b_storage, b_layout, "depthwise bias")?;
         let (stride, pad) = (self.stride, self.padding);
         let (out_h, out_w) = pad.output_size(height, width, kernel, stride)?;
+        if stride > 2 {
+            bail!("depthwise convolution supports strides 1 and 2, got {stride}");
+        }
 
-        // Each thread copies a plane into a zero-padded scratch buffer split into `stride` column
-        // phases (column j lands in phase j % stride at j / stride), so every kernel tap reads a
-        // contiguous run for every output row and the inner loop vectorises at stride 2 too.
-        let padded_rows = height + pad.top + pad.bottom;
-        let phase_len = (width + pad.left + pad.right).div_ceil(stride);
-        let scratch_len = padded_rows * stride * phase_len;
-        let taps = kernel * kernel;
+        // Each plane is copied, zero-padded, into stride x stride phase planes: padded pixel (r, c)
+        // goes to phase (r % s, c % s) at (r / s, c / s). Tap (ky, kx) of output (y, x) then reads
+        // (y + ky / s, x + kx / s) of phase (ky % s, kx % s), so over a phase's flat row-major
+        // layout every tap is one contiguous run covering all output rows. The outputs are
+        // computed over the full phase width and the extra columns dropped when copying out.
+        let phase_rows = (height + pad.top + pad.bottom).div_ceil(stride);
+        let phase_cols = (width + pad.left + pad.right).div_ceil(stride);
+        // One spare row: the dropped columns of the last output row read a little past the phase.
+        let phase_len = (phase_rows + 1) * phase_cols;
+        let phases_len = stride * stride * phase_len;
+        let wide_len = out_h * phase_cols;
+        let offsets: Vec<usize> = (0..kernel * kernel)
+            .map(|tap| {
+                let (ky, kx) = (tap / kernel, tap % kernel);
+                let phase = (ky % stride) * stride + kx % stride;
+                phase * phase_len + (ky / stride) * phase_cols + kx / stride
+            })
+            .collect();
 
-        let mut out = vec![0f32; batch * channels * out_h * out_w];
-        out.par_chunks_mut(out_h * out_w).enumerate().for_each_init(
+        let len = batch * channels * out_h * out_w;
+        let mut out = Vec::with_capacity(len);
+        out.spare_capacity_mut()[..len].par_chunks_mut(out_h * out_w).enumerate().for_each_init(
             // Every plane writes the same interior, so the zero border survives buffer reuse.
-            || vec![0f32; scratch_len],
+            || vec![0f32; phases_len + wide_len],
             |scratch, (plane, out)| {
-                let channel = plane % channels;
+                let (phases, wide) = scratch.split_at_mut(phases_len);
                 let input = &x[plane * height * width..(plane + 1) * height * width];
                 for (y, row) in input.chunks_exact(width).enumerate() {
-                    let padded_row = (y + pad.top) * stride;
+                    let r = y + pad.top;
+                    let phase_row =
+                        |phase_col: usize| ((r % stride) * stride + phase_col) * phase_len + (r / stride) * phase_cols;
                     if stride == 1 {
-                        let start = padded_row * phase_len + pad.left;
-                        scratch[start..start + width].copy_from_slice(row);
+                        let start = phase_row(0) + pad.left;
+                        phases[start..start + width].copy_from_slice(row);
                     } else {
-                        for (x, &value) in row.iter().enumerate() {
-                            let col = x + pad.left;
-                            scratch[(padded_row + col % stride) * phase_len + col / stride] = value;
-                        }
+                        let (even, odd) = phases.split_at_mut(phase_row(1));
+                        let even = &mut even[phase_row(0)..phase_row(0) + phase_cols];
+                        deinterleave(row, pad.left, even, &mut odd[..phase_cols]);
                     }
                 }
-                let kernel_weights = &weights[channel * taps..(channel + 1) * taps];
-                for (out_y, out_row) in out.chunks_exact_mut(out_w).enumerate() {
-                    out_row.fill(bias[channel]);
-                    for ky in 0..kernel {
-                        let phase_row = (out_y * stride + ky) * stride;
-                        for kx in 0..kernel {
-                            let tap = kernel_weights[ky * kernel + kx];
-                            let start = (phase_row + kx % stride) * phase_len + kx / stride;
-                            let src = &scratch[start..start + out_w];
-                            out_row.iter_mut().zip(src).for_each(|(o, &v)| *o += tap * v);
-                        }
+                let channel = plane % channels;
+                let taps = &weights[channel * offsets.len()..(channel + 1) * offsets.len()];
+                accumulate_taps(wide, phases, &offsets, taps, bias[channel], self.activation);
+                for (out_row, wide_row) in out.chunks_exact_mut(out_w).zip(wide.chunks_exact(phase_cols)) {
+                    for (o, &v) in out_row.iter_mut().zip(wide_row) {
+                        o.write(v);
                     }
-                    self.activation.apply(out_row);
                 }
             },
         );
+        // SAFETY: the loop above wrote every plane of the first `len` elements.
+        unsafe { out.set_len(len) };
         Ok((CpuStorage::F32(out), Shape::from((batch, channels, out_h, out_w))))
     }
 }
 
-/// Dense convolution with bias and activation as one matmul per image: x [B,C,H,W],
-/// weight [O,C,k,k], bias [O]. The input is unrolled (im2col) unless the conv is 1x1, stride 1,
-/// unpadded, where [C, H*W] already is the matmul's right-hand side.
+/// Splits an input row, shifted right by `left` columns of padding, into its even and odd padded
+/// columns (the two column phases of a stride-2 convolution).
+fn deinterleave(row: &[f32], left: usize, even: &mut [f32], odd: &mut [f32]) {
+    // With odd padding, input column 0 is an odd padded column and the pairs start one later.
+    let lead = left % 2;
+    if lead == 1 && !row.is_empty() {
+        odd[left / 2] = row[0];
+    }
+    let base = left.div_ceil(2);
+    let pairs = row[lead.min(row.len())..].chunks_exact(2);
+    if let [last] = pairs.remainder() {
+        even[base + pairs.len()] = *last;
+    }
+    for ((pair, e), o) in pairs.zip(&mut even[base..]).zip(&mut odd[base..]) {
+        *e = pair[0];
+        *o = pair[1];
+    }
+}
+
+/// `out[i] = activation(bias + sum over taps t of weights[t] * src[offsets[t] + i])`, on the
+/// widest vectors the CPU has: the crate is built for baseline x86-64 (SSE2), so without the
+/// runtime dispatch this inner loop would run 4 lanes wide instead of 16.
+fn accumulate_taps(
+    out: &mut [f32],
+    src: &[f32],
+    offsets: &[usize],
+    weights: &[f32],
+    bias: f32,
+    activation: Activation,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F.
+            return unsafe { accumulate_taps_avx512(out, src, offsets, weights, bias, activation) };
+        }
+        if is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2.
+            return unsafe { accumulate_taps_avx2(out, src, offsets, weights, bias, activation) };
+        }
+    }
+    accumulate_taps_portable(out, src, offsets, weights, bias, activation)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn accumulate_taps_avx512(
+    out: &mut [f32],
+    src: &[f32],
+    offsets: &[usize],
+    weights: &[f32],
+    bias: f32,
+    act: Activation,
+) {
+    accumulate_taps_portable(out, src, offsets, weights, bias, act)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn accumulate_taps_avx2(out: &mut [f32], src: &[f32], offsets: &[usize], weights: &[f32], bias: f32, act: Activation) {
+    accumulate_taps_portable(out, src, offsets, weights, bias, act)
+}
+
+/// Works through the output in tiles small enough to stay in L1 across all the taps; LLVM
+/// vectorises the per-tap loop (it does not vectorise a register-blocked form of it).
+#[inline(always)]
+fn accumulate_taps_portable(
+    out: &mut [f32],
+    src: &[f32],
+    offsets: &[usize],
+    weights: &[f32],
+    bias: f32,
+    activation: Activation,
+) {
+    const TILE: usize = 256;
+    for (tile, chunk) in out.chunks_mut(TILE).enumerate() {
+        let start = tile * TILE;
+        chunk.fill(bias);
+        for (&offset, &w) in offsets.iter().zip(weights) {
+            let run = &src[offset + start..offset + start + chunk.len()];
+            chunk.iter_mut().zip(run).for_each(|(a, &v)| *a += w * v);
+        }
+        activation.apply(chunk);
+    }
+}
+
+/// Dense convolution with bias and activation as matmuls: x [B,C,H,W], weight [O,C,k,k],
+/// bias [O]. For a 1x1, stride-1, unpadded conv an image's [C, H*W] already is the right-hand
+/// side; otherwise each block of output pixels unrolls its input patches first (im2col).
 struct Conv2dMatmul {
     stride: usize,
     padding: Padding,
     activation: Activation,
+}
+
+/// Output elements per block: the block one gemm call writes stays in L2 for the bias and
+/// activation pass, instead of a separate pass over the whole output from memory.
+const BLOCK_ELEMENTS: usize = 1 << 16;
+
+/// The output buffer, shared by the tasks that each write their own disjoint block of it.
+struct OutPtr(*mut f32);
+
+// SAFETY: each task writes a disjoint block of the allocation, which outlives the parallel loop.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// A method, so closures capture the `Sync` wrapper rather than the raw pointer field.
+    fn at(&self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
 }
 
 impl CustomOp3 for Conv2dMatmul {
@@ -201,80 +318,111 @@ impl CustomOp3 for Conv2dMatmul {
         let pixels = out_h * out_w;
         let depth = channels * kernel * kernel;
         let unrolled = kernel != 1 || self.stride != 1 || self.padding != Padding::default();
+        let shape = Shape::from((batch, out_channels, out_h, out_w));
+        let len = shape.elem_count();
+        if len == 0 {
+            return Ok((CpuStorage::F32(Vec::new()), shape));
+        }
 
-        let threads = candle_core::utils::get_num_threads();
-        let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-        let mut columns = if unrolled { vec![0f32; depth * pixels] } else { Vec::new() };
-        let mut out = vec![0f32; batch * out_channels * pixels];
-        for (image, dst) in x.chunks_exact(channels * height * width).zip(out.chunks_exact_mut(out_channels * pixels)) {
-            let rhs = if unrolled {
-                self.im2col(image, (height, width), kernel, (out_h, out_w), &mut columns);
-                &columns[..]
+        // Tasks are blocks of (image, output channels, output pixels). Pixel blocks keep each
+        // block in cache; channel blocks only split small maps further, to feed every thread.
+        let col_block = (BLOCK_ELEMENTS / out_channels).next_multiple_of(16).max(64).min(pixels);
+        let col_blocks = pixels.div_ceil(col_block);
+        let wanted_tasks = 2 * rayon::current_num_threads();
+        let row_blocks = wanted_tasks.div_ceil(batch * col_blocks).clamp(1, out_channels.div_ceil(16));
+        let row_block = out_channels.div_ceil(row_blocks);
+        let row_blocks = out_channels.div_ceil(row_block);
+
+        let mut out = Vec::<f32>::with_capacity(len);
+        let out_ptr = OutPtr(out.as_mut_ptr());
+        (0..batch * row_blocks * col_blocks).into_par_iter().for_each_init(Vec::new, |columns, task| {
+            let (image, row_task, col_task) =
+                (task / (row_blocks * col_blocks), task / col_blocks % row_blocks, task % col_blocks);
+            let rows = row_task * row_block..((row_task + 1) * row_block).min(out_channels);
+            let cols = col_task * col_block..((col_task + 1) * col_block).min(pixels);
+            let image_x = &x[image * channels * height * width..(image + 1) * channels * height * width];
+            let (rhs, rhs_rs) = if unrolled {
+                columns.resize(depth * cols.len(), 0.0);
+                self.im2col(image_x, (height, width), kernel, out_w, cols.clone(), columns);
+                (columns.as_ptr(), cols.len())
             } else {
-                image
+                (image_x[cols.start..].as_ptr(), pixels)
             };
-            // SAFETY: dst is [O, pixels], weights [O, depth] and rhs [depth, pixels], all row-major
-            // and as long as these strides say; alpha 0 with read_dst false overwrites dst.
+            let dst = out_ptr.at((image * out_channels + rows.start) * pixels + cols.start);
+            // SAFETY: dst addresses rows x cols of this image's [O, pixels] output, a block no
+            // other task touches, inside the allocation; alpha 0 with read_dst false only writes
+            // it. weights is [O, depth] and rhs [depth, cols] with row stride rhs_rs, both in bounds.
             unsafe {
                 gemm::gemm(
-                    out_channels,
-                    pixels,
+                    rows.len(),
+                    cols.len(),
                     depth,
-                    dst.as_mut_ptr(),
+                    dst,
                     1,
                     pixels as isize,
                     false,
-                    weights.as_ptr(),
+                    weights[rows.start * depth..].as_ptr(),
                     1,
                     depth as isize,
-                    rhs.as_ptr(),
+                    rhs,
                     1,
-                    pixels as isize,
+                    rhs_rs as isize,
                     0.0,
                     1.0,
                     false,
                     false,
                     false,
-                    parallelism,
+                    gemm::Parallelism::None,
                 )
             }
-        }
-        out.par_chunks_mut(pixels).enumerate().for_each(|(row, values)| {
-            let b = bias[row % out_channels];
-            values.iter_mut().for_each(|v| *v += b);
-            self.activation.apply(values);
+            for (i, &b) in bias[rows.clone()].iter().enumerate() {
+                // SAFETY: gemm has just written this row segment of the task's own block.
+                let values = unsafe { std::slice::from_raw_parts_mut(dst.wrapping_add(i * pixels), cols.len()) };
+                values.iter_mut().for_each(|v| *v += b);
+                self.activation.apply(values);
+            }
         });
-        Ok((CpuStorage::F32(out), Shape::from((batch, out_channels, out_h, out_w))))
+        // SAFETY: the blocks of all tasks tile the whole [B, O, pixels] output, now written.
+        unsafe { out.set_len(len) };
+        Ok((CpuStorage::F32(out), shape))
     }
 }
 
 impl Conv2dMatmul {
     /// Writes row (c, ky, kx) of `columns` as the input pixels that tap (ky, kx) of channel c sees
-    /// for each output pixel, zero where it falls in the padding.
+    /// at each output pixel of `pixels`, zero where it falls in the padding.
     fn im2col(
         &self,
         image: &[f32],
         (height, width): (usize, usize),
         kernel: usize,
-        (out_h, out_w): (usize, usize),
+        out_w: usize,
+        pixels: std::ops::Range<usize>,
         columns: &mut [f32],
     ) {
         let (stride, pad) = (self.stride, self.padding);
-        columns.par_chunks_mut(out_h * out_w).enumerate().for_each(|(row, column)| {
+        for (row, column) in columns.chunks_exact_mut(pixels.len()).enumerate() {
             let (channel, ky, kx) = (row / (kernel * kernel), row / kernel % kernel, row % kernel);
             let plane = &image[channel * height * width..(channel + 1) * height * width];
-            for (out_y, dst) in column.chunks_exact_mut(out_w).enumerate() {
+            // One run per output row the block covers.
+            let (mut pixel, mut dst) = (pixels.start, &mut column[..]);
+            while pixel < pixels.end {
+                let (out_y, first_x) = (pixel / out_w, pixel % out_w);
+                let (run, rest) = dst.split_at_mut((out_w - first_x).min(pixels.end - pixel));
                 let y = (out_y * stride + ky).wrapping_sub(pad.top);
-                if y >= height {
-                    dst.fill(0.0);
-                    continue;
+                if y < height {
+                    let src = &plane[y * width..(y + 1) * width];
+                    for (out_x, value) in (first_x..).zip(run.iter_mut()) {
+                        let x = (out_x * stride + kx).wrapping_sub(pad.left);
+                        *value = src.get(x).copied().unwrap_or(0.0);
+                    }
+                } else {
+                    run.fill(0.0);
                 }
-                for (out_x, value) in dst.iter_mut().enumerate() {
-                    let x = (out_x * stride + kx).wrapping_sub(pad.left);
-                    *value = if x < width { plane[y * width + x] } else { 0.0 };
-                }
+                pixel += run.len();
+                dst = rest;
             }
-        });
+        }
     }
 }
 
@@ -414,7 +562,7 @@ mod tests {
         for kernel in [3, 5] {
             for stride in [1, 2] {
                 for padding in PADDINGS {
-                    for (height, width) in [(12, 12), (13, 10)] {
+                    for (height, width) in [(12, 12), (13, 10), (10, 11)] {
                         let x = random(&[2, 6, height, width]);
                         let weight = random(&[6, 1, kernel, kernel]);
                         let bias = random(&[6]);
@@ -456,6 +604,20 @@ mod tests {
     }
 
     #[test]
+    fn maps_larger_than_a_block_match_candle_conv() {
+        // 8 output channels make blocks of 8192 pixels: these maps need two, split mid-row.
+        for (kernel, stride, channels) in [(3, 1, 3), (1, 1, 4)] {
+            let padding = Padding::uniform(kernel / 2);
+            let x = random(&[2, channels, 96, 100]);
+            let weight = random(&[8, channels, kernel, kernel]);
+            let bias = random(&[8]);
+            let ours = conv2d_matmul(&x, &weight, &bias, stride, padding, Activation::Relu6).unwrap();
+            let err = max_abs_diff(&ours, &reference(&x, &weight, &bias, stride, padding, 1));
+            assert!(err < 1e-4, "k{kernel}: max error {err}");
+        }
+    }
+
+    #[test]
     fn tf_same_padding_puts_the_odd_pixel_last() {
         assert_eq!(Padding::tf_same(224, 224, 3, 2), Padding { top: 0, bottom: 1, left: 0, right: 1 });
         assert_eq!(Padding::tf_same(56, 56, 5, 2), Padding { top: 1, bottom: 2, left: 1, right: 2 });
@@ -490,6 +652,17 @@ mod tests {
         let expected = normalised.broadcast_mul(&per_channel(&gamma)).unwrap().broadcast_add(&per_channel(&beta));
         let err = max_abs_diff(&layer.forward(&x).unwrap(), &expected.unwrap());
         assert!(err < 1e-4, "max error {err}");
+    }
+
+    #[test]
+    fn an_empty_batch_gives_an_empty_output() {
+        let x = Tensor::zeros((0, 4, 8, 8), DType::F32, &Device::Cpu).unwrap();
+        let (weight, bias) = (random(&[6, 4, 1, 1]), random(&[6]));
+        let out = conv2d_matmul(&x, &weight, &bias, 1, Padding::default(), Activation::Relu6).unwrap();
+        assert_eq!(out.dims(), [0, 6, 8, 8]);
+        let (weight, bias) = (random(&[4, 1, 3, 3]), random(&[4]));
+        let out = depthwise_conv2d(&x, &weight, &bias, 2, Padding::uniform(1), Activation::Relu6).unwrap();
+        assert_eq!(out.dims(), [0, 4, 4, 4]);
     }
 
     #[test]

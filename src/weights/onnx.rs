@@ -198,7 +198,7 @@ impl<'a> TensorProto<'a> {
 
 /// Decodes a run of little-endian values of `N` bytes each.
 fn le_values<T, const N: usize>(bytes: &[u8], decode: fn([u8; N]) -> T) -> anyhow::Result<Vec<T>> {
-    ensure!(bytes.len() % N == 0, "{} bytes are not a whole number of {N}-byte values", bytes.len());
+    ensure!(bytes.len().is_multiple_of(N), "{} bytes are not a whole number of {N}-byte values", bytes.len());
     Ok(bytes.chunks_exact(N).map(|b| decode(b.try_into().expect("chunks of N bytes"))).collect())
 }
 
