@@ -80,12 +80,7 @@ fn agent() -> ureq::Agent {
 
 /// Streams `reader` into `dest` through a `.part` file, then renames it into place if the
 /// content hashes to `expected_sha256`. On any failure the `.part` file is removed.
-pub fn write_verified(
-    dest: &Path,
-    reader: impl Read,
-    expected_sha256: &str,
-    what: &str,
-) -> anyhow::Result<()> {
+pub fn write_verified(dest: &Path, reader: impl Read, expected_sha256: &str, what: &str) -> anyhow::Result<()> {
     let part = part_path(dest);
     let result = (|| {
         let mut file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;

@@ -126,7 +126,11 @@ mod tests {
         for (g, w) in d[0].iter().zip(want) {
             assert!((g - w).abs() < 1e-4, "{d:?}");
         }
-        assert!(Aggregator::Cls.apply(&Features::Map(Tensor::zeros((1, 2, 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap())).is_err());
+        assert!(
+            Aggregator::Cls
+                .apply(&Features::Map(Tensor::zeros((1, 2, 1, 1), candle_core::DType::F32, &Device::Cpu).unwrap()))
+                .is_err()
+        );
     }
 
     #[test]

@@ -131,7 +131,10 @@ pub fn open_image(path: &Path, max_pixels: u64) -> anyhow::Result<RgbImage> {
     decode_image(&bytes, max_pixels).with_context(|| format!("decoding {}", path.display()))
 }
 
-fn decode_with<R: std::io::BufRead + std::io::Seek>(reader: ImageReader<R>, max_pixels: u64) -> anyhow::Result<RgbImage> {
+fn decode_with<R: std::io::BufRead + std::io::Seek>(
+    reader: ImageReader<R>,
+    max_pixels: u64,
+) -> anyhow::Result<RgbImage> {
     if reader.format().is_none() {
         bail!("not a JPEG or PNG image");
     }
@@ -165,7 +168,14 @@ mod tests {
         let mut out = vec![0f32; 6];
         normalise_into(&image, &mut out);
         let expect = |v: f32, c: usize| (v / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
-        for (got, want) in out.iter().zip([expect(255., 0), expect(255., 0), expect(128., 1), expect(128., 1), expect(0., 2), expect(0., 2)]) {
+        for (got, want) in out.iter().zip([
+            expect(255., 0),
+            expect(255., 0),
+            expect(128., 1),
+            expect(128., 1),
+            expect(0., 2),
+            expect(0., 2),
+        ]) {
             assert!((got - want).abs() < 1e-5, "{got} vs {want}");
         }
     }

@@ -72,10 +72,7 @@ impl PixelBox {
         if end <= pano_width {
             return vec![*self];
         }
-        vec![
-            PixelBox { width: pano_width - self.x, ..*self },
-            PixelBox { x: 0, width: end - pano_width, ..*self },
-        ]
+        vec![PixelBox { width: pano_width - self.x, ..*self }, PixelBox { x: 0, width: end - pano_width, ..*self }]
     }
 }
 
@@ -146,7 +143,10 @@ impl WindowConfig {
             WindowKind::Strip => {
                 let side = self.height;
                 let strip = resize(panorama, 8 * side, side)?;
-                windows.iter().map(|w| crop_wrapped(&strip, left_column(w, 8 * side, self.fov_deg()), 0, side, side)).collect()
+                windows
+                    .iter()
+                    .map(|w| crop_wrapped(&strip, left_column(w, 8 * side, self.fov_deg()), 0, side, side))
+                    .collect()
             }
             WindowKind::Band => windows
                 .iter()
@@ -206,7 +206,12 @@ pub fn crop_wrapped(image: &RgbImage, x: u32, y: u32, width: u32, height: u32) -
 
 /// Antialiased bilinear resize of a whole image.
 fn resize(image: &RgbImage, width: u32, height: u32) -> anyhow::Result<RgbImage> {
-    let src = FirImage::from_vec_u8(image.width(), image.height(), image.as_raw().clone(), fast_image_resize::PixelType::U8x3)?;
+    let src = FirImage::from_vec_u8(
+        image.width(),
+        image.height(),
+        image.as_raw().clone(),
+        fast_image_resize::PixelType::U8x3,
+    )?;
     let mut dst = FirImage::new(width, height, fast_image_resize::PixelType::U8x3);
     let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(fast_image_resize::FilterType::Bilinear));
     Resizer::new().resize(&src, &mut dst, &options)?;
@@ -242,10 +247,10 @@ mod tests {
         assert_eq!(image.get_pixel(31, 0).0, [255, 1, 96], "last column before the seam");
         assert_eq!(image.get_pixel(32, 0).0, [0, 0, 96], "first column after the seam");
         assert_eq!(image.get_pixel(63, 63).0, [31, 0, 159]);
-        assert_eq!(last.bbox.split_at_seam(512), vec![
-            PixelBox { x: 480, y: 96, width: 32, height: 64 },
-            PixelBox { x: 0, y: 96, width: 32, height: 64 }
-        ]);
+        assert_eq!(
+            last.bbox.split_at_seam(512),
+            vec![PixelBox { x: 480, y: 96, width: 32, height: 64 }, PixelBox { x: 0, y: 96, width: 32, height: 64 }]
+        );
     }
 
     #[test]
@@ -275,7 +280,13 @@ mod tests {
 
     #[test]
     fn gnomonic_windows_centre_on_their_yaw_and_bound_their_view() {
-        let cfg = WindowConfig { kind: WindowKind::Gnomonic { fov_deg: 60.0 }, count: 12, cyclic: true, width: 64, height: 64 };
+        let cfg = WindowConfig {
+            kind: WindowKind::Gnomonic { fov_deg: 60.0 },
+            count: 12,
+            cyclic: true,
+            width: 64,
+            height: 64,
+        };
         let windows = cfg.plan(3600, 1800).unwrap();
         assert_eq!(windows[0].yaw_deg, 30.0);
         assert_eq!(windows[11].yaw_deg, 0.0);
