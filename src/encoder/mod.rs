@@ -10,6 +10,7 @@ pub mod efficientnet_lite0;
 pub mod mobilenetv2;
 pub mod ops;
 pub mod preprocess;
+mod shared_map;
 
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};

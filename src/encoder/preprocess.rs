@@ -84,11 +84,19 @@ impl Preprocess {
 
     /// Resizes each image and stacks them into a normalised [B, 3, H, W] f32 tensor.
     pub fn batch(&self, images: &[RgbImage], device: &Device) -> anyhow::Result<Tensor> {
+        let resized = images.iter().map(|image| self.resize(image)).collect::<anyhow::Result<Vec<_>>>()?;
+        self.batch_resized(&resized, device)
+    }
+
+    /// Stacks images already at the input size into a normalised [B, 3, H, W] f32 tensor.
+    pub fn batch_resized(&self, images: &[RgbImage], device: &Device) -> anyhow::Result<Tensor> {
         let plane = (self.width * self.height) as usize;
         let mut data = vec![0f32; images.len() * 3 * plane];
         for (image, out) in images.iter().zip(data.chunks_exact_mut(3 * plane)) {
-            let resized = self.resize(image)?;
-            normalise_into(&resized, out);
+            if image.dimensions() != (self.width, self.height) {
+                bail!("image is {}x{}, expected {}x{}", image.width(), image.height(), self.width, self.height);
+            }
+            normalise_into(image, out);
         }
         let shape = (images.len(), 3, self.height as usize, self.width as usize);
         Ok(Tensor::from_vec(data, shape, device)?)

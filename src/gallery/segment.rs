@@ -23,7 +23,7 @@ use anyhow::{Context, bail, ensure};
 use half::f16;
 use memmap2::Mmap;
 
-use crate::encoder::EncoderId;
+use crate::encoder::{Descriptor, EncoderId};
 
 const MAGIC: &[u8; 8] = b"PANOSEG\0";
 const VERSION: u32 = 1;
@@ -223,6 +223,20 @@ impl Segment {
     }
 }
 
+impl Segment {
+    /// The `k` rows most similar to `query`, best first, by brute force over every row.
+    ///
+    /// Refuses a query made by another encoder: its numbers would mean something else.
+    pub fn exact_top_k(&self, query: &Descriptor, k: usize) -> anyhow::Result<Vec<(usize, f32)>> {
+        self.encoder.ensure_same(&query.encoder)?;
+        ensure!(query.values.len() == self.dim, "query has {} values, segment dim is {}", query.values.len(), self.dim);
+        let mut scored: Vec<(usize, f32)> = (0..self.count).map(|row| (row, self.dot(row, &query.values))).collect();
+        scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+        scored.truncate(k);
+        Ok(scored)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -263,6 +277,20 @@ mod tests {
         for (a, b) in seg16.row(7).iter().zip(&rows[7]) {
             assert!((a - b).abs() < 1e-3);
         }
+    }
+
+    #[test]
+    fn exact_search_ranks_rows_and_refuses_other_encoders() {
+        let dir = tempfile::tempdir().unwrap();
+        let rows = unit_rows(20, 16);
+        let seg = Segment::open(&write(dir.path(), &rows, Dtype::F16)).unwrap();
+        let query = Descriptor { encoder: id(), values: rows[13].clone() };
+        let top = seg.exact_top_k(&query, 3).unwrap();
+        assert_eq!(top.len(), 3);
+        assert_eq!(top[0].0, 13, "a row is its own best match");
+        assert!(top[0].1 >= top[1].1 && top[1].1 >= top[2].1, "best first: {top:?}");
+        let foreign = Descriptor { encoder: EncoderId("dinov2-s14.b8/gem/224x224/bilinear".into()), ..query };
+        assert!(seg.exact_top_k(&foreign, 3).unwrap_err().to_string().contains("cannot be compared"));
     }
 
     #[test]
