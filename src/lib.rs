@@ -8,5 +8,6 @@ pub mod encoder;
 pub mod fetch;
 pub mod gallery;
 pub mod home;
+pub mod imageops;
 pub mod weights;
 pub mod windows;

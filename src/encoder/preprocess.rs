@@ -10,8 +10,9 @@ use std::path::Path;
 
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
-use fast_image_resize::{FilterType, ResizeAlg, ResizeOptions, Resizer, images::Image as FirImage};
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
+
+use crate::imageops;
 
 /// ImageNet statistics, applied after scaling pixels to [0, 1].
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -20,35 +21,7 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// Decoded images above this many pixels are refused (a 30k x 30k PNG header must not allocate).
 pub const DEFAULT_MAX_PIXELS: u64 = 64 * 1024 * 1024;
 
-/// The resampling filter used to reach the model's input size.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum ResizeFilter {
-    /// Triangle filter with support scaled on downsampling (Pillow's `BILINEAR`).
-    #[default]
-    Bilinear,
-    /// Bicubic, a = -0.5 (Catmull-Rom), support scaled on downsampling.
-    Bicubic,
-    /// Lanczos with 3 lobes, support scaled on downsampling.
-    Lanczos3,
-}
-
-impl ResizeFilter {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Bilinear => "bilinear",
-            Self::Bicubic => "bicubic",
-            Self::Lanczos3 => "lanczos3",
-        }
-    }
-
-    fn algorithm(self) -> ResizeAlg {
-        ResizeAlg::Convolution(match self {
-            Self::Bilinear => FilterType::Bilinear,
-            Self::Bicubic => FilterType::CatmullRom,
-            Self::Lanczos3 => FilterType::Lanczos3,
-        })
-    }
-}
+pub use crate::imageops::ResizeFilter;
 
 /// How an image becomes a model input.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -63,23 +36,8 @@ pub struct Preprocess {
 impl Preprocess {
     /// Resizes (and optionally crops) `image` to the model input, as RGB8.
     pub fn resize(&self, image: &RgbImage) -> anyhow::Result<RgbImage> {
-        if image.width() == 0 || image.height() == 0 {
-            bail!("image is empty ({}x{})", image.width(), image.height());
-        }
-        let src = FirImage::from_vec_u8(
-            image.width(),
-            image.height(),
-            image.as_raw().clone(),
-            fast_image_resize::PixelType::U8x3,
-        )?;
-        let mut dst = FirImage::new(self.width, self.height, fast_image_resize::PixelType::U8x3);
-        let mut options = ResizeOptions::new().resize_alg(self.filter.algorithm());
-        if self.center_crop {
-            let (left, top, w, h) = centre_crop_box(image.width(), image.height(), self.width, self.height);
-            options = options.crop(left, top, w, h);
-        }
-        Resizer::new().resize(&src, &mut dst, &options)?;
-        RgbImage::from_raw(self.width, self.height, dst.into_vec()).context("resized buffer has the wrong size")
+        let crop = self.center_crop.then(|| centre_crop_box(image.width(), image.height(), self.width, self.height));
+        imageops::resize(image, self.width, self.height, self.filter, crop)
     }
 
     /// Resizes each image and stacks them into a normalised [B, 3, H, W] f32 tensor.

@@ -9,8 +9,8 @@ use anyhow::{bail, ensure};
 use image::RgbImage;
 
 use super::{Descriptor, Encoder, Features};
+use crate::imageops::crop_wrapped;
 use crate::weights::ModelKind;
-use crate::windows::crop_wrapped;
 
 /// The network's total stride: a feature-map column covers this many input pixels.
 const CNN_STRIDE: u32 = 32;

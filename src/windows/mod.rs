@@ -12,11 +12,13 @@
 pub mod gnomonic;
 
 use anyhow::bail;
-use fast_image_resize::{ResizeAlg, ResizeOptions, Resizer, images::Image as FirImage};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 pub use gnomonic::View;
+
+pub use crate::imageops::crop_wrapped;
+use crate::imageops::{self, ResizeFilter};
 
 /// How windows are cut.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -142,7 +144,7 @@ impl WindowConfig {
         let images = match self.kind {
             WindowKind::Strip => {
                 let side = self.height;
-                let strip = resize(panorama, 8 * side, side)?;
+                let strip = imageops::resize(panorama, 8 * side, side, ResizeFilter::Bilinear, None)?;
                 windows
                     .iter()
                     .map(|w| crop_wrapped(&strip, left_column(w, 8 * side, self.fov_deg()), 0, side, side))
@@ -196,26 +198,6 @@ fn gnomonic_box(view: &View, pano_width: u32, pano_height: u32) -> PixelBox {
     let y = ((90.0 - max_lat) / 180.0 * pano_height as f64).floor().max(0.0) as u32;
     let bottom = ((90.0 - min_lat) / 180.0 * pano_height as f64).ceil().min(pano_height as f64) as u32;
     PixelBox { x, y, width, height: bottom - y }
-}
-
-/// Copies `width x height` pixels from (x, y), wrapping columns past the right edge.
-pub fn crop_wrapped(image: &RgbImage, x: u32, y: u32, width: u32, height: u32) -> RgbImage {
-    let iw = image.width();
-    RgbImage::from_fn(width, height, |u, v| *image.get_pixel((x + u) % iw, (y + v).min(image.height() - 1)))
-}
-
-/// Antialiased bilinear resize of a whole image.
-fn resize(image: &RgbImage, width: u32, height: u32) -> anyhow::Result<RgbImage> {
-    let src = FirImage::from_vec_u8(
-        image.width(),
-        image.height(),
-        image.as_raw().clone(),
-        fast_image_resize::PixelType::U8x3,
-    )?;
-    let mut dst = FirImage::new(width, height, fast_image_resize::PixelType::U8x3);
-    let options = ResizeOptions::new().resize_alg(ResizeAlg::Convolution(fast_image_resize::FilterType::Bilinear));
-    Resizer::new().resize(&src, &mut dst, &options)?;
-    Ok(RgbImage::from_raw(width, height, dst.into_vec()).expect("resize output has the requested size"))
 }
 
 #[cfg(test)]
