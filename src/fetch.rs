@@ -81,23 +81,15 @@ fn agent() -> ureq::Agent {
 /// Streams `reader` into `dest` through a `.part` file, then renames it into place if the
 /// content hashes to `expected_sha256`. On any failure the `.part` file is removed.
 pub fn write_verified(dest: &Path, reader: impl Read, expected_sha256: &str, what: &str) -> anyhow::Result<()> {
-    let part = part_path(dest);
-    let result = (|| {
-        let mut file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
+    write_atomic(dest, |file| {
         let mut hashing = HashingReader { inner: reader, hasher: Sha256::new() };
-        io::copy(&mut hashing, &mut file).with_context(|| format!("writing {}", part.display()))?;
-        check_sha256(what, &hex(&hashing.hasher.finalize()), expected_sha256)?;
-        file.sync_all()?;
-        Ok(())
-    })();
-    if let Err(err) = result {
-        let _ = fs::remove_file(&part);
-        return Err(err);
-    }
-    publish(&part, dest)
+        io::copy(&mut hashing, file).with_context(|| format!("writing {what}"))?;
+        check_sha256(what, &hex(&hashing.hasher.finalize()), expected_sha256)
+    })
 }
 
-/// Writes `bytes` to `dest` atomically: a `.part` file, fsync, rename, fsync of the directory.
+/// Writes `dest` atomically with `write`: a `.part` file, fsync, rename, fsync of the directory.
+/// On any failure the `.part` file is removed and `dest` is untouched.
 pub fn write_atomic(dest: &Path, write: impl FnOnce(&mut File) -> anyhow::Result<()>) -> anyhow::Result<()> {
     let part = part_path(dest);
     let result = (|| {
@@ -120,7 +112,8 @@ fn part_path(dest: &Path) -> PathBuf {
     dest.with_file_name(name)
 }
 
-fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
+/// Renames a complete, synced `part` file to `dest` and makes the rename durable.
+pub fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
     fs::rename(part, dest).with_context(|| format!("renaming {} to {}", part.display(), dest.display()))?;
     if let Some(dir) = dest.parent() {
         // Make the rename itself durable.

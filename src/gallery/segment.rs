@@ -15,7 +15,7 @@
 //! A segment is written through a `.part` file and renamed into place once complete, so a crash
 //! leaves either the whole segment or none of it. Rows are never changed after that.
 
-use std::fs::{self, File};
+use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
@@ -104,11 +104,7 @@ impl SegmentWriter {
         file.seek(SeekFrom::Start(0))?;
         file.write_all(&header)?;
         file.sync_all()?;
-        fs::rename(&self.part, &self.path)
-            .with_context(|| format!("renaming {} to {}", self.part.display(), self.path.display()))?;
-        if let Some(dir) = self.path.parent() {
-            File::open(dir).and_then(|d| d.sync_all()).ok();
-        }
+        crate::fetch::publish(&self.part, &self.path)?;
         Ok(self.path)
     }
 }
@@ -239,6 +235,8 @@ impl Segment {
 
 #[cfg(test)]
 mod tests {
+    use std::fs;
+
     use super::*;
 
     fn id() -> EncoderId {
