@@ -58,12 +58,12 @@ pub fn ensure_geovisio_in(data_dir: &Path) -> anyhow::Result<PathBuf> {
             continue;
         }
         let out = dest.join(name);
-        fetch::write_atomic(&out, |f| {
+        crate::durable::write_atomic(&out, |f| {
             std::io::copy(&mut entry, f)?;
             Ok(())
         })?;
     }
-    fetch::write_atomic(&dest.join(COMPLETE_MARKER), |_| Ok(()))?;
+    crate::durable::write_atomic(&dest.join(COMPLETE_MARKER), |_| Ok(()))?;
     fs::remove_file(&sdist).ok();
     Ok(dest)
 }

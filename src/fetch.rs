@@ -5,11 +5,13 @@
 //! interrupted or corrupted download never leaves a file that looks complete.
 
 use std::fs::{self, File};
-use std::io::{self, BufReader, Read, Write};
+use std::io::{self, BufReader, Read};
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use sha2::{Digest, Sha256};
+
+use crate::durable;
 
 /// A file pinned by its content.
 #[derive(Debug, Clone, Copy)]
@@ -81,45 +83,11 @@ fn agent() -> ureq::Agent {
 /// Streams `reader` into `dest` through a `.part` file, then renames it into place if the
 /// content hashes to `expected_sha256`. On any failure the `.part` file is removed.
 pub fn write_verified(dest: &Path, reader: impl Read, expected_sha256: &str, what: &str) -> anyhow::Result<()> {
-    write_atomic(dest, |file| {
+    durable::write_atomic(dest, |file| {
         let mut hashing = HashingReader { inner: reader, hasher: Sha256::new() };
         io::copy(&mut hashing, file).with_context(|| format!("writing {what}"))?;
         check_sha256(what, &hex(&hashing.hasher.finalize()), expected_sha256)
     })
-}
-
-/// Writes `dest` atomically with `write`: a `.part` file, fsync, rename, fsync of the directory.
-/// On any failure the `.part` file is removed and `dest` is untouched.
-pub fn write_atomic(dest: &Path, write: impl FnOnce(&mut File) -> anyhow::Result<()>) -> anyhow::Result<()> {
-    let part = part_path(dest);
-    let result = (|| {
-        let mut file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
-        write(&mut file)?;
-        file.flush()?;
-        file.sync_all()?;
-        Ok(())
-    })();
-    if let Err(err) = result {
-        let _ = fs::remove_file(&part);
-        return Err(err);
-    }
-    publish(&part, dest)
-}
-
-fn part_path(dest: &Path) -> PathBuf {
-    let mut name = dest.file_name().unwrap_or_default().to_os_string();
-    name.push(format!(".{}.part", std::process::id()));
-    dest.with_file_name(name)
-}
-
-/// Renames a complete, synced `part` file to `dest` and makes the rename durable.
-pub fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
-    fs::rename(part, dest).with_context(|| format!("renaming {} to {}", part.display(), dest.display()))?;
-    if let Some(dir) = dest.parent() {
-        // Make the rename itself durable.
-        File::open(dir).and_then(|d| d.sync_all()).ok();
-    }
-    Ok(())
 }
 
 struct HashingReader<R> {

@@ -1,13 +1,19 @@
 //! panoloc: perspective-to-equirectangular visual place recognition (PanoVPR) as a service.
 //!
 //! The pipeline, one module each (see ARCHITECTURE.md): `weights` fetches and converts pretrained
-//! networks, `encoder` turns images into descriptors.
+//! networks, `encoder` turns images into descriptors, `windows` cuts panoramas into views,
+//! `indexer` fills the `gallery`, `search` ranks its panoramas, and `localize` answers a photo.
 
 pub mod demo_data;
+pub mod durable;
 pub mod encoder;
 pub mod fetch;
 pub mod gallery;
+pub mod geo;
 pub mod home;
 pub mod imageops;
+pub mod indexer;
+pub mod localize;
+pub mod search;
 pub mod weights;
 pub mod windows;

@@ -22,6 +22,15 @@ enum Command {
     },
     /// Encode images into descriptors and print (json) or write (npy) them.
     Embed(commands::embed::EmbedArgs),
+    /// Add panoramas to a gallery, creating it if needed.
+    Index(commands::index::IndexArgs),
+    /// Find the panoramas (and windows) that match photos.
+    Localize(commands::localize::LocalizeArgs),
+    /// Inspect and maintain a gallery.
+    Gallery {
+        #[command(subcommand)]
+        command: commands::gallery::GalleryCommand,
+    },
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
@@ -37,6 +46,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Models { command } => commands::models::run(command),
         Command::Embed(args) => commands::embed::run(args),
+        Command::Index(args) => commands::index::run(args),
+        Command::Localize(args) => commands::localize::run(args),
+        Command::Gallery { command } => commands::gallery::run(command),
         Command::Bench { command } => commands::bench::run(command),
         Command::Demo(args) => commands::demo::run(args),
     };

@@ -3,4 +3,8 @@
 pub mod bench;
 pub mod demo;
 pub mod embed;
+pub mod gallery;
+pub mod gallery_args;
+pub mod index;
+pub mod localize;
 pub mod models;

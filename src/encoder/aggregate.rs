@@ -30,7 +30,17 @@ impl Aggregator {
             "gem" => Self::Gem { p: Self::DEFAULT_GEM_P },
             "cls" => Self::Cls,
             "cls+gem" => Self::ClsGem { p: Self::DEFAULT_GEM_P },
-            other => bail!("unknown aggregator {other:?}; use mean, gem, cls or cls+gem"),
+            other => {
+                // `gem2.5` and `cls+gem2.5` name a non-default exponent, as `id()` writes them.
+                let exponent = |rest: &str| rest.parse::<f32>().ok().filter(|p| p.is_finite() && *p > 0.0);
+                if let Some(p) = other.strip_prefix("cls+gem").and_then(exponent) {
+                    Self::ClsGem { p }
+                } else if let Some(p) = other.strip_prefix("gem").and_then(exponent) {
+                    Self::Gem { p }
+                } else {
+                    bail!("unknown aggregator {other:?}; use mean, gem, cls or cls+gem")
+                }
+            }
         })
     }
 

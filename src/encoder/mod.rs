@@ -100,6 +100,41 @@ impl EncoderConfig {
         ))
     }
 
+    /// Parses what [`EncoderConfig::id`] writes, so a gallery can rebuild the encoder it was made with.
+    pub fn from_id(id: &EncoderId) -> anyhow::Result<Self> {
+        let text = id.0.as_str();
+        let parts: Vec<&str> = text.split('/').collect();
+        let [model_block, aggregator, size, filter] = parts[..] else {
+            bail!("encoder id {text:?} is not model[.bK]/aggregator/WxH[+crop]/filter");
+        };
+        let (model, block) = match model_block.split_once(".b") {
+            Some((model, block)) => (model, Some(block.parse().with_context(|| format!("block in {text:?}"))?)),
+            None => (model_block, None),
+        };
+        let (size, center_crop) = match size.strip_suffix("+crop") {
+            Some(size) => (size, true),
+            None => (size, false),
+        };
+        let (width, height) = size.split_once('x').with_context(|| format!("size in {text:?}"))?;
+        let filter = [ResizeFilter::Bilinear, ResizeFilter::Bicubic, ResizeFilter::Lanczos3]
+            .into_iter()
+            .find(|f| f.name() == filter)
+            .with_context(|| format!("unknown resize filter {filter:?} in {text:?}"))?;
+        let preprocess = Preprocess {
+            width: width.parse().with_context(|| format!("width in {text:?}"))?,
+            height: height.parse().with_context(|| format!("height in {text:?}"))?,
+            filter,
+            center_crop,
+        };
+        let config =
+            Self { model: ModelKind::from_name(model)?, block, aggregator: Aggregator::parse(aggregator)?, preprocess };
+        config.validate()?;
+        if &config.id() != id {
+            bail!("encoder id {text:?} is not in canonical form (expected {})", config.id());
+        }
+        Ok(config)
+    }
+
     /// The descriptor length.
     pub fn dim(&self) -> usize {
         let channels = match self.model {
@@ -213,6 +248,26 @@ mod tests {
     fn ids_name_model_readout_aggregator_and_size() {
         assert_eq!(EncoderConfig::default_for(ModelKind::MobileNetV2).id().0, "mobilenetv2/mean/224x224/bilinear");
         assert_eq!(EncoderConfig::default_for(ModelKind::Dinov2S14).id().0, "dinov2-s14.b8/gem/224x224/bilinear");
+    }
+
+    #[test]
+    fn ids_parse_back_into_the_same_configuration() {
+        let mut configs = vec![
+            EncoderConfig::default_for(ModelKind::MobileNetV2),
+            EncoderConfig::default_for(ModelKind::Dinov2S14),
+            EncoderConfig::default_for(ModelKind::EfficientNetLite0),
+        ];
+        let mut c = EncoderConfig::default_for(ModelKind::Dinov2S14);
+        c.aggregator = Aggregator::ClsGem { p: 2.5 };
+        c.block = None;
+        c.preprocess = Preprocess { width: 280, height: 210, filter: ResizeFilter::Bicubic, center_crop: true };
+        configs.push(c);
+        for config in configs {
+            assert_eq!(EncoderConfig::from_id(&config.id()).unwrap(), config, "{}", config.id());
+        }
+        for bad in ["mobilenetv2/mean/224x224", "resnet/mean/224x224/bilinear", "mobilenetv2/cls/224x224/bilinear"] {
+            assert!(EncoderConfig::from_id(&EncoderId(bad.into())).is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -22,6 +22,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail, ensure};
 use half::f16;
 use memmap2::Mmap;
+use serde::{Deserialize, Serialize};
 
 use crate::encoder::{Descriptor, EncoderId};
 
@@ -31,7 +32,8 @@ const HEADER_LEN: usize = 256;
 const MAX_ENCODER_ID: usize = HEADER_LEN - 32;
 
 /// How descriptor values are stored.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Dtype {
     F32,
     /// Half the bytes; descriptors are unit vectors, so f16's ~1e-3 relative error is harmless.
@@ -104,7 +106,7 @@ impl SegmentWriter {
         file.seek(SeekFrom::Start(0))?;
         file.write_all(&header)?;
         file.sync_all()?;
-        crate::fetch::publish(&self.part, &self.path)?;
+        crate::durable::publish(&self.part, &self.path)?;
         Ok(self.path)
     }
 }

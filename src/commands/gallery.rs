@@ -1,0 +1,53 @@
+//! `panoloc gallery stats|verify|compact --gallery DIR`.
+
+use anyhow::bail;
+use clap::Subcommand;
+use panoloc::gallery::{Access, Gallery};
+
+use super::gallery_args::{GalleryDir, runtime};
+
+#[derive(Subcommand)]
+pub enum GalleryCommand {
+    /// Counts and bytes, as JSON.
+    Stats {
+        #[command(flatten)]
+        dir: GalleryDir,
+    },
+    /// Check the catalog, segments, graphs and stored images; exit 1 on any problem.
+    Verify {
+        #[command(flatten)]
+        dir: GalleryDir,
+    },
+    /// Rewrite segments without tombstoned rows and purge deleted panoramas.
+    Compact {
+        #[command(flatten)]
+        dir: GalleryDir,
+    },
+}
+
+pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        match command {
+            GalleryCommand::Stats { dir } => {
+                let gallery = Gallery::open(&dir.gallery, Access::ReadOnly, None).await?;
+                println!("{}", serde_json::to_string_pretty(&gallery.stats().await?)?);
+            }
+            GalleryCommand::Verify { dir } => {
+                let gallery = Gallery::open(&dir.gallery, Access::ReadOnly, None).await?;
+                let problems = gallery.verify().await?;
+                for p in &problems {
+                    println!("problem: {p}");
+                }
+                if !problems.is_empty() {
+                    bail!("{} problems in {}", problems.len(), dir.gallery.display());
+                }
+                println!("ok: {} panoramas verified", gallery.snapshot().panorama_count());
+            }
+            GalleryCommand::Compact { dir } => {
+                let gallery = Gallery::open(&dir.gallery, Access::Write, None).await?;
+                println!("{}", serde_json::to_string(&gallery.compact().await?)?);
+            }
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,86 @@
+//! Flags that describe a gallery: where it is and how its windows are cut.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Args, ValueEnum};
+use panoloc::encoder::EncoderConfig;
+use panoloc::gallery::{self, Dtype, GalleryConfig};
+use panoloc::windows::{WindowConfig, WindowKind};
+
+#[derive(Args, Clone)]
+pub struct GalleryDir {
+    /// The gallery directory.
+    #[arg(long, default_value = gallery::DEFAULT_DIR, env = "PANOLOC_GALLERY")]
+    pub gallery: PathBuf,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum Kind {
+    /// Rectilinear views that look like photos (the default; far more accurate).
+    Gnomonic,
+    /// The horizon band at the panorama's own aspect.
+    Band,
+    /// The PanoVPR paper's squashed H x 8H strip.
+    Strip,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum StoredDtype {
+    F32,
+    F16,
+}
+
+/// How a new gallery cuts and stores its windows (ignored, but checked, for an existing one).
+#[derive(Args, Clone)]
+pub struct WindowArgs {
+    #[arg(long = "windows", value_enum, default_value_t = Kind::Gnomonic)]
+    pub kind: Kind,
+    /// Windows per panorama (stride 360°/N).
+    #[arg(long = "window-count", default_value_t = 16)]
+    pub count: u32,
+    /// Horizontal field of view of gnomonic windows, degrees.
+    #[arg(long, default_value_t = 60.0)]
+    pub fov: f64,
+    /// Drop the windows that would wrap around the seam.
+    #[arg(long)]
+    pub no_cyclic: bool,
+    /// Rendered window size WxH; default: the encoder's input size.
+    #[arg(long)]
+    pub window_size: Option<String>,
+    /// Descriptor storage in segments.
+    #[arg(long, value_enum, default_value_t = StoredDtype::F32)]
+    pub dtype: StoredDtype,
+}
+
+impl WindowArgs {
+    pub fn gallery_config(&self, encoder: &EncoderConfig) -> anyhow::Result<GalleryConfig> {
+        let (width, height) = match &self.window_size {
+            Some(size) => {
+                let (w, h) = size.split_once('x').context("--window-size must look like 224x224")?;
+                (w.parse().context("--window-size width")?, h.parse().context("--window-size height")?)
+            }
+            None => (encoder.preprocess.width, encoder.preprocess.height),
+        };
+        let kind = match self.kind {
+            Kind::Gnomonic => WindowKind::Gnomonic { fov_deg: self.fov },
+            Kind::Band => WindowKind::Band,
+            Kind::Strip => WindowKind::Strip,
+        };
+        if self.count == 0 {
+            bail!("--window-count must be at least 1");
+        }
+        let windows = WindowConfig { kind, count: self.count, cyclic: !self.no_cyclic, width, height };
+        windows.validate()?;
+        let dtype = match self.dtype {
+            StoredDtype::F32 => Dtype::F32,
+            StoredDtype::F16 => Dtype::F16,
+        };
+        Ok(GalleryConfig { encoder: encoder.id(), windows, dtype })
+    }
+}
+
+/// A runtime for the async gallery from synchronous commands.
+pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
+}

@@ -1,0 +1,73 @@
+//! `panoloc index --gallery DIR INPUT...`: add panoramas to a gallery (creating it if needed).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::bail;
+use candle_core::Device;
+use clap::Args;
+use panoloc::encoder::Encoder;
+use panoloc::gallery::{Access, Gallery};
+use panoloc::geo::UtmZone;
+use panoloc::indexer::{self, IndexOptions};
+
+use super::embed::EncoderArgs;
+use super::gallery_args::{GalleryDir, WindowArgs, runtime};
+
+#[derive(Args)]
+pub struct IndexArgs {
+    #[command(flatten)]
+    dir: GalleryDir,
+    /// Panorama files, folders of them, folders with manifest.csv, or Pitts250k-P2E split folders.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+    #[command(flatten)]
+    windows: WindowArgs,
+    /// UTM zone for Pitts250k-style names that do not carry one, e.g. 17T.
+    #[arg(long)]
+    utm_zone: Option<String>,
+    /// Encode band/strip windows from one shared CNN feature map per panorama.
+    #[arg(long)]
+    shared_map: bool,
+    /// Print the report as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: IndexArgs) -> anyhow::Result<()> {
+    let encoder_config = args.encoder.config()?;
+    let config = args.windows.gallery_config(&encoder_config)?;
+    let zone = args.utm_zone.as_deref().map(UtmZone::parse).transpose()?;
+    let sources = indexer::discover(&args.inputs, zone)?;
+    if sources.is_empty() {
+        bail!("no panoramas found in the inputs");
+    }
+    let encoder = Arc::new(Encoder::load(encoder_config, &Device::Cpu)?);
+    runtime()?.block_on(async {
+        let gallery = Gallery::open(&args.dir.gallery, Access::Write, Some(&config)).await?;
+        let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
+        let report = indexer::index(&gallery, encoder, sources, options).await?;
+        if args.json {
+            println!("{}", serde_json::to_string(&report)?);
+        }
+        eprintln!(
+            "indexed {} panoramas ({} windows) into {} in {:.1} s ({:.1} panoramas/min); {} already there, {} failed",
+            report.added,
+            report.windows,
+            args.dir.gallery.display(),
+            report.seconds,
+            report.added as f64 / report.seconds.max(1e-9) * 60.0,
+            report.skipped_duplicates,
+            report.failed.len()
+        );
+        for f in &report.failed {
+            eprintln!("  failed: {}: {}", f.file.display(), f.error);
+        }
+        if !report.failed.is_empty() {
+            bail!("{} of the inputs could not be indexed", report.failed.len());
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,97 @@
+//! `panoloc localize --gallery DIR IMAGE...`: the top panoramas for each photo.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::bail;
+use candle_core::Device;
+use clap::Args;
+use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
+use panoloc::gallery::{Access, Gallery};
+use panoloc::localize::{self, LocalizeResponse};
+use panoloc::search::{GpsPrior, SearchParams};
+
+use super::gallery_args::{GalleryDir, runtime};
+
+#[derive(Args)]
+pub struct LocalizeArgs {
+    #[command(flatten)]
+    dir: GalleryDir,
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+    #[arg(long, default_value_t = 5)]
+    top_n: usize,
+    /// Print a JSON array, one `POST /v1/localize` answer per image, in input order.
+    #[arg(long)]
+    json: bool,
+    /// Brute force over every window instead of the HNSW graphs (for evaluation).
+    #[arg(long)]
+    exact: bool,
+    /// HNSW search breadth.
+    #[arg(long, default_value_t = SearchParams::default().ef)]
+    ef: usize,
+    /// Windows asked of each segment's graph before exact re-scoring.
+    #[arg(long, default_value_t = SearchParams::default().ann_k)]
+    ann_k: usize,
+    /// GPS prior: only panoramas within --radius-m of --lat/--lon.
+    #[arg(long, requires_all = ["lon", "radius_m"])]
+    lat: Option<f64>,
+    #[arg(long, requires_all = ["lat", "radius_m"])]
+    lon: Option<f64>,
+    #[arg(long, requires_all = ["lat", "lon"])]
+    radius_m: Option<f64>,
+}
+
+pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
+    if !(1..=50).contains(&args.top_n) {
+        bail!("--top-n must be in 1..=50");
+    }
+    let prior = match (args.lat, args.lon, args.radius_m) {
+        (Some(lat), Some(lon), Some(radius_m)) => Some(GpsPrior { lat, lon, radius_m }),
+        _ => None,
+    };
+    let params = SearchParams { top_n: args.top_n, ann_k: args.ann_k, ef: args.ef, exact: args.exact, prior };
+    let gallery = runtime()?.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
+    let snapshot = gallery.snapshot();
+    let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
+    let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
+    for path in &args.images {
+        let start = Instant::now();
+        let photo = preprocess::open_image(path, preprocess::DEFAULT_MAX_PIXELS)?;
+        let decode_ms = start.elapsed().as_secs_f64() * 1e3;
+        let answer = localize::localize(&encoder, &snapshot, &photo, &params, decode_ms)?;
+        if !args.json {
+            print_answer(path, &answer);
+        }
+        answers.push(answer);
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&answers)?);
+    }
+    Ok(())
+}
+
+fn print_answer(path: &std::path::Path, answer: &LocalizeResponse) {
+    println!(
+        "{}  (encode {:.0} ms, search {:.1} ms)",
+        path.display(),
+        answer.timing_ms.encode,
+        answer.timing_ms.search
+    );
+    for r in &answer.results {
+        let place = match (r.lat, r.lon) {
+            (Some(lat), Some(lon)) => format!("{lat:.6},{lon:.6}"),
+            _ => "no position".into(),
+        };
+        let heading = r.window.heading_deg.map(|h| format!("heading {h:.0}°")).unwrap_or_default();
+        println!(
+            "  {}. panorama {} {}  score {:.3}  window {} yaw {:.1}° {heading}  [{place}]",
+            r.rank,
+            r.panorama_id,
+            r.external_id.as_deref().unwrap_or(""),
+            r.score,
+            r.window.index,
+            r.window.yaw_deg
+        );
+    }
+}

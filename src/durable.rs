@@ -1,0 +1,54 @@
+//! Crash-safe file writes: write a `.part` beside the destination, fsync, rename, fsync the directory.
+//!
+//! A reader therefore sees either the old file or the complete new one, never a torn write. A crash
+//! leaves at most a `.part` file, which owners sweep when they next open their directory.
+
+use std::fs::{self, File};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+/// Writes `dest` atomically with `write`: a `.part` file, fsync, rename, fsync of the directory.
+/// On any failure the `.part` file is removed and `dest` is untouched.
+pub fn write_atomic(dest: &Path, write: impl FnOnce(&mut File) -> anyhow::Result<()>) -> anyhow::Result<()> {
+    let part = part_path(dest);
+    let result = (|| {
+        let mut file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
+        write(&mut file)?;
+        file.flush()?;
+        file.sync_all()?;
+        Ok(())
+    })();
+    if let Err(err) = result {
+        let _ = fs::remove_file(&part);
+        return Err(err);
+    }
+    publish(&part, dest)
+}
+
+/// A file name beside `dest` that is unique to this process and ends in `.part`.
+pub fn part_path(dest: &Path) -> PathBuf {
+    let mut name = dest.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{}.part", std::process::id()));
+    dest.with_file_name(name)
+}
+
+/// Renames a complete, synced `part` file to `dest` and makes the rename durable.
+pub fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
+    fs::rename(part, dest).with_context(|| format!("renaming {} to {}", part.display(), dest.display()))?;
+    if let Some(dir) = dest.parent() {
+        sync_dir(dir);
+    }
+    Ok(())
+}
+
+/// Makes renames and creations inside `dir` durable (best effort: not every filesystem can).
+pub fn sync_dir(dir: &Path) {
+    File::open(dir).and_then(|d| d.sync_all()).ok();
+}
+
+/// Whether `path` is a leftover of an interrupted [`write_atomic`] (or any `.part` write).
+pub fn is_part(path: &Path) -> bool {
+    path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with(".part"))
+}

@@ -1,0 +1,180 @@
+//! An HNSW graph (hnsw_rs) over one sealed segment's rows, dumped next to it and reloaded at start.
+//!
+//! Rows are unit vectors and the distance is `1 - dot`, so similarity is `1 - distance`. hnsw_rs
+//! cannot delete: tombstoned rows stay in the graph and the search layer filters them out until
+//! compaction rebuilds the segment.
+
+use std::fs;
+use std::mem::ManuallyDrop;
+use std::path::Path;
+use std::ptr::NonNull;
+
+use anyhow::{Context, bail};
+use hnsw_rs::api::AnnT;
+use hnsw_rs::hnswio::{HnswIo, ReloadOptions};
+use hnsw_rs::prelude::{DistDot, Hnsw};
+
+use crate::durable;
+
+/// The basename hnsw_rs gives the dump's two files (`ann.hnsw.graph`, `ann.hnsw.data`).
+const BASENAME: &str = "ann";
+/// hnsw_rs's (private) `NB_LAYER_MAX`: it refuses to dump a graph built with any other layer count.
+const HNSW_LAYERS: usize = 16;
+
+/// Graph construction settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AnnParams {
+    /// Links per node and layer (hnsw_rs exits the process above 256).
+    pub max_connections: usize,
+    pub ef_construction: usize,
+}
+
+impl Default for AnnParams {
+    fn default() -> Self {
+        Self { max_connections: 16, ef_construction: 200 }
+    }
+}
+
+/// A searchable graph. A reloaded graph reads its vectors from the dump's mmapped data file.
+pub struct AnnIndex {
+    // Declared before `loader`, and dropped by hand first: a reloaded graph borrows its loader.
+    hnsw: ManuallyDrop<Hnsw<'static, f32, DistDot>>,
+    loader: Option<NonNull<HnswIo>>,
+}
+
+// SAFETY: the loader is owned (boxed, never shared outside this struct) and only read through the
+// graph, which is itself Send + Sync; `HnswIo` holds paths, options and a read-only mmap.
+unsafe impl Send for AnnIndex {}
+unsafe impl Sync for AnnIndex {}
+
+impl AnnIndex {
+    /// Builds a graph over `rows` (unit vectors), row i getting id i.
+    pub fn build(rows: &[&[f32]], params: AnnParams) -> anyhow::Result<Self> {
+        if params.max_connections == 0 || params.max_connections > 256 {
+            bail!("HNSW max connections must be in 1..=256, got {}", params.max_connections);
+        }
+        let hnsw = Hnsw::new(params.max_connections, rows.len(), HNSW_LAYERS, params.ef_construction, DistDot);
+        let data: Vec<(&[f32], usize)> = rows.iter().enumerate().map(|(i, r)| (*r, i)).collect();
+        hnsw.parallel_insert_slice(&data);
+        let mut hnsw = hnsw;
+        hnsw.set_searching_mode(true);
+        Ok(Self { hnsw: ManuallyDrop::new(hnsw), loader: None })
+    }
+
+    /// Writes the graph to directory `dir` atomically (a `.part` directory, synced, renamed).
+    pub fn dump(&self, dir: &Path) -> anyhow::Result<()> {
+        let part = durable::part_path(dir);
+        if part.exists() {
+            fs::remove_dir_all(&part).with_context(|| format!("removing stale {}", part.display()))?;
+        }
+        fs::create_dir_all(&part).with_context(|| format!("creating {}", part.display()))?;
+        let name = self.hnsw.file_dump(&part, BASENAME).context("dumping the HNSW graph")?;
+        if name != BASENAME {
+            bail!("hnsw_rs dumped under {name:?}, expected {BASENAME:?}");
+        }
+        for entry in fs::read_dir(&part)? {
+            fs::File::open(entry?.path())?.sync_all()?;
+        }
+        durable::sync_dir(&part);
+        durable::publish(&part, dir)
+    }
+
+    /// Reloads a graph dumped by [`AnnIndex::dump`], mapping its vectors rather than reading them.
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        for suffix in ["hnsw.graph", "hnsw.data"] {
+            let file = dir.join(format!("{BASENAME}.{suffix}"));
+            if !file.is_file() {
+                bail!("HNSW dump {} is missing", file.display());
+            }
+        }
+        let loader = Box::new(HnswIo::new_with_options(dir, BASENAME, ReloadOptions::default().set_mmap(true)));
+        let loader = NonNull::from(Box::leak(loader));
+        // SAFETY: the loader lives on the heap until `drop`, which drops the graph first, so the
+        // graph's borrow of it never dangles; nothing else touches the loader meanwhile.
+        let loaded = unsafe { (*loader.as_ptr()).load_hnsw::<f32, DistDot>() };
+        match loaded {
+            Ok(mut hnsw) => {
+                hnsw.set_searching_mode(true);
+                Ok(Self { hnsw: ManuallyDrop::new(hnsw), loader: Some(loader) })
+            }
+            Err(err) => {
+                // SAFETY: the failed load left no borrow of the loader behind.
+                drop(unsafe { Box::from_raw(loader.as_ptr()) });
+                Err(err).with_context(|| format!("reloading HNSW graph {}", dir.display()))
+            }
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.hnsw.get_nb_point()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The `k` nearest rows to `query` with search breadth `ef`, as (row, similarity), best first.
+    pub fn search(&self, query: &[f32], k: usize, ef: usize) -> Vec<(u32, f32)> {
+        if self.is_empty() || k == 0 {
+            return Vec::new();
+        }
+        self.hnsw.search(query, k, ef.max(k)).into_iter().map(|n| (n.d_id as u32, 1.0 - n.distance)).collect()
+    }
+}
+
+impl Drop for AnnIndex {
+    fn drop(&mut self) {
+        // SAFETY: dropped exactly once, here, before the loader it may borrow.
+        unsafe { ManuallyDrop::drop(&mut self.hnsw) };
+        if let Some(loader) = self.loader.take() {
+            // SAFETY: created by Box::leak in `load`; the graph borrowing it is gone.
+            drop(unsafe { Box::from_raw(loader.as_ptr()) });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn unit_rows(n: usize, dim: usize, seed: u64) -> Vec<Vec<f32>> {
+        let mut state = seed;
+        let mut next = move || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f32 / (1u64 << 31) as f32) - 0.5
+        };
+        (0..n)
+            .map(|_| {
+                let v: Vec<f32> = (0..dim).map(|_| next()).collect();
+                let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+                v.into_iter().map(|x| x / norm).collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_dumped_graph_reloads_and_answers_the_same() {
+        let rows = unit_rows(500, 32, 7);
+        let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
+        let built = AnnIndex::build(&refs, AnnParams::default()).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("seg-1.ann");
+        built.dump(&path).unwrap();
+        assert!(!durable::part_path(&path).exists());
+        let loaded = AnnIndex::load(&path).unwrap();
+        assert_eq!(loaded.len(), 500);
+        for (i, q) in rows.iter().enumerate().step_by(25) {
+            let a = built.search(q, 5, 64);
+            let b = loaded.search(q, 5, 64);
+            assert_eq!(a[0].0 as usize, i, "a row is its own nearest neighbour");
+            assert!((a[0].1 - 1.0).abs() < 1e-4);
+            assert_eq!(a.iter().map(|x| x.0).collect::<Vec<_>>(), b.iter().map(|x| x.0).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn a_missing_dump_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(AnnIndex::load(&dir.path().join("nothing")).is_err());
+    }
+}

@@ -1,0 +1,352 @@
+//! The gallery catalog in SQLite (sqlx): panoramas, windows, segments and the build configuration.
+//!
+//! Every change that makes something searchable or unsearchable is one transaction here, so the
+//! catalog alone decides what the gallery holds. Files it does not name are garbage from a crash.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Row, Sqlite, Transaction};
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("migrations/sqlite");
+
+/// What an indexer knows about a panorama before it is stored.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct NewPanorama {
+    pub external_id: Option<String>,
+    pub position: Option<(f64, f64)>,
+    pub heading_deg: Option<f64>,
+    pub captured_at: Option<String>,
+    pub width: u32,
+    pub height: u32,
+    pub image_sha256: String,
+    /// Relative to the gallery directory.
+    pub image_path: String,
+}
+
+/// A panorama as the catalog stores it.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct PanoramaRow {
+    pub id: i64,
+    pub external_id: Option<String>,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    pub heading_deg: Option<f64>,
+    pub captured_at: Option<String>,
+    pub width: i64,
+    pub height: i64,
+    pub image_sha256: String,
+    pub image_path: String,
+    pub state: String,
+    pub created_at: String,
+    pub updated_at: String,
+}
+
+/// One window of a live panorama: in a segment, or in the head with its descriptor inline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowRow {
+    pub panorama_id: i64,
+    pub window_index: u32,
+    pub yaw_deg: f64,
+    pub fov_deg: f64,
+    pub location: WindowLocation,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum WindowLocation {
+    Segment { segment_id: i64, row: u32 },
+    Head { descriptor: Vec<f32> },
+}
+
+/// A sealed segment's catalog entry; paths are relative to the gallery directory.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
+pub struct SegmentRow {
+    pub id: i64,
+    pub file: String,
+    pub ann_dir: Option<String>,
+    pub row_count: i64,
+}
+
+/// Where one window goes when a segment is written.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RowAssignment {
+    pub panorama_id: i64,
+    pub window_index: u32,
+    pub row: u32,
+}
+
+pub struct Catalog {
+    pool: SqlitePool,
+}
+
+const PANORAMA_COLUMNS: &str = "id, external_id, lat, lon, heading_deg, captured_at, width, height, image_sha256, \
+     image_path, state, created_at, updated_at";
+
+impl Catalog {
+    /// Opens (creating and migrating when `writable`) the catalog at `path`.
+    pub async fn open(path: &Path, writable: bool) -> anyhow::Result<Self> {
+        let options = SqliteConnectOptions::from_str("sqlite://")?
+            .filename(path)
+            .create_if_missing(writable)
+            .read_only(!writable)
+            .journal_mode(SqliteJournalMode::Wal)
+            // FULL: a commit is on disk before it is acknowledged.
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(10));
+        // One connection: the gallery has one writer, and SQLite serialises writes anyway.
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options)
+            .await
+            .with_context(|| format!("opening gallery catalog {}", path.display()))?;
+        if writable {
+            MIGRATOR.run(&pool).await.context("migrating the gallery catalog")?;
+        }
+        Ok(Self { pool })
+    }
+
+    pub async fn close(self) {
+        self.pool.close().await;
+    }
+
+    pub async fn meta(&self, key: &str) -> anyhow::Result<Option<String>> {
+        let row =
+            sqlx::query("SELECT value FROM gallery_meta WHERE key = ?").bind(key).fetch_optional(&self.pool).await?;
+        Ok(row.map(|r| r.get(0)))
+    }
+
+    /// Sets `key` once; a different existing value is an error (a gallery's build settings are fixed).
+    pub async fn set_meta_once(&self, key: &str, value: &str) -> anyhow::Result<()> {
+        sqlx::query("INSERT INTO gallery_meta (key, value) VALUES (?, ?) ON CONFLICT (key) DO NOTHING")
+            .bind(key)
+            .bind(value)
+            .execute(&self.pool)
+            .await?;
+        let stored = self.meta(key).await?.unwrap_or_default();
+        if stored != value {
+            bail!("gallery {key} is {stored:?}, not {value:?}");
+        }
+        Ok(())
+    }
+
+    /// The live panorama with this image, if any.
+    pub async fn live_by_sha256(&self, sha256: &str) -> anyhow::Result<Option<i64>> {
+        let row = sqlx::query("SELECT id FROM panoramas WHERE image_sha256 = ? AND state = 'ready'")
+            .bind(sha256)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.map(|r| r.get(0)))
+    }
+
+    /// Stores a panorama and all its windows' head descriptors in one transaction.
+    pub async fn insert_panorama(
+        &self,
+        panorama: &NewPanorama,
+        windows: &[(u32, f64, f64, &[f32])],
+    ) -> anyhow::Result<PanoramaRow> {
+        let mut tx = self.pool.begin().await?;
+        let (lat, lon) = panorama.position.unzip();
+        let inserted: PanoramaRow = sqlx::query_as(&format!(
+            "INSERT INTO panoramas (external_id, lat, lon, heading_deg, captured_at, width, height, image_sha256, \
+             image_path, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'ready') RETURNING {PANORAMA_COLUMNS}"
+        ))
+        .bind(&panorama.external_id)
+        .bind(lat)
+        .bind(lon)
+        .bind(panorama.heading_deg)
+        .bind(&panorama.captured_at)
+        .bind(i64::from(panorama.width))
+        .bind(i64::from(panorama.height))
+        .bind(&panorama.image_sha256)
+        .bind(&panorama.image_path)
+        .fetch_one(&mut *tx)
+        .await
+        .map_err(|e| match e.as_database_error().map(|d| d.is_unique_violation()) {
+            Some(true) => anyhow::anyhow!("a live panorama already has this image or external id"),
+            _ => anyhow::Error::from(e),
+        })?;
+        for &(index, yaw, fov, descriptor) in windows {
+            sqlx::query(
+                "INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, descriptor) VALUES (?, ?, ?, ?, ?)",
+            )
+            .bind(inserted.id)
+            .bind(i64::from(index))
+            .bind(yaw)
+            .bind(fov)
+            .bind(f32s_to_blob(descriptor))
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(inserted)
+    }
+
+    /// Tombstones a live panorama; false if there is none with this id.
+    pub async fn tombstone(&self, id: i64) -> anyhow::Result<bool> {
+        let done = sqlx::query(
+            "UPDATE panoramas SET state = 'deleted', updated_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
+             WHERE id = ? AND state = 'ready'",
+        )
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    pub async fn panorama(&self, id: i64) -> anyhow::Result<Option<PanoramaRow>> {
+        Ok(sqlx::query_as(&format!("SELECT {PANORAMA_COLUMNS} FROM panoramas WHERE id = ?"))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?)
+    }
+
+    /// Every panorama, tombstones included, by id.
+    pub async fn panoramas(&self) -> anyhow::Result<Vec<PanoramaRow>> {
+        Ok(sqlx::query_as(&format!("SELECT {PANORAMA_COLUMNS} FROM panoramas ORDER BY id"))
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// The windows of live panoramas, by panorama and window index.
+    pub async fn live_windows(&self) -> anyhow::Result<Vec<WindowRow>> {
+        let rows = sqlx::query(
+            "SELECT w.panorama_id, w.window_index, w.yaw_deg, w.fov_deg, w.segment_id, w.row, w.descriptor \
+             FROM windows w JOIN panoramas p ON p.id = w.panorama_id WHERE p.state = 'ready' \
+             ORDER BY w.panorama_id, w.window_index",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        rows.into_iter()
+            .map(|r| {
+                let segment_id: Option<i64> = r.get(4);
+                let row: Option<i64> = r.get(5);
+                let descriptor: Option<Vec<u8>> = r.get(6);
+                let location = match (segment_id, row, descriptor) {
+                    (Some(segment_id), Some(row), None) => WindowLocation::Segment { segment_id, row: row as u32 },
+                    (None, None, Some(blob)) => WindowLocation::Head { descriptor: blob_to_f32s(&blob)? },
+                    _ => bail!("window row is neither in a segment nor in the head"),
+                };
+                Ok(WindowRow {
+                    panorama_id: r.get(0),
+                    window_index: r.get::<i64, _>(1) as u32,
+                    yaw_deg: r.get(2),
+                    fov_deg: r.get(3),
+                    location,
+                })
+            })
+            .collect()
+    }
+
+    pub async fn segments(&self) -> anyhow::Result<Vec<SegmentRow>> {
+        Ok(sqlx::query_as("SELECT id, file, ann_dir, row_count FROM segments ORDER BY id")
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Publishes a written segment: registers it, points its windows at their rows, and drops their
+    /// head descriptors, in one transaction. `retired` segments (compaction's inputs) and purged
+    /// tombstones go in the same transaction.
+    pub async fn publish_segment(
+        &self,
+        file: &str,
+        ann_dir: Option<&str>,
+        rows: &[RowAssignment],
+        retired: &[i64],
+        purged_panoramas: &[i64],
+    ) -> anyhow::Result<i64> {
+        let mut tx = self.pool.begin().await?;
+        let segment_id: i64 =
+            sqlx::query("INSERT INTO segments (file, ann_dir, row_count) VALUES (?, ?, ?) RETURNING id")
+                .bind(file)
+                .bind(ann_dir)
+                .bind(rows.len() as i64)
+                .fetch_one(&mut *tx)
+                .await?
+                .get(0);
+        for a in rows {
+            let done = sqlx::query(
+                "UPDATE windows SET segment_id = ?, row = ?, descriptor = NULL WHERE panorama_id = ? AND window_index = ?",
+            )
+            .bind(segment_id)
+            .bind(i64::from(a.row))
+            .bind(a.panorama_id)
+            .bind(i64::from(a.window_index))
+            .execute(&mut *tx)
+            .await?;
+            if done.rows_affected() != 1 {
+                bail!("window {} of panorama {} vanished while sealing", a.window_index, a.panorama_id);
+            }
+        }
+        purge(&mut tx, purged_panoramas).await?;
+        retire(&mut tx, retired).await?;
+        tx.commit().await?;
+        Ok(segment_id)
+    }
+
+    /// Drops segments that no window uses any more, with the tombstones `purged_panoramas`.
+    pub async fn retire_segments(&self, retired: &[i64], purged_panoramas: &[i64]) -> anyhow::Result<()> {
+        let mut tx = self.pool.begin().await?;
+        purge(&mut tx, purged_panoramas).await?;
+        retire(&mut tx, retired).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Removes tombstoned panoramas that hold no segment rows any more (they were in the head).
+    pub async fn purge_head_tombstones(&self) -> anyhow::Result<Vec<PanoramaRow>> {
+        let mut tx = self.pool.begin().await?;
+        let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
+            "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
+             (SELECT 1 FROM windows w WHERE w.panorama_id = p.id AND w.segment_id IS NOT NULL)"
+        ))
+        .fetch_all(&mut *tx)
+        .await?;
+        purge(&mut tx, &gone.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
+        tx.commit().await?;
+        Ok(gone)
+    }
+
+    /// Runs SQLite's own consistency check.
+    pub async fn integrity_check(&self) -> anyhow::Result<Vec<String>> {
+        let rows = sqlx::query("PRAGMA integrity_check").fetch_all(&self.pool).await?;
+        Ok(rows.into_iter().map(|r| r.get::<String, _>(0)).filter(|s| s != "ok").collect())
+    }
+}
+
+async fn retire(tx: &mut Transaction<'_, Sqlite>, segments: &[i64]) -> anyhow::Result<()> {
+    for id in segments {
+        let left: i64 = sqlx::query("SELECT count(*) FROM windows WHERE segment_id = ?")
+            .bind(id)
+            .fetch_one(&mut **tx)
+            .await?
+            .get(0);
+        if left != 0 {
+            bail!("segment {id} still holds {left} windows; it cannot be retired");
+        }
+        sqlx::query("DELETE FROM segments WHERE id = ?").bind(id).execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
+async fn purge(tx: &mut Transaction<'_, Sqlite>, panoramas: &[i64]) -> anyhow::Result<()> {
+    for id in panoramas {
+        sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(id).execute(&mut **tx).await?;
+        sqlx::query("DELETE FROM panoramas WHERE id = ? AND state = 'deleted'").bind(id).execute(&mut **tx).await?;
+    }
+    Ok(())
+}
+
+fn f32s_to_blob(values: &[f32]) -> Vec<u8> {
+    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+}
+
+fn blob_to_f32s(blob: &[u8]) -> anyhow::Result<Vec<f32>> {
+    if !blob.len().is_multiple_of(4) {
+        bail!("descriptor blob of {} bytes is not a whole number of f32s", blob.len());
+    }
+    Ok(blob.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
+}

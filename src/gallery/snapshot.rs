@@ -1,0 +1,161 @@
+//! A consistent, immutable view of the gallery that searches read without taking any lock.
+//!
+//! Writers build a new snapshot (persistent maps make that O(log n)) and swap it in atomically;
+//! a search keeps the `Arc` it started with, so segments it reads stay mapped until it is done.
+
+use std::sync::Arc;
+
+use serde::Serialize;
+
+use super::ann::AnnIndex;
+use super::segment::Segment;
+use crate::windows::{Window, WindowConfig};
+
+/// How a gallery was built; fixed at creation, and checked whenever it is opened.
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct GalleryConfig {
+    /// The encoder id of every window descriptor, and of the queries it can answer.
+    pub encoder: crate::encoder::EncoderId,
+    pub windows: WindowConfig,
+    pub dtype: super::segment::Dtype,
+}
+
+/// A live (searchable) panorama.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PanoramaRecord {
+    pub id: i64,
+    pub external_id: Option<String>,
+    /// WGS84 (lat, lon) in degrees, when known.
+    pub position: Option<(f64, f64)>,
+    /// Compass bearing of the centre column (yaw 180°), when known.
+    pub heading_deg: Option<f64>,
+    pub captured_at: Option<String>,
+    pub width: u32,
+    pub height: u32,
+    pub image_sha256: String,
+    /// Relative to the gallery directory.
+    pub image_path: String,
+    pub created_at: String,
+    pub updated_at: String,
+    pub windows: WindowSpan,
+}
+
+/// Where a panorama's window descriptors are: contiguous rows of one segment, or the head.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "in", rename_all = "lowercase")]
+pub enum WindowSpan {
+    Segment { segment_id: i64, first_row: u32, count: u32 },
+    Head { count: u32 },
+}
+
+impl WindowSpan {
+    pub fn count(&self) -> u32 {
+        match *self {
+            Self::Segment { count, .. } | Self::Head { count } => count,
+        }
+    }
+}
+
+/// A sealed segment, its graph, and which window each row holds.
+pub struct SealedSegment {
+    pub id: i64,
+    pub data: Segment,
+    pub ann: Option<AnnIndex>,
+    /// (panorama id, window index) per row. Rows of tombstoned panoramas stay until compaction.
+    pub owners: Vec<(i64, u32)>,
+    /// The segment file and graph directory, removed once compaction has retired the segment.
+    pub files: Vec<std::path::PathBuf>,
+}
+
+/// Descriptors of one panorama not yet sealed: `count` rows of `dim` values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeadEntry {
+    pub panorama_id: i64,
+    pub dim: usize,
+    pub values: Vec<f32>,
+}
+
+impl HeadEntry {
+    pub fn rows(&self) -> impl Iterator<Item = &[f32]> {
+        self.values.chunks_exact(self.dim)
+    }
+}
+
+#[derive(Clone)]
+pub struct Snapshot {
+    pub(super) config: Arc<GalleryConfig>,
+    pub(super) panoramas: imbl::OrdMap<i64, Arc<PanoramaRecord>>,
+    pub(super) segments: imbl::OrdMap<i64, Arc<SealedSegment>>,
+    pub(super) head: imbl::OrdMap<i64, Arc<HeadEntry>>,
+}
+
+impl Snapshot {
+    pub fn config(&self) -> &GalleryConfig {
+        &self.config
+    }
+
+    pub fn panorama(&self, id: i64) -> Option<&Arc<PanoramaRecord>> {
+        self.panoramas.get(&id)
+    }
+
+    pub fn is_live(&self, id: i64) -> bool {
+        self.panoramas.contains_key(&id)
+    }
+
+    /// Live panoramas by id.
+    pub fn panoramas(&self) -> impl Iterator<Item = &Arc<PanoramaRecord>> {
+        self.panoramas.values()
+    }
+
+    pub fn panorama_count(&self) -> usize {
+        self.panoramas.len()
+    }
+
+    pub fn segments(&self) -> impl Iterator<Item = &Arc<SealedSegment>> {
+        self.segments.values()
+    }
+
+    pub fn head(&self) -> impl Iterator<Item = &Arc<HeadEntry>> {
+        self.head.values()
+    }
+
+    /// Windows of live panoramas, sealed and in the head.
+    pub fn live_window_count(&self) -> usize {
+        self.panoramas.values().map(|p| p.windows.count() as usize).sum()
+    }
+
+    /// The similarity of every window of a live panorama to `query`, in window order.
+    pub fn window_scores(&self, panorama: &PanoramaRecord, query: &[f32]) -> Vec<f32> {
+        match panorama.windows {
+            WindowSpan::Segment { segment_id, first_row, count } => match self.segments.get(&segment_id) {
+                Some(segment) => {
+                    (first_row..first_row + count).map(|row| segment.data.dot(row as usize, query)).collect()
+                }
+                None => Vec::new(),
+            },
+            WindowSpan::Head { .. } => match self.head.get(&panorama.id) {
+                Some(entry) => entry.rows().map(|row| dot(row, query)).collect(),
+                None => Vec::new(),
+            },
+        }
+    }
+
+    /// The planned windows of a panorama (the gallery's window plan at its size), in row order.
+    pub fn windows_of(&self, panorama: &PanoramaRecord) -> anyhow::Result<Vec<Window>> {
+        self.config.windows.plan(panorama.width, panorama.height)
+    }
+}
+
+/// The dot product; cosine similarity for unit vectors.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight partial sums let the compiler vectorise without reassociating a single sum.
+    let mut acc = [0f32; 8];
+    let chunks = a.len() / 8;
+    for i in 0..chunks {
+        for j in 0..8 {
+            acc[j] += a[i * 8 + j] * b[i * 8 + j];
+        }
+    }
+    let tail: f32 = a[chunks * 8..].iter().zip(&b[chunks * 8..]).map(|(x, y)| x * y).sum();
+    acc.iter().sum::<f32>() + tail
+}

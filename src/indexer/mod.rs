@@ -1,0 +1,275 @@
+//! The offline indexer: panorama files in, window descriptors in the gallery out.
+//!
+//! A producer thread reads, hashes, decodes and renders panoramas (rayon across files), encodes
+//! each panorama's windows as one batch, and hands the results to the async side, which commits
+//! each panorama in its own transaction. Files already in the gallery (same sha256) are skipped
+//! before decoding, so re-running an interrupted index resumes it. A bad file is reported and
+//! skipped; it never stops the run.
+
+pub mod sources;
+
+use std::collections::HashSet;
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use rayon::prelude::*;
+use serde::Serialize;
+
+pub use sources::{SourcePanorama, discover};
+
+use crate::encoder::{Encoder, preprocess};
+use crate::fetch::sha256_hex;
+use crate::gallery::{AddOutcome, Gallery, IndexedPanorama};
+use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IndexOptions {
+    /// Encode band windows from one shared CNN feature map (Orhan et al.) instead of one by one.
+    pub shared_map: bool,
+    /// Redraw a progress line on stderr (when it is a terminal).
+    pub progress: bool,
+    /// Panoramas decoded at once.
+    pub parallel_decode: usize,
+    pub max_pixels: u64,
+}
+
+impl Default for IndexOptions {
+    fn default() -> Self {
+        Self { shared_map: false, progress: true, parallel_decode: 2, max_pixels: preprocess::DEFAULT_MAX_PIXELS }
+    }
+}
+
+/// What one run did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct IndexReport {
+    pub added: usize,
+    pub skipped_duplicates: usize,
+    pub failed: Vec<IndexFailure>,
+    pub windows: usize,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct IndexFailure {
+    pub file: PathBuf,
+    pub error: String,
+}
+
+/// A panorama decoded and encoded, waiting to be committed.
+struct Prepared {
+    source: SourcePanorama,
+    bytes: Vec<u8>,
+    sha256: String,
+    width: u32,
+    height: u32,
+    windows: Vec<Window>,
+    descriptors: Vec<Vec<f32>>,
+}
+
+enum Work {
+    Ready(Box<Prepared>),
+    Duplicate,
+    Failed(IndexFailure),
+}
+
+/// Indexes `sources` into `gallery` with `encoder` (which must be the gallery's), then seals.
+pub async fn index(
+    gallery: &Gallery,
+    encoder: Arc<Encoder>,
+    sources: Vec<SourcePanorama>,
+    options: IndexOptions,
+) -> anyhow::Result<IndexReport> {
+    let config = gallery.config();
+    config.encoder.ensure_same(encoder.id())?;
+    if options.shared_map && matches!(config.windows.kind, WindowKind::Gnomonic { .. }) {
+        bail!("a shared feature map needs band or strip windows; gnomonic views are rendered one by one");
+    }
+    let encoding = if options.shared_map { "shared-map" } else { "per-window" };
+    gallery.catalog().set_meta_once("window_encoding", encoding).await.context("window encoding")?;
+    let known: HashSet<String> = gallery.snapshot().panoramas().map(|p| p.image_sha256.clone()).collect();
+    let total = sources.len();
+    let start = Instant::now();
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<Work>(4);
+    let windows = config.windows;
+    let producer = std::thread::spawn(move || {
+        for chunk in sources.chunks(options.parallel_decode.max(1)) {
+            let decoded: Vec<_> = chunk.par_iter().map(|s| read_and_render(s, &windows, &known, &options)).collect();
+            for item in decoded {
+                let work = match item {
+                    Ok(Some(rendered)) => match encode(&encoder, rendered, &options) {
+                        Ok(prepared) => Work::Ready(Box::new(prepared)),
+                        Err(failure) => Work::Failed(failure),
+                    },
+                    Ok(None) => Work::Duplicate,
+                    Err(failure) => Work::Failed(failure),
+                };
+                if tx.blocking_send(work).is_err() {
+                    return;
+                }
+            }
+        }
+    });
+
+    let mut report = IndexReport::default();
+    let mut progress = Progress::new(total, options.progress);
+    while let Some(work) = rx.recv().await {
+        match work {
+            Work::Ready(p) => {
+                let file = p.source.path.clone();
+                let extension = file.extension().and_then(|e| e.to_str()).unwrap_or("jpg").to_ascii_lowercase();
+                let outcome = gallery
+                    .add(IndexedPanorama {
+                        external_id: p.source.external_id,
+                        position: p.source.position,
+                        heading_deg: p.source.heading_deg,
+                        captured_at: p.source.captured_at,
+                        width: p.width,
+                        height: p.height,
+                        image_bytes: &p.bytes,
+                        image_extension: if extension == "jpeg" { "jpg" } else { &extension },
+                        image_sha256: p.sha256,
+                        windows: &p.windows,
+                        descriptors: &p.descriptors,
+                    })
+                    .await;
+                match outcome {
+                    Ok(AddOutcome::Added(_)) => {
+                        report.added += 1;
+                        report.windows += p.windows.len();
+                    }
+                    Ok(AddOutcome::Duplicate(_)) => report.skipped_duplicates += 1,
+                    Err(err) => report.failed.push(IndexFailure { file, error: format!("{err:#}") }),
+                }
+            }
+            Work::Duplicate => report.skipped_duplicates += 1,
+            Work::Failed(failure) => {
+                tracing::warn!(file = %failure.file.display(), error = %failure.error, "skipped");
+                report.failed.push(failure);
+            }
+        }
+        progress.tick(&report);
+    }
+    producer.join().map_err(|_| anyhow::anyhow!("the indexing thread panicked"))?;
+    progress.finish();
+    gallery.seal().await.context("sealing the new windows into a segment")?;
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+struct Rendered {
+    source: SourcePanorama,
+    bytes: Vec<u8>,
+    sha256: String,
+    width: u32,
+    height: u32,
+    panorama: image::RgbImage,
+    windows: Vec<Window>,
+    crops: Vec<image::RgbImage>,
+    config: WindowConfig,
+}
+
+fn fail(source: &SourcePanorama, err: anyhow::Error) -> IndexFailure {
+    IndexFailure { file: source.path.clone(), error: format!("{err:#}") }
+}
+
+fn read_and_render(
+    source: &SourcePanorama,
+    config: &WindowConfig,
+    known: &HashSet<String>,
+    options: &IndexOptions,
+) -> Result<Option<Rendered>, IndexFailure> {
+    let bytes = std::fs::read(&source.path).map_err(|e| fail(source, e.into()))?;
+    let sha256 = sha256_hex(bytes.as_slice()).map_err(|e| fail(source, e.into()))?;
+    if known.contains(&sha256) {
+        return Ok(None);
+    }
+    let panorama = preprocess::decode_image(&bytes, options.max_pixels).map_err(|e| fail(source, e))?;
+    let (width, height) = panorama.dimensions();
+    let (windows, crops) = if options.shared_map {
+        (config.plan(width, height).map_err(|e| fail(source, e))?, Vec::new())
+    } else {
+        config.render(&panorama).map_err(|e| fail(source, e))?
+    };
+    Ok(Some(Rendered {
+        source: source.clone(),
+        bytes,
+        sha256,
+        width,
+        height,
+        panorama,
+        windows,
+        crops,
+        config: *config,
+    }))
+}
+
+fn encode(encoder: &Encoder, r: Rendered, options: &IndexOptions) -> Result<Prepared, IndexFailure> {
+    let descriptors = if options.shared_map {
+        let band_box =
+            r.windows.first().map(|w| w.bbox).ok_or_else(|| fail(&r.source, anyhow::anyhow!("no windows")))?;
+        let band = match r.config.kind {
+            WindowKind::Band => crop_wrapped(&r.panorama, 0, band_box.y, r.width, band_box.height),
+            _ => r.panorama.clone(),
+        };
+        let spans: Vec<(u32, u32)> = r.windows.iter().map(|w| (w.bbox.x, w.bbox.width)).collect();
+        encoder.encode_band_windows(&band, &spans)
+    } else {
+        encoder.encode_images(&r.crops)
+    }
+    .map_err(|e| fail(&r.source, e))?;
+    Ok(Prepared {
+        source: r.source,
+        bytes: r.bytes,
+        sha256: r.sha256,
+        width: r.width,
+        height: r.height,
+        windows: r.windows,
+        descriptors: descriptors.into_iter().map(|d| d.values).collect(),
+    })
+}
+
+/// A one-line progress display on stderr, redrawn in place when stderr is a terminal.
+struct Progress {
+    total: usize,
+    done: usize,
+    start: Instant,
+    live: bool,
+}
+
+impl Progress {
+    fn new(total: usize, enabled: bool) -> Self {
+        Self { total, done: 0, start: Instant::now(), live: enabled && std::io::stderr().is_terminal() }
+    }
+
+    fn tick(&mut self, report: &IndexReport) {
+        self.done += 1;
+        let elapsed = self.start.elapsed().as_secs_f64();
+        let rate = self.done as f64 / elapsed.max(1e-9) * 60.0;
+        let eta = (self.total - self.done) as f64 / (self.done as f64 / elapsed.max(1e-9)).max(1e-9);
+        let line = format!(
+            "[{}/{}] {:>3.0}%  added {}  skipped {}  failed {}  {rate:.1} panoramas/min  eta {:.0} s",
+            self.done,
+            self.total,
+            100.0 * self.done as f64 / self.total.max(1) as f64,
+            report.added,
+            report.skipped_duplicates,
+            report.failed.len(),
+            eta
+        );
+        if self.live {
+            eprint!("\r\x1b[2K{line}");
+            let _ = std::io::stderr().flush();
+        } else if self.done == self.total || self.done.is_multiple_of(50) {
+            tracing::info!("{line}");
+        }
+    }
+
+    fn finish(&self) {
+        if self.live {
+            eprintln!();
+        }
+    }
+}

@@ -1,0 +1,93 @@
+//! Localization: a photo in, the ranked panoramas with their best windows out.
+//!
+//! This is the one place that turns search hits into the answer both `panoloc localize --json`
+//! and `POST /v1/localize` return, so the two cannot drift apart.
+
+use std::time::Instant;
+
+use image::RgbImage;
+use serde::Serialize;
+
+use crate::encoder::Encoder;
+use crate::gallery::Snapshot;
+use crate::search::{self, Hit, SearchParams};
+use crate::windows::PixelBox;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LocalizeResponse {
+    pub results: Vec<LocalizeResult>,
+    pub timing_ms: Timing,
+    pub encoder: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LocalizeResult {
+    pub rank: usize,
+    pub panorama_id: i64,
+    pub external_id: Option<String>,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    /// Cosine similarity of the query and the best window, in [-1, 1].
+    pub score: f32,
+    pub window: WindowAnswer,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct WindowAnswer {
+    pub index: u32,
+    /// Centre yaw from the panorama's left edge, degrees.
+    pub yaw_deg: f64,
+    pub fov_deg: f64,
+    /// Compass bearing of the window's centre; null when the panorama's heading is unknown.
+    pub heading_deg: Option<f64>,
+    /// In stored-panorama pixels; `x + width` may pass the right edge and wrap to column 0.
+    pub bbox: PixelBox,
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Timing {
+    pub decode: f64,
+    pub encode: f64,
+    pub search: f64,
+    pub total: f64,
+}
+
+/// Encodes `photo` and searches `snapshot`. `decode_ms` is what decoding the photo took.
+pub fn localize(
+    encoder: &Encoder,
+    snapshot: &Snapshot,
+    photo: &RgbImage,
+    params: &SearchParams,
+    decode_ms: f64,
+) -> anyhow::Result<LocalizeResponse> {
+    let start = Instant::now();
+    let query = encoder.encode_images(std::slice::from_ref(photo))?.pop().expect("one image, one descriptor");
+    let encode = start.elapsed().as_secs_f64() * 1e3;
+    let start = Instant::now();
+    let (hits, _) = search::search(snapshot, &query, params)?;
+    let search = start.elapsed().as_secs_f64() * 1e3;
+    Ok(LocalizeResponse {
+        results: hits.iter().enumerate().map(|(i, hit)| answer(i + 1, hit)).collect(),
+        timing_ms: Timing { decode: decode_ms, encode, search, total: decode_ms + encode + search },
+        encoder: encoder.id().0.clone(),
+    })
+}
+
+fn answer(rank: usize, hit: &Hit) -> LocalizeResult {
+    let p = &hit.panorama;
+    LocalizeResult {
+        rank,
+        panorama_id: p.id,
+        external_id: p.external_id.clone(),
+        lat: p.position.map(|x| x.0),
+        lon: p.position.map(|x| x.1),
+        score: hit.score,
+        window: WindowAnswer {
+            index: hit.window.index,
+            yaw_deg: hit.window.yaw_deg,
+            fov_deg: hit.window.fov_deg,
+            heading_deg: search::compass_heading(p.heading_deg, hit.window.yaw_deg),
+            bbox: hit.window.bbox,
+        },
+    }
+}

@@ -1,0 +1,150 @@
+//! Search: from a query descriptor to the best panoramas, each with its best window.
+//!
+//! A panorama's score is its best window's similarity. The ANN path asks each segment's graph for
+//! its top-K windows, takes every live panorama they belong to as a candidate, re-scores all of the
+//! candidates' windows exactly from the mmapped rows, and keeps the top N. The head (unsealed
+//! windows) is always scored exactly. `exact` scores every window, for evaluation. A GPS prior
+//! scores every window of the panoramas inside its radius exactly, so it cannot lose recall there.
+
+use std::collections::HashSet;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::ensure;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::encoder::Descriptor;
+use crate::gallery::{PanoramaRecord, Snapshot};
+use crate::geo;
+use crate::windows::Window;
+
+/// Restrict the search to panoramas within `radius_m` of a position.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GpsPrior {
+    pub lat: f64,
+    pub lon: f64,
+    pub radius_m: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SearchParams {
+    pub top_n: usize,
+    /// Windows asked of each segment's graph.
+    pub ann_k: usize,
+    /// HNSW search breadth.
+    pub ef: usize,
+    /// Brute force over every window instead of the graphs.
+    pub exact: bool,
+    pub prior: Option<GpsPrior>,
+}
+
+impl Default for SearchParams {
+    fn default() -> Self {
+        Self { top_n: 5, ann_k: 100, ef: 200, exact: false, prior: None }
+    }
+}
+
+/// One answer: a panorama, its score, and the window that scored it.
+#[derive(Debug, Clone)]
+pub struct Hit {
+    pub panorama: Arc<PanoramaRecord>,
+    pub score: f32,
+    pub window: Window,
+}
+
+/// Where a search spent its time, in milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct SearchTiming {
+    pub ann: f64,
+    pub rescore: f64,
+    /// Panoramas whose windows were scored exactly.
+    pub candidates: usize,
+}
+
+pub fn search(
+    snapshot: &Snapshot,
+    query: &Descriptor,
+    params: &SearchParams,
+) -> anyhow::Result<(Vec<Hit>, SearchTiming)> {
+    snapshot.config().encoder.ensure_same(&query.encoder)?;
+    ensure!(params.top_n > 0, "top_n must be at least 1");
+    let q = query.values.as_slice();
+    if let Some(p) = params.prior {
+        let valid = p.radius_m.is_finite()
+            && p.radius_m > 0.0
+            && (-90.0..=90.0).contains(&p.lat)
+            && (-180.0..=180.0).contains(&p.lon);
+        ensure!(valid, "a GPS prior needs lat in [-90, 90], lon in [-180, 180] and a positive radius");
+    }
+    let mut timing = SearchTiming::default();
+    let start = Instant::now();
+    let candidates: Vec<&Arc<PanoramaRecord>> = if let Some(prior) = params.prior {
+        snapshot
+            .panoramas()
+            .filter(|p| p.position.is_some_and(|pos| geo::haversine_m(pos, (prior.lat, prior.lon)) <= prior.radius_m))
+            .collect()
+    } else if params.exact {
+        snapshot.panoramas().collect()
+    } else {
+        let mut ids: HashSet<i64> = HashSet::new();
+        for segment in snapshot.segments() {
+            match &segment.ann {
+                Some(ann) => {
+                    for (row, _) in ann.search(q, params.ann_k, params.ef) {
+                        ids.insert(segment.owners[row as usize].0);
+                    }
+                }
+                None => ids.extend(segment.owners.iter().map(|o| o.0)),
+            }
+        }
+        ids.extend(snapshot.head().map(|h| h.panorama_id));
+        let mut found: Vec<_> = ids.into_iter().filter_map(|id| snapshot.panorama(id)).collect();
+        found.sort_by_key(|p| p.id);
+        found
+    };
+    timing.ann = start.elapsed().as_secs_f64() * 1e3;
+    timing.candidates = candidates.len();
+
+    let start = Instant::now();
+    let mut scored: Vec<(f32, u32, &Arc<PanoramaRecord>)> = candidates
+        .par_iter()
+        .filter_map(|p| {
+            let scores = snapshot.window_scores(p, q);
+            let (best, score) = scores.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))?;
+            Some((*score, best as u32, *p))
+        })
+        .collect();
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.2.id.cmp(&b.2.id)));
+    scored.truncate(params.top_n);
+    let hits = scored
+        .into_iter()
+        .map(|(score, position, panorama)| {
+            let windows = snapshot.windows_of(panorama)?;
+            let window =
+                *windows.get(position as usize).ok_or_else(|| anyhow::anyhow!("window {position} not planned"))?;
+            Ok(Hit { panorama: Arc::clone(panorama), score, window })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    timing.rescore = start.elapsed().as_secs_f64() * 1e3;
+    Ok((hits, timing))
+}
+
+/// The compass bearing a window looks along: the panorama's heading plus the window's offset from
+/// the centre column. None when the panorama's heading is unknown.
+pub fn compass_heading(panorama_heading_deg: Option<f64>, yaw_deg: f64) -> Option<f64> {
+    panorama_heading_deg.map(|h| (h + yaw_deg - 180.0).rem_euclid(360.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn compass_heading_follows_the_convention() {
+        assert_eq!(compass_heading(None, 90.0), None);
+        assert_eq!(compass_heading(Some(0.0), 180.0), Some(0.0));
+        assert_eq!(compass_heading(Some(10.0), 90.0), Some(280.0));
+        assert_eq!(compass_heading(Some(350.0), 270.0), Some(80.0));
+    }
+}
