@@ -29,6 +29,9 @@ pub struct LocalizeResult {
     pub lon: Option<f64>,
     /// Cosine similarity of the query and the best window, in [-1, 1].
     pub score: f32,
+    /// The photo's estimated centre yaw in the panorama: the best window's, refined between its
+    /// neighbours' scores.
+    pub yaw_deg: f64,
     pub window: WindowAnswer,
 }
 
@@ -38,7 +41,8 @@ pub struct WindowAnswer {
     /// Centre yaw from the panorama's left edge, degrees.
     pub yaw_deg: f64,
     pub fov_deg: f64,
-    /// Compass bearing of the window's centre; null when the panorama's heading is unknown.
+    /// Compass bearing the photo looks along (from the refined yaw); null when the panorama's
+    /// heading is unknown.
     pub heading_deg: Option<f64>,
     /// In stored-panorama pixels; `x + width` may pass the right edge and wrap to column 0.
     pub bbox: PixelBox,
@@ -82,11 +86,12 @@ fn answer(rank: usize, hit: &Hit) -> LocalizeResult {
         lat: p.position.map(|x| x.0),
         lon: p.position.map(|x| x.1),
         score: hit.score,
+        yaw_deg: hit.yaw_deg,
         window: WindowAnswer {
             index: hit.window.index,
             yaw_deg: hit.window.yaw_deg,
             fov_deg: hit.window.fov_deg,
-            heading_deg: search::compass_heading(p.heading_deg, hit.window.yaw_deg),
+            heading_deg: search::compass_heading(p.heading_deg, hit.yaw_deg),
             bbox: hit.window.bbox,
         },
     }

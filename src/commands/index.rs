@@ -7,7 +7,7 @@ use anyhow::bail;
 use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::Encoder;
-use panoloc::gallery::{Access, Gallery};
+use panoloc::gallery::{self, Access, Gallery};
 use panoloc::geo::UtmZone;
 use panoloc::indexer::{self, IndexOptions};
 
@@ -31,6 +31,9 @@ pub struct IndexArgs {
     /// Encode band/strip windows from one shared CNN feature map per panorama.
     #[arg(long)]
     shared_map: bool,
+    /// Seal the head into a new segment whenever it holds this many windows.
+    #[arg(long, default_value_t = gallery::DEFAULT_SEAL_THRESHOLD)]
+    seal_threshold: usize,
     /// Print the report as JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -46,7 +49,8 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
     }
     let encoder = Arc::new(Encoder::load(encoder_config, &Device::Cpu)?);
     runtime()?.block_on(async {
-        let gallery = Gallery::open(&args.dir.gallery, Access::Write, Some(&config)).await?;
+        let mut gallery = Gallery::open(&args.dir.gallery, Access::Write, Some(&config)).await?;
+        gallery.set_seal_threshold(args.seal_threshold);
         let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
         let report = indexer::index(&gallery, encoder, sources, options).await?;
         if args.json {

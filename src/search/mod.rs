@@ -51,6 +51,8 @@ pub struct Hit {
     pub panorama: Arc<PanoramaRecord>,
     pub score: f32,
     pub window: Window,
+    /// The query's estimated centre yaw: the best window's yaw, refined between its neighbours.
+    pub yaw_deg: f64,
 }
 
 /// Where a search spent its time, in milliseconds.
@@ -107,27 +109,46 @@ pub fn search(
     timing.candidates = candidates.len();
 
     let start = Instant::now();
-    let mut scored: Vec<(f32, u32, &Arc<PanoramaRecord>)> = candidates
+    let mut scored: Vec<(f32, u32, f64, &Arc<PanoramaRecord>)> = candidates
         .par_iter()
         .filter_map(|p| {
             let scores = snapshot.window_scores(p, q);
             let (best, score) = scores.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))?;
-            Some((*score, best as u32, *p))
+            Some((*score, best as u32, peak_offset(&scores, best), *p))
         })
         .collect();
-    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.2.id.cmp(&b.2.id)));
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.3.id.cmp(&b.3.id)));
     scored.truncate(params.top_n);
+    let stride = 360.0 / f64::from(snapshot.config().windows.count);
     let hits = scored
         .into_iter()
-        .map(|(score, position, panorama)| {
+        .map(|(score, position, offset, panorama)| {
             let windows = snapshot.windows_of(panorama)?;
             let window =
                 *windows.get(position as usize).ok_or_else(|| anyhow::anyhow!("window {position} not planned"))?;
-            Ok(Hit { panorama: Arc::clone(panorama), score, window })
+            let yaw_deg = (window.yaw_deg + offset * stride).rem_euclid(360.0);
+            Ok(Hit { panorama: Arc::clone(panorama), score, window, yaw_deg })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     timing.rescore = start.elapsed().as_secs_f64() * 1e3;
     Ok((hits, timing))
+}
+
+/// Where the score peak sits between window `best` and its neighbours, in strides (-0.5..=0.5):
+/// the vertex of the parabola through the three scores. Neighbours wrap around the seam only
+/// when every window is planned (a cyclic plan); at an open end the best window stands alone.
+fn peak_offset(scores: &[f32], best: usize) -> f64 {
+    let n = scores.len();
+    if n < 3 {
+        return 0.0;
+    }
+    let (left, right) = ((best + n - 1) % n, (best + 1) % n);
+    let (l, c, r) = (f64::from(scores[left]), f64::from(scores[best]), f64::from(scores[right]));
+    let curvature = l - 2.0 * c + r;
+    if curvature >= -1e-12 {
+        return 0.0;
+    }
+    (0.5 * (l - r) / curvature).clamp(-0.5, 0.5)
 }
 
 /// The compass bearing a window looks along: the panorama's heading plus the window's offset from
@@ -139,6 +160,17 @@ pub fn compass_heading(panorama_heading_deg: Option<f64>, yaw_deg: f64) -> Optio
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_peak_is_refined_between_neighbours() {
+        // A symmetric peak stays put; a higher right neighbour pulls it right; the seam wraps.
+        assert_eq!(peak_offset(&[0.1, 0.5, 0.9, 0.5], 2), 0.0);
+        let right = peak_offset(&[0.1, 0.5, 0.9, 0.8], 2);
+        assert!(right > 0.2 && right <= 0.5, "{right}");
+        let wrapped = peak_offset(&[0.9, 0.2, 0.3, 0.8], 0);
+        assert!(wrapped < -0.2, "{wrapped}");
+        assert_eq!(peak_offset(&[0.9, 0.1], 0), 0.0);
+    }
 
     #[test]
     fn compass_heading_follows_the_convention() {

@@ -28,3 +28,39 @@ pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
 pub fn cpu() -> Device {
     Device::Cpu
 }
+
+/// The five geovisio 360° panoramas (5760x2880, EXIF GPS, GPano heading), a few metres apart.
+pub fn geovisio_panoramas() -> Vec<PathBuf> {
+    (1..=5).map(|i| geovisio(&format!("{i}.jpg"))).collect()
+}
+
+/// The product's default gallery configuration for `encoder`.
+pub fn default_gallery_config(encoder: &panoloc::encoder::EncoderConfig) -> panoloc::gallery::GalleryConfig {
+    use panoloc::windows::{WindowConfig, WindowKind};
+    panoloc::gallery::GalleryConfig {
+        encoder: encoder.id(),
+        windows: WindowConfig {
+            kind: WindowKind::Gnomonic { fov_deg: 60.0 },
+            count: 16,
+            cyclic: true,
+            width: encoder.preprocess.width,
+            height: encoder.preprocess.height,
+        },
+        dtype: panoloc::gallery::Dtype::F32,
+    }
+}
+
+/// A small deterministic generator (64-bit LCG), so tests need no extra crates.
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    /// Uniform in [0, 1).
+    pub fn next_f64(&mut self) -> f64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.next_f64()
+    }
+}

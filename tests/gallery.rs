@@ -1,0 +1,158 @@
+//! The gallery end to end on real panoramas: index, reopen, search, delete, compact.
+
+mod common;
+
+use std::path::Path;
+use std::sync::Arc;
+
+use common::{Lcg, cpu, default_gallery_config, geovisio, geovisio_panoramas};
+use panoloc::encoder::{Descriptor, Encoder, EncoderConfig, preprocess};
+use panoloc::gallery::{Access, Gallery, Snapshot};
+use panoloc::indexer::{self, IndexOptions};
+use panoloc::localize;
+use panoloc::search::{self, SearchParams};
+use panoloc::weights::ModelKind;
+use panoloc::windows::View;
+
+fn encoder() -> Arc<Encoder> {
+    Arc::new(Encoder::load(EncoderConfig::default_for(ModelKind::MobileNetV2), &cpu()).unwrap())
+}
+
+async fn build(dir: &Path, encoder: &Arc<Encoder>, seal_threshold: usize) -> Gallery {
+    let config = default_gallery_config(encoder.config());
+    let mut gallery = Gallery::open(dir, Access::Write, Some(&config)).await.unwrap();
+    gallery.set_seal_threshold(seal_threshold);
+    let sources = indexer::discover(&geovisio_panoramas(), None).unwrap();
+    let options = IndexOptions { progress: false, ..Default::default() };
+    let report = indexer::index(&gallery, Arc::clone(encoder), sources, options).await.unwrap();
+    assert_eq!(report.added, 5, "{report:?}");
+    assert!(report.failed.is_empty());
+    gallery
+}
+
+/// Everything a search can observe: each live panorama's record and every window's score.
+fn observe(snapshot: &Snapshot, queries: &[Descriptor]) -> Vec<String> {
+    let mut seen = Vec::new();
+    for p in snapshot.panoramas() {
+        let mut p = (**p).clone();
+        let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(&p, &q.values)).collect();
+        p.windows = panoloc::gallery::WindowSpan::Head { count: p.windows.count() };
+        seen.push(format!("{p:?} {scores:?}"));
+    }
+    seen
+}
+
+fn photos(encoder: &Encoder) -> Vec<Descriptor> {
+    let images: Vec<_> = ["e1.jpg", "e2.jpg", "e3.jpg", "b1.jpg"]
+        .iter()
+        .map(|f| preprocess::open_image(&geovisio(f), preprocess::DEFAULT_MAX_PIXELS).unwrap())
+        .collect();
+    encoder.encode_images(&images).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gallery_reopens_identical_and_deletes_and_compacts_cleanly() {
+    let encoder = encoder();
+    let dir = tempfile::tempdir().unwrap();
+    let queries = photos(&encoder);
+    // Sealing every two panoramas gives several segments, so compaction has work to do.
+    let gallery = build(dir.path(), &encoder, 32).await;
+    let stats = gallery.stats().await.unwrap();
+    assert_eq!((stats.panoramas, stats.windows, stats.head_windows), (5, 80, 0), "{stats:?}");
+    assert_eq!(stats.segments, 3, "{stats:?}");
+    let before = observe(&gallery.snapshot(), &queries);
+    let hits_before: Vec<_> = queries
+        .iter()
+        .map(|q| {
+            let (hits, _) = search::search(&gallery.snapshot(), q, &SearchParams::default()).unwrap();
+            hits.iter().map(|h| (h.panorama.id, h.score, h.window.index)).collect::<Vec<_>>()
+        })
+        .collect();
+    drop(gallery);
+
+    let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+    assert_eq!(observe(&reopened.snapshot(), &queries), before, "a reopened gallery is identical");
+    assert!(reopened.verify().await.unwrap().is_empty());
+    assert!(reopened.delete(1).await.is_err(), "a read-only gallery refuses writes");
+    drop(reopened);
+
+    let gallery = Gallery::open(dir.path(), Access::Write, None).await.unwrap();
+    let victim = hits_before[0][0].0;
+    let victim_image = gallery.image_path(gallery.snapshot().panorama(victim).unwrap());
+    assert!(gallery.delete(victim).await.unwrap());
+    assert!(!gallery.delete(victim).await.unwrap(), "deleting twice finds nothing");
+    for q in &queries {
+        let (hits, _) =
+            search::search(&gallery.snapshot(), q, &SearchParams { exact: true, ..Default::default() }).unwrap();
+        assert!(hits.iter().all(|h| h.panorama.id != victim), "a tombstoned panorama is never returned");
+        assert_eq!(hits.len(), 4);
+    }
+    let stats = gallery.stats().await.unwrap();
+    assert_eq!((stats.panoramas, stats.tombstones, stats.dead_rows), (4, 1, 16), "{stats:?}");
+
+    let report = gallery.compact().await.unwrap();
+    assert_eq!((report.segments_before, report.segments_after, report.purged_panoramas), (3, 1, 1), "{report:?}");
+    let stats = gallery.stats().await.unwrap();
+    assert_eq!((stats.panoramas, stats.tombstones, stats.dead_rows, stats.sealed_rows), (4, 0, 0, 64), "{stats:?}");
+    assert!(gallery.verify().await.unwrap().is_empty(), "{:?}", gallery.verify().await);
+    assert!(!victim_image.exists(), "compaction removed the deleted panorama's image");
+    let survivors: Vec<String> =
+        before.iter().filter(|s| !s.starts_with(&format!("PanoramaRecord {{ id: {victim},"))).cloned().collect();
+    assert_eq!(observe(&gallery.snapshot(), &queries), survivors, "compaction keeps every other window exactly");
+    drop(gallery);
+    let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+    assert_eq!(observe(&reopened.snapshot(), &queries), survivors);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rendered_views_localize_to_their_own_panorama_and_yaw() {
+    let encoder = encoder();
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = build(dir.path(), &encoder, 4096).await;
+    let snapshot = gallery.snapshot();
+    let stride = 360.0 / f64::from(snapshot.config().windows.count);
+    let mut rng = Lcg(2024);
+    let (mut total, mut own, mut yaw_ok) = (0, 0, 0);
+    for p in snapshot.panoramas() {
+        let pano = preprocess::open_image(&gallery.image_path(p), preprocess::DEFAULT_MAX_PIXELS).unwrap();
+        for _ in 0..6 {
+            // Level pinhole views at any yaw. Pitch, roll and photometric changes are the
+            // evaluation protocol's business (`panoloc eval`).
+            let yaw = rng.range(0.0, 360.0);
+            let photo = View::level(yaw, 60.0, 300, 300).render(&pano);
+            let answer = localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), 0.0).unwrap();
+            let best = &answer.results[0];
+            total += 1;
+            assert!(best.window.heading_deg.is_some(), "geovisio panoramas carry a GPano heading");
+            // The five panoramas stand 1-3 m apart along one street, so a neighbour may look the
+            // same; it must still be close, and the view's own panorama must be among the top 2.
+            let found = snapshot.panorama(best.panorama_id).unwrap();
+            let metres = panoloc::geo::haversine_m(found.position.unwrap(), p.position.unwrap());
+            assert!(
+                metres < 5.0,
+                "panorama {} view at yaw {yaw:.1} matched panorama {} {metres:.1} m away",
+                p.id,
+                found.id
+            );
+            let rank = answer.results.iter().position(|r| r.panorama_id == p.id);
+            assert!(rank.is_some_and(|r| r < 2), "panorama {} at yaw {yaw:.1}: own panorama ranked {rank:?}", p.id);
+            if best.panorama_id == p.id {
+                own += 1;
+                let yaw_error = ((best.yaw_deg - yaw + 540.0) % 360.0 - 180.0).abs();
+                if yaw_error < stride / 2.0 {
+                    yaw_ok += 1;
+                } else {
+                    println!("panorama {} yaw {yaw:.1}: estimated {:.1}", p.id, best.yaw_deg);
+                }
+            } else {
+                println!("panorama {} yaw {yaw:.1}: neighbour {} first ({metres:.1} m)", p.id, found.id);
+            }
+        }
+    }
+    println!(
+        "{own}/{total} views found their own panorama first; {yaw_ok} of those within half a stride ({:.2}°)",
+        stride / 2.0
+    );
+    assert!(own * 10 >= total * 8, "{own}/{total} own-panorama hits");
+    assert_eq!(yaw_ok, own, "every own-panorama hit has a yaw error under half a stride");
+}
