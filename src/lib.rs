@@ -7,6 +7,7 @@
 pub mod demo_data;
 pub mod durable;
 pub mod encoder;
+pub mod eval;
 pub mod fetch;
 pub mod gallery;
 pub mod geo;

@@ -31,6 +31,10 @@ enum Command {
         #[command(subcommand)]
         command: commands::gallery::GalleryCommand,
     },
+    /// Render synthetic query photos (with ground truth) from panoramas.
+    MakeQueries(commands::make_queries::MakeQueriesArgs),
+    /// Recall@N of a gallery on a set of queries.
+    Eval(commands::eval::EvalArgs),
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
@@ -49,6 +53,8 @@ fn main() -> ExitCode {
         Command::Index(args) => commands::index::run(args),
         Command::Localize(args) => commands::localize::run(args),
         Command::Gallery { command } => commands::gallery::run(command),
+        Command::MakeQueries(args) => commands::make_queries::run(args),
+        Command::Eval(args) => commands::eval::run(args),
         Command::Bench { command } => commands::bench::run(command),
         Command::Demo(args) => commands::demo::run(args),
     };

@@ -5,17 +5,16 @@ mod common;
 use std::path::Path;
 use std::sync::Arc;
 
-use common::{Lcg, cpu, default_gallery_config, geovisio, geovisio_panoramas};
-use panoloc::encoder::{Descriptor, Encoder, EncoderConfig, preprocess};
+use common::{Lcg, cpu, default_encoder_config, default_gallery_config, geovisio, geovisio_panoramas};
+use panoloc::encoder::{Descriptor, Encoder, preprocess};
 use panoloc::gallery::{Access, Gallery, Snapshot};
 use panoloc::indexer::{self, IndexOptions};
 use panoloc::localize;
 use panoloc::search::{self, SearchParams};
-use panoloc::weights::ModelKind;
 use panoloc::windows::View;
 
 fn encoder() -> Arc<Encoder> {
-    Arc::new(Encoder::load(EncoderConfig::default_for(ModelKind::MobileNetV2), &cpu()).unwrap())
+    Arc::new(Encoder::load(default_encoder_config(), &cpu()).unwrap())
 }
 
 async fn build(dir: &Path, encoder: &Arc<Encoder>, seal_threshold: usize) -> Gallery {
@@ -155,4 +154,21 @@ async fn rendered_views_localize_to_their_own_panorama_and_yaw() {
     );
     assert!(own * 10 >= total * 8, "{own}/{total} own-panorama hits");
     assert_eq!(yaw_ok, own, "every own-panorama hit has a yaw error under half a stride");
+
+    // A GPS prior returns exactly the exact search's answers that lie inside its radius.
+    let centre = snapshot.panorama(3).unwrap().position.unwrap();
+    let prior = search::GpsPrior { lat: centre.0, lon: centre.1, radius_m: 2.5 };
+    for q in photos(&encoder) {
+        let all = SearchParams { top_n: 5, exact: true, ..Default::default() };
+        let (everything, _) = search::search(&snapshot, &q, &all).unwrap();
+        let inside: Vec<_> = everything
+            .iter()
+            .filter(|h| panoloc::geo::haversine_m(h.panorama.position.unwrap(), centre) <= 2.5)
+            .map(|h| (h.panorama.id, h.score))
+            .collect();
+        let (near, _) = search::search(&snapshot, &q, &SearchParams { prior: Some(prior), ..all }).unwrap();
+        let near: Vec<_> = near.iter().map(|h| (h.panorama.id, h.score)).collect();
+        assert!(!near.is_empty() && near.len() < 5, "the radius keeps some panoramas out: {near:?}");
+        assert_eq!(near, inside);
+    }
 }

@@ -1,4 +1,5 @@
 //! `panoloc bench encoder`: milliseconds per crop and achieved GFLOP/s, per model and batch.
+//! (`panoloc bench search` lives in `bench_search`.)
 
 use std::time::{Duration, Instant};
 
@@ -12,6 +13,8 @@ use serde::Serialize;
 pub enum BenchCommand {
     /// Time the encoders' forward pass (backbone + aggregation) on a fixed random batch.
     Encoder(EncoderBenchArgs),
+    /// Query latency and bytes per window on synthetic galleries of 10^4.. windows.
+    Search(super::bench_search::SearchBenchArgs),
 }
 
 #[derive(Args)]
@@ -42,7 +45,10 @@ struct Figure<'a> {
 }
 
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
-    let BenchCommand::Encoder(args) = command;
+    let args = match command {
+        BenchCommand::Encoder(args) => args,
+        BenchCommand::Search(args) => return super::bench_search::run(args),
+    };
     let models = if args.model.is_empty() {
         ModelKind::ALL.to_vec()
     } else {

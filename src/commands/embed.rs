@@ -41,8 +41,9 @@ pub struct EncoderArgs {
     /// Model input size, WxH.
     #[arg(long, default_value = "224x224")]
     pub size: String,
-    /// Crop the centre to the input's aspect instead of stretching the whole image.
-    #[arg(long)]
+    /// Crop the centre to the input's aspect instead of stretching the whole image (the default:
+    /// it measured R@1 97.3 against 94.5 stretched; see docs/RESULTS.md). `--center-crop false` stretches.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub center_crop: bool,
 }
 

@@ -1,10 +1,13 @@
 //! Subcommand implementations. Each parses its arguments and calls into the library.
 
 pub mod bench;
+pub mod bench_search;
 pub mod demo;
 pub mod embed;
+pub mod eval;
 pub mod gallery;
 pub mod gallery_args;
 pub mod index;
 pub mod localize;
+pub mod make_queries;
 pub mod models;

@@ -207,18 +207,41 @@ impl Segment {
         debug_assert_eq!(query.len(), self.dim);
         let bytes = self.row_bytes(row);
         match self.dtype {
-            Dtype::F32 => bytes
-                .chunks_exact(4)
-                .zip(query)
-                .map(|(b, q)| f32::from_le_bytes(b.try_into().expect("4 bytes")) * q)
-                .sum(),
-            Dtype::F16 => bytes
-                .chunks_exact(2)
-                .zip(query)
-                .map(|(b, q)| f16::from_le_bytes(b.try_into().expect("2 bytes")).to_f32() * q)
-                .sum(),
+            Dtype::F32 => {
+                // SAFETY: f32 has no invalid bit patterns; `align_to` only yields the aligned middle.
+                let (head, values, tail) = unsafe { bytes.align_to::<f32>() };
+                if head.is_empty() && tail.is_empty() && cfg!(target_endian = "little") {
+                    return dot(values, query);
+                }
+                bytes
+                    .chunks_exact(4)
+                    .zip(query)
+                    .map(|(b, q)| f32::from_le_bytes(b.try_into().expect("4 bytes")) * q)
+                    .sum()
+            }
+            Dtype::F16 => {
+                let mut acc = [0f32; 8];
+                for (i, (b, q)) in bytes.chunks_exact(2).zip(query).enumerate() {
+                    acc[i % 8] += f16::from_le_bytes(b.try_into().expect("2 bytes")).to_f32() * q;
+                }
+                acc.iter().sum()
+            }
         }
     }
+}
+
+/// The dot product of two equal-length vectors; cosine similarity for unit vectors.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    // Eight independent partial sums let the compiler vectorise the loop.
+    let mut acc = [0f32; 8];
+    let (a_chunks, b_chunks) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = a_chunks.remainder().iter().zip(b_chunks.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in a_chunks.zip(b_chunks) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 impl Segment {

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use serde::Serialize;
 
 use super::ann::AnnIndex;
-use super::segment::Segment;
+use super::segment::{Segment, dot};
 use crate::windows::{Window, WindowConfig};
 
 /// How a gallery was built; fixed at creation, and checked whenever it is opened.
@@ -144,18 +144,4 @@ impl Snapshot {
     pub fn windows_of(&self, panorama: &PanoramaRecord) -> anyhow::Result<Vec<Window>> {
         self.config.windows.plan(panorama.width, panorama.height)
     }
-}
-
-/// The dot product; cosine similarity for unit vectors.
-pub fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight partial sums let the compiler vectorise without reassociating a single sum.
-    let mut acc = [0f32; 8];
-    let chunks = a.len() / 8;
-    for i in 0..chunks {
-        for j in 0..8 {
-            acc[j] += a[i * 8 + j] * b[i * 8 + j];
-        }
-    }
-    let tail: f32 = a[chunks * 8..].iter().zip(&b[chunks * 8..]).map(|(x, y)| x * y).sum();
-    acc.iter().sum::<f32>() + tail
 }

@@ -1,8 +1,9 @@
 //! Where panoramas come from and what is known about them before decoding.
 //!
 //! An input is one of:
-//! - a folder with `manifest.csv` (columns `file`, `lat`, `lon`, `heading_deg`, `captured_at`,
-//!   `external_id`; only `file` is required);
+//! - a folder with `manifest.csv`, or a `.csv` file named directly (columns `file`, `lat`, `lon`,
+//!   `heading_deg`, `captured_at`, `external_id`; only `file` is required; `file` is relative to
+//!   the CSV's folder unless absolute);
 //! - a Pitts250k-P2E split folder (or its `database_pano_clean`), whose file names carry UTM
 //!   coordinates: `@easting@northing@zone@band@...@.jpg`;
 //! - panorama files, or a folder of them, described by their EXIF GPS and XMP GPano heading.
@@ -32,7 +33,9 @@ pub const MANIFEST: &str = "manifest.csv";
 pub fn discover(inputs: &[PathBuf], utm_zone: Option<UtmZone>) -> anyhow::Result<Vec<SourcePanorama>> {
     let mut out = Vec::new();
     for input in inputs {
-        if input.is_file() {
+        if input.is_file() && input.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
+            out.extend(read_manifest(input)?);
+        } else if input.is_file() {
             out.push(from_image_metadata(input)?);
         } else if input.join(MANIFEST).is_file() {
             out.extend(read_manifest(&input.join(MANIFEST))?);
@@ -75,12 +78,15 @@ pub fn read_manifest(path: &Path) -> anyhow::Result<Vec<SourcePanorama>> {
         .with_context(|| format!("opening {}", path.display()))?;
     let headers = reader.headers()?.clone();
     let column = |name: &str| headers.iter().position(|h| h == name);
+    // `id` and `capture_date` are accepted for `external_id` and `captured_at` (gallery.csv style).
+    let either = |a: &str, b: &str| column(a).or_else(|| column(b));
     let file_col = column("file").with_context(|| format!("{} has no `file` column", path.display()))?;
     let (lat_col, lon_col) = (column("lat"), column("lon"));
     if lat_col.is_some() != lon_col.is_some() {
         bail!("{} has only one of `lat` and `lon`", path.display());
     }
-    let (heading_col, date_col, id_col) = (column("heading_deg"), column("captured_at"), column("external_id"));
+    let (heading_col, date_col, id_col) =
+        (column("heading_deg"), either("captured_at", "capture_date"), either("external_id", "id"));
     let mut out = Vec::new();
     for (line, record) in reader.records().enumerate() {
         let record = record.with_context(|| format!("{} line {}", path.display(), line + 2))?;

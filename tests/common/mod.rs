@@ -34,6 +34,13 @@ pub fn geovisio_panoramas() -> Vec<PathBuf> {
     (1..=5).map(|i| geovisio(&format!("{i}.jpg"))).collect()
 }
 
+/// The product's default encoder: MobileNetV2, GAP, 224x224 with a centre crop.
+pub fn default_encoder_config() -> panoloc::encoder::EncoderConfig {
+    let mut config = panoloc::encoder::EncoderConfig::default_for(panoloc::weights::ModelKind::MobileNetV2);
+    config.preprocess.center_crop = true;
+    config
+}
+
 /// The product's default gallery configuration for `encoder`.
 pub fn default_gallery_config(encoder: &panoloc::encoder::EncoderConfig) -> panoloc::gallery::GalleryConfig {
     use panoloc::windows::{WindowConfig, WindowKind};
