@@ -24,7 +24,7 @@ fn embed_prints_one_json_object_per_image_in_order() {
         .collect();
     for (line, image) in lines.iter().zip(&images) {
         assert_eq!(line["file"], image.display().to_string());
-        assert_eq!(line["encoder"], "mobilenetv2/mean/224x224/bilinear");
+        assert_eq!(line["encoder"], "mobilenetv2/mean/224x224+crop/bilinear");
     }
     assert_eq!(vectors[0].len(), 1280);
     let norm: f32 = vectors[0].iter().map(|v| v * v).sum::<f32>().sqrt();
@@ -66,4 +66,55 @@ fn embed_refuses_a_cls_aggregator_on_a_cnn() {
     let out = panoloc().args(["embed", "--aggregator", "cls"]).arg(geovisio("e1.jpg")).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("class token"));
+}
+
+#[test]
+fn index_then_localize_json_then_verify() {
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("g");
+    let out =
+        panoloc().arg("index").arg("--gallery").arg(&gallery).args(common::geovisio_panoramas()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let photos = [geovisio("e1.jpg"), geovisio("e2.jpg")];
+    let out = panoloc()
+        .args(["localize", "--json", "--top-n", "3", "--gallery"])
+        .arg(&gallery)
+        .args(&photos)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let answers: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let answers = answers.as_array().unwrap();
+    assert_eq!(answers.len(), 2, "one answer per image, in order");
+    for answer in answers {
+        assert_eq!(answer["encoder"], "mobilenetv2/mean/224x224+crop/bilinear");
+        let results = answer["results"].as_array().unwrap();
+        assert_eq!(results.len(), 3);
+        for (rank, r) in results.iter().enumerate() {
+            assert_eq!(r["rank"], rank + 1);
+            assert!(r["panorama_id"].is_i64() && r["lat"].is_f64() && r["lon"].is_f64() && r["score"].is_f64());
+            let w = &r["window"];
+            assert!(w["index"].is_u64() && w["yaw_deg"].is_f64() && w["fov_deg"] == 60.0);
+            assert!(w["heading_deg"].is_f64(), "geovisio panoramas have a heading");
+            assert!(w["bbox"]["width"].as_u64().unwrap() > 0);
+        }
+        for key in ["decode", "encode", "search", "total"] {
+            assert!(answer["timing_ms"][key].is_f64(), "{key}");
+        }
+    }
+    let out = panoloc().args(["gallery", "verify", "--gallery"]).arg(&gallery).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+    // A gallery refuses to be extended with other settings.
+    let out = panoloc()
+        .args(["index", "--window-count", "8", "--gallery"])
+        .arg(&gallery)
+        .arg(geovisio("1.jpg"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("was built with"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

@@ -97,6 +97,13 @@ impl Catalog {
             .synchronous(SqliteSynchronous::Full)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
+        let options = if writable {
+            // Takes effect only when the file is created (before the first table): lets sealing hand
+            // the head's descriptor pages back to the filesystem with `incremental_vacuum`.
+            options.pragma("auto_vacuum", "incremental")
+        } else {
+            options
+        };
         // One connection: the gallery has one writer, and SQLite serialises writes anyway.
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
@@ -284,6 +291,8 @@ impl Catalog {
         purge(&mut tx, purged_panoramas).await?;
         retire(&mut tx, retired).await?;
         tx.commit().await?;
+        // The head's descriptors were most of the file; give their pages back.
+        sqlx::query("PRAGMA incremental_vacuum").execute(&self.pool).await?;
         Ok(segment_id)
     }
 

@@ -126,8 +126,12 @@ impl Gallery {
             Access::ReadOnly => None,
         };
         let catalog = Catalog::open(&catalog_path, access == Access::Write).await?;
+        // A crash while a new gallery records its settings leaves some of them; finish recording then.
+        let built = catalog.meta("encoder").await?.is_some()
+            && catalog.meta("windows").await?.is_some()
+            && catalog.meta("dtype").await?.is_some();
         let config = match create {
-            Some(config) if access == Access::Write => {
+            Some(config) if access == Access::Write && !built => {
                 config.windows.validate()?;
                 catalog.set_meta_once("encoder", &config.encoder.0).await?;
                 catalog.set_meta_once("windows", &serde_json::to_string(&config.windows)?).await?;
@@ -198,11 +202,6 @@ impl Gallery {
     fn ensure_writable(&self) -> anyhow::Result<()> {
         ensure!(self.access == Access::Write, "gallery {} is open read-only", self.dir.display());
         Ok(())
-    }
-
-    /// The live panorama with this image, if any.
-    pub fn find_by_sha256(&self, sha256: &str) -> Option<i64> {
-        self.snapshot().panoramas().find(|p| p.image_sha256 == sha256).map(|p| p.id)
     }
 
     /// Stores the image, then makes the panorama searchable in one transaction. Seals the head

@@ -41,7 +41,7 @@ pub struct SearchParams {
 
 impl Default for SearchParams {
     fn default() -> Self {
-        Self { top_n: 5, ann_k: 100, ef: 200, exact: false, prior: None }
+        Self { top_n: 5, ann_k: 100, ef: 400, exact: false, prior: None }
     }
 }
 
