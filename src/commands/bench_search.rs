@@ -1,4 +1,5 @@
-//! `panoloc bench search`: query latency (ANN, re-score, exact) and bytes per window, on a
+//! `panoloc bench search`: query latency (ANN, re-score, exact), bytes per window and build time
+//! (every `add` and seal, as the indexer pays them, without encoding), on a
 //! synthetic gallery of clustered unit vectors built through the real gallery code.
 //!
 //! The vectors come from `eval::synthetic` (one place per 8 panoramas, 16 windows each).
@@ -32,6 +33,9 @@ pub struct SearchBenchArgs {
     dir: Option<PathBuf>,
     #[arg(long)]
     f16: bool,
+    /// Seal into segments of this many windows; default one segment per gallery.
+    #[arg(long)]
+    seal_threshold: Option<usize>,
 }
 
 const WINDOWS_PER_PANORAMA: usize = 16;
@@ -73,9 +77,10 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
         let mut vectors = ClusteredVectors::new(total as u64, args.dim, panoramas / 8);
         let (build_s, query_rows) = runtime()?.block_on(async {
             let mut gallery = Gallery::open(&dir, Access::Write, Some(&config)).await?;
-            gallery.set_seal_threshold(usize::MAX);
+            gallery.set_seal_threshold(args.seal_threshold.unwrap_or(usize::MAX));
             let plan = config.windows.plan(2048, 1024)?;
             let mut query_rows = Vec::new();
+            let start = Instant::now();
             for p in 0..panoramas {
                 let descriptors = vectors.panorama(WINDOWS_PER_PANORAMA);
                 if query_rows.len() < args.queries && p % (panoramas / args.queries).max(1) == 0 {
@@ -98,7 +103,6 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
                     })
                     .await?;
             }
-            let start = Instant::now();
             gallery.seal().await?;
             anyhow::Ok((start.elapsed().as_secs_f64(), query_rows))
         })?;
@@ -137,7 +141,7 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
         );
         println!(
             "{}",
-            json!({"windows": stats.sealed_rows, "dim": args.dim, "dtype": stats.dtype, "ef": args.ef, "seal_s": build_s,
+            json!({"windows": stats.sealed_rows, "dim": args.dim, "dtype": stats.dtype, "ef": args.ef, "build_s": build_s, "segments": stats.segments,
                 "ann_ms": ann_ms / n, "rescore_ms": rescore_ms / n, "exact_ms": exact_ms / n,
                 "ann_top10_equals_exact": agree as f64 / n, "disk_bytes_per_window": stats.bytes_per_window,
                 "ram_bytes_per_window": ram as f64 / rows, "bytes": stats.bytes})

@@ -7,12 +7,15 @@ use anyhow::bail;
 use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::Encoder;
-use panoloc::gallery::{self, Access, Gallery};
+use panoloc::gallery::{Access, Gallery};
 use panoloc::geo::UtmZone;
 use panoloc::indexer::{self, IndexOptions};
 
 use super::embed::EncoderArgs;
 use super::gallery_args::{GalleryDir, WindowArgs, runtime};
+
+/// 65,536 windows: 4,096 panoramas of 16 windows, about 330 MB of head at 1280-d.
+const BULK_SEAL_THRESHOLD: usize = 1 << 16;
 
 #[derive(Args)]
 pub struct IndexArgs {
@@ -31,8 +34,9 @@ pub struct IndexArgs {
     /// Encode band/strip windows from one shared CNN feature map per panorama.
     #[arg(long)]
     shared_map: bool,
-    /// Seal the head into a new segment whenever it holds this many windows.
-    #[arg(long, default_value_t = gallery::DEFAULT_SEAL_THRESHOLD)]
+    /// Seal the head into a new segment whenever it holds this many windows. Bulk indexing seals
+    /// in large segments (fewer graphs to search); each costs about 5 KB of RAM per window while open.
+    #[arg(long, default_value_t = BULK_SEAL_THRESHOLD)]
     seal_threshold: usize,
     /// Print the report as JSON on stdout.
     #[arg(long)]
