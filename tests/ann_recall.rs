@@ -4,46 +4,20 @@
 //! against 200 panoramas). Here a 10^4-window gallery of clustered vectors, built and reopened
 //! through the real gallery code, checks it in every CI run.
 
-use panoloc::encoder::{Descriptor, EncoderId};
-use panoloc::eval::synthetic::ClusteredVectors;
-use panoloc::gallery::{Access, Dtype, Gallery, GalleryConfig, IndexedPanorama};
+use panoloc::encoder::Descriptor;
+use panoloc::eval::synthetic::{self, ClusteredVectors};
+use panoloc::gallery::{Access, Dtype, Gallery};
 use panoloc::search::{self, SearchParams};
-use panoloc::windows::{WindowConfig, WindowKind};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ann_top_10_matches_exact_for_99_percent_of_queries() {
     let dir = tempfile::tempdir().unwrap();
-    let encoder = EncoderId("synthetic-d1280".into());
-    let windows = WindowConfig { kind: WindowKind::Band, count: 16, cyclic: true, width: 224, height: 224 };
-    let config = GalleryConfig { encoder: encoder.clone(), windows, dtype: Dtype::F32 };
+    let config = synthetic::gallery_config(1280, Dtype::F32);
+    let encoder = config.encoder.clone();
     let mut gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
     gallery.set_seal_threshold(usize::MAX);
-    let plan = windows.plan(2048, 1024).unwrap();
     let mut vectors = ClusteredVectors::new(11, 1280, 625 / 8);
-    let mut queries = Vec::new();
-    for p in 0..625u64 {
-        let descriptors = vectors.panorama(16);
-        if p % 3 == 0 {
-            queries.push(vectors.noisy(&descriptors[(p % 16) as usize]));
-        }
-        let bytes = p.to_le_bytes();
-        gallery
-            .add(IndexedPanorama {
-                external_id: None,
-                position: None,
-                heading_deg: None,
-                captured_at: None,
-                width: 2048,
-                height: 1024,
-                image_bytes: &bytes,
-                image_extension: "bin",
-                image_sha256: panoloc::fetch::sha256_hex(&bytes[..]).unwrap(),
-                windows: &plan,
-                descriptors: &descriptors,
-            })
-            .await
-            .unwrap();
-    }
+    let queries = synthetic::fill_gallery(&gallery, &mut vectors, 625, 200).await.unwrap();
     gallery.seal().await.unwrap();
     drop(gallery);
     let gallery = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();

@@ -8,11 +8,10 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Args;
-use panoloc::encoder::{Descriptor, EncoderId};
-use panoloc::eval::synthetic::ClusteredVectors;
-use panoloc::gallery::{Access, Dtype, Gallery, GalleryConfig, IndexedPanorama};
+use panoloc::encoder::Descriptor;
+use panoloc::eval::synthetic::{self, ClusteredVectors, WINDOWS_PER_PANORAMA};
+use panoloc::gallery::{Access, Dtype, Gallery};
 use panoloc::search::{self, SearchParams};
-use panoloc::windows::{WindowConfig, WindowKind};
 use serde_json::json;
 
 use super::gallery_args::runtime;
@@ -38,8 +37,6 @@ pub struct SearchBenchArgs {
     seal_threshold: Option<usize>,
 }
 
-const WINDOWS_PER_PANORAMA: usize = 16;
-
 fn rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/statm")
         .ok()
@@ -61,48 +58,15 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
     for &total in &args.windows {
         let dir = root.join(format!("bench-{total}"));
         let _ = std::fs::remove_dir_all(&dir);
-        let encoder = EncoderId(format!("synthetic-d{}", args.dim));
-        let config = GalleryConfig {
-            encoder: encoder.clone(),
-            windows: WindowConfig {
-                kind: WindowKind::Band,
-                count: WINDOWS_PER_PANORAMA as u32,
-                cyclic: true,
-                width: 224,
-                height: 224,
-            },
-            dtype: if args.f16 { Dtype::F16 } else { Dtype::F32 },
-        };
+        let config = synthetic::gallery_config(args.dim, if args.f16 { Dtype::F16 } else { Dtype::F32 });
+        let encoder = config.encoder.clone();
         let panoramas = total.div_ceil(WINDOWS_PER_PANORAMA);
         let mut vectors = ClusteredVectors::new(total as u64, args.dim, panoramas / 8);
         let (build_s, query_rows) = runtime()?.block_on(async {
             let mut gallery = Gallery::open(&dir, Access::Write, Some(&config)).await?;
             gallery.set_seal_threshold(args.seal_threshold.unwrap_or(usize::MAX));
-            let plan = config.windows.plan(2048, 1024)?;
-            let mut query_rows = Vec::new();
             let start = Instant::now();
-            for p in 0..panoramas {
-                let descriptors = vectors.panorama(WINDOWS_PER_PANORAMA);
-                if query_rows.len() < args.queries && p % (panoramas / args.queries).max(1) == 0 {
-                    query_rows.push(vectors.noisy(&descriptors[p % WINDOWS_PER_PANORAMA]));
-                }
-                let bytes = (p as u64).to_le_bytes();
-                gallery
-                    .add(IndexedPanorama {
-                        external_id: None,
-                        position: None,
-                        heading_deg: None,
-                        captured_at: None,
-                        width: 2048,
-                        height: 1024,
-                        image_bytes: &bytes,
-                        image_extension: "bin",
-                        image_sha256: panoloc::fetch::sha256_hex(&bytes[..])?,
-                        windows: &plan,
-                        descriptors: &descriptors,
-                    })
-                    .await?;
-            }
+            let query_rows = synthetic::fill_gallery(&gallery, &mut vectors, panoramas, args.queries).await?;
             gallery.seal().await?;
             anyhow::Ok((start.elapsed().as_secs_f64(), query_rows))
         })?;

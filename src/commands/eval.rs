@@ -12,7 +12,7 @@ use panoloc::gallery::{Access, Gallery};
 use panoloc::search::{self, SearchParams};
 use serde_json::json;
 
-use super::gallery_args::{GalleryDir, runtime};
+use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -23,13 +23,9 @@ pub struct EvalArgs {
     queries: PathBuf,
     #[arg(long, default_value_t = DEFAULT_POSITIVE_DIST_M)]
     positive_dist: f64,
-    /// Rank by brute force over every window only.
-    #[arg(long)]
-    exact: bool,
-    #[arg(long, default_value_t = SearchParams::default().ef)]
-    ef: usize,
-    #[arg(long, default_value_t = SearchParams::default().ann_k)]
-    ann_k: usize,
+    /// `--exact` ranks by brute force only; otherwise both run, to measure ANN against exact.
+    #[command(flatten)]
+    search: SearchArgs,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -45,7 +41,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let top = *RECALL_AT.iter().max().expect("non-empty");
     let exact_params = SearchParams { top_n: top, exact: true, ..Default::default() };
-    let ann_params = SearchParams { top_n: top, ef: args.ef, ann_k: args.ann_k, ..Default::default() };
+    let ann_params = SearchParams { top_n: top, ef: args.search.ef, ann_k: args.search.ann_k, ..Default::default() };
     let (mut hits, mut yaw_errors, mut no_positive) = (Vec::new(), Vec::new(), 0);
     let (mut agree, mut encode_ms, mut ann_ms, mut exact_ms, mut rescore_ms) = (0usize, 0.0, 0.0, 0.0, 0.0);
     for q in &queries {
@@ -56,7 +52,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         let start = Instant::now();
         let (exact, _) = search::search(&snapshot, &descriptor, &exact_params)?;
         exact_ms += start.elapsed().as_secs_f64() * 1e3;
-        let ranked = if args.exact {
+        let ranked = if args.search.exact {
             exact.clone()
         } else {
             let (ann, timing) = search::search(&snapshot, &descriptor, &ann_params)?;
@@ -89,13 +85,13 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         "windows_indexed": snapshot.live_window_count(),
         "queries": queries.len(),
         "queries_without_positives": no_positive,
-        "search": if args.exact { "exact" } else { "ann" },
+        "search": if args.search.exact { "exact" } else { "ann" },
         "recall": RECALL_AT.iter().zip(&recall).map(|(k, r)| (format!("r@{k}"), json!(100.0 * r))).collect::<serde_json::Map<_, _>>(),
         "yaw_error_deg": {"median": eval::quantile(&yaw_errors, 0.5), "p90": eval::quantile(&yaw_errors, 0.9), "count": yaw_errors.len()},
         "ms_per_query": {"encode": encode_ms / n, "exact_search": exact_ms / n, "ann": ann_ms / n, "rescore": rescore_ms / n},
-        "ann_top10_equals_exact": if args.exact { None } else { Some(agree as f64 / n) },
-        "ef": args.ef,
-        "ann_k": args.ann_k,
+        "ann_top10_equals_exact": if args.search.exact { None } else { Some(agree as f64 / n) },
+        "ef": args.search.ef,
+        "ann_k": args.search.ann_k,
     });
     if args.json {
         println!("{summary}");
@@ -116,14 +112,14 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         println!("  |yaw error| of correct top-1 hits: median {m:.1}°, p90 {p:.1}° ({} hits)", yaw_errors.len());
     }
     println!("  per query: encode {:.1} ms, exact search {:.2} ms", encode_ms / n, exact_ms / n);
-    if !args.exact {
+    if !args.search.exact {
         println!(
             "  ANN search {:.2} ms + re-score {:.2} ms; ANN top-10 = exact top-10 for {:.1} % of queries (ef {}, k {})",
             ann_ms / n,
             rescore_ms / n,
             100.0 * agree as f64 / n,
-            args.ef,
-            args.ann_k
+            args.search.ef,
+            args.search.ann_k
         );
     }
     Ok(())

@@ -6,6 +6,7 @@ use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
 use panoloc::encoder::EncoderConfig;
 use panoloc::gallery::{self, Dtype, GalleryConfig};
+use panoloc::search::SearchParams;
 use panoloc::windows::{WindowConfig, WindowKind};
 
 #[derive(Args, Clone)]
@@ -77,6 +78,26 @@ impl WindowArgs {
             StoredDtype::F16 => Dtype::F16,
         };
         Ok(GalleryConfig { encoder: encoder.id(), windows, dtype })
+    }
+}
+
+/// How a search finds its candidates.
+#[derive(Args, Clone)]
+pub struct SearchArgs {
+    /// Brute force over every window instead of the HNSW graphs (for evaluation).
+    #[arg(long)]
+    pub exact: bool,
+    /// HNSW search breadth.
+    #[arg(long, default_value_t = SearchParams::default().ef)]
+    pub ef: usize,
+    /// Windows asked of each segment's graph before exact re-scoring.
+    #[arg(long, default_value_t = SearchParams::default().ann_k)]
+    pub ann_k: usize,
+}
+
+impl SearchArgs {
+    pub fn params(&self, top_n: usize) -> SearchParams {
+        SearchParams { top_n, ann_k: self.ann_k, ef: self.ef, exact: self.exact, prior: None }
     }
 }
 

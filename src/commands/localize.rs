@@ -11,7 +11,7 @@ use panoloc::gallery::{Access, Gallery};
 use panoloc::localize::{self, LocalizeResponse};
 use panoloc::search::{GpsPrior, SearchParams};
 
-use super::gallery_args::{GalleryDir, runtime};
+use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 
 #[derive(Args)]
 pub struct LocalizeArgs {
@@ -24,15 +24,8 @@ pub struct LocalizeArgs {
     /// Print a JSON array, one `POST /v1/localize` answer per image, in input order.
     #[arg(long)]
     json: bool,
-    /// Brute force over every window instead of the HNSW graphs (for evaluation).
-    #[arg(long)]
-    exact: bool,
-    /// HNSW search breadth.
-    #[arg(long, default_value_t = SearchParams::default().ef)]
-    ef: usize,
-    /// Windows asked of each segment's graph before exact re-scoring.
-    #[arg(long, default_value_t = SearchParams::default().ann_k)]
-    ann_k: usize,
+    #[command(flatten)]
+    search: SearchArgs,
     /// GPS prior: only panoramas within --radius-m of --lat/--lon.
     #[arg(long, requires_all = ["lon", "radius_m"])]
     lat: Option<f64>,
@@ -50,7 +43,7 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
         (Some(lat), Some(lon), Some(radius_m)) => Some(GpsPrior { lat, lon, radius_m }),
         _ => None,
     };
-    let params = SearchParams { top_n: args.top_n, ann_k: args.ann_k, ef: args.ef, exact: args.exact, prior };
+    let params = SearchParams { prior, ..args.search.params(args.top_n) };
     let gallery = runtime()?.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
     let snapshot = gallery.snapshot();
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;

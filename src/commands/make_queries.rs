@@ -51,10 +51,10 @@ pub fn run(args: MakeQueriesArgs) -> anyhow::Result<()> {
                 .map(|(i, k, q)| {
                     let name = format!("q{i:05}_{k}.jpg");
                     fs::write(args.out.join(&name), render_query(&pano, q)?)?;
-                    let (lat, lon) = source.position.map(|(a, b)| (a.to_string(), b.to_string())).unzip();
+                    let (lat, lon) = source.meta.position.map(|(a, b)| (a.to_string(), b.to_string())).unzip();
                     Ok(format!(
                         "{name},{},{},{},{:.3},{:.3},{:.3},{:.3},{},{}",
-                        source.external_id.as_deref().unwrap_or(""),
+                        source.meta.external_id.as_deref().unwrap_or(""),
                         lat.unwrap_or_default(),
                         lon.unwrap_or_default(),
                         q.yaw_deg,

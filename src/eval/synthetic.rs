@@ -6,6 +6,9 @@
 //! fresh noise.
 
 use super::queries::Rng;
+use crate::encoder::EncoderId;
+use crate::gallery::{Dtype, Gallery, GalleryConfig, IndexedPanorama, PanoramaMeta};
+use crate::windows::{WindowConfig, WindowKind};
 
 pub struct ClusteredVectors {
     rng: Rng,
@@ -57,4 +60,57 @@ fn unit(mut v: Vec<f32>) -> Vec<f32> {
     let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
     v.iter_mut().for_each(|x| *x /= norm);
     v
+}
+
+/// Windows per synthetic panorama, and the size their (band) plan is made for.
+pub const WINDOWS_PER_PANORAMA: usize = 16;
+const PANORAMA_SIZE: (u32, u32) = (2048, 1024);
+
+/// A gallery configuration for synthetic `dim`-d descriptors (its encoder id names no network).
+pub fn gallery_config(dim: usize, dtype: Dtype) -> GalleryConfig {
+    GalleryConfig {
+        encoder: EncoderId(format!("synthetic-d{dim}")),
+        windows: WindowConfig {
+            kind: WindowKind::Band,
+            count: WINDOWS_PER_PANORAMA as u32,
+            cyclic: true,
+            width: 224,
+            height: 224,
+        },
+        dtype,
+    }
+}
+
+/// Adds `panoramas` synthetic panoramas through [`Gallery::add`] (as the indexer would, minus the
+/// encoder) and returns `queries` query vectors spread over them.
+pub async fn fill_gallery(
+    gallery: &Gallery,
+    vectors: &mut ClusteredVectors,
+    panoramas: usize,
+    queries: usize,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    let plan = gallery.config().windows.plan(PANORAMA_SIZE.0, PANORAMA_SIZE.1)?;
+    let mut query_rows = Vec::with_capacity(queries);
+    let every = (panoramas / queries.max(1)).max(1);
+    for p in 0..panoramas {
+        let descriptors = vectors.panorama(WINDOWS_PER_PANORAMA);
+        if query_rows.len() < queries && p % every == 0 {
+            query_rows.push(vectors.noisy(&descriptors[p % WINDOWS_PER_PANORAMA]));
+        }
+        // Each panorama needs distinct image bytes: the gallery deduplicates by sha256.
+        let bytes = (p as u64).to_le_bytes();
+        gallery
+            .add(IndexedPanorama {
+                meta: PanoramaMeta::default(),
+                width: PANORAMA_SIZE.0,
+                height: PANORAMA_SIZE.1,
+                image_bytes: &bytes,
+                image_extension: "bin",
+                image_sha256: crate::fetch::sha256_hex(&bytes[..])?,
+                windows: &plan,
+                descriptors: &descriptors,
+            })
+            .await?;
+    }
+    Ok(query_rows)
 }

@@ -13,13 +13,21 @@ use sqlx::{Row, Sqlite, Transaction};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("migrations/sqlite");
 
-/// What an indexer knows about a panorama before it is stored.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct NewPanorama {
+/// What is known about a panorama besides its pixels: from a manifest, EXIF/XMP or a file name.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PanoramaMeta {
     pub external_id: Option<String>,
+    /// WGS84 (lat, lon) in degrees.
     pub position: Option<(f64, f64)>,
+    /// Compass bearing of the centre column (yaw 180°).
     pub heading_deg: Option<f64>,
     pub captured_at: Option<String>,
+}
+
+/// A panorama as it is about to be stored.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct NewPanorama {
+    pub meta: PanoramaMeta,
     pub width: u32,
     pub height: u32,
     pub image_sha256: String,
@@ -156,16 +164,17 @@ impl Catalog {
         windows: &[(u32, f64, f64, &[f32])],
     ) -> anyhow::Result<PanoramaRow> {
         let mut tx = self.pool.begin().await?;
-        let (lat, lon) = panorama.position.unzip();
+        let meta = &panorama.meta;
+        let (lat, lon) = meta.position.unzip();
         let inserted: PanoramaRow = sqlx::query_as(&format!(
             "INSERT INTO panoramas (external_id, lat, lon, heading_deg, captured_at, width, height, image_sha256, \
              image_path, state) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'ready') RETURNING {PANORAMA_COLUMNS}"
         ))
-        .bind(&panorama.external_id)
+        .bind(&meta.external_id)
         .bind(lat)
         .bind(lon)
-        .bind(panorama.heading_deg)
-        .bind(&panorama.captured_at)
+        .bind(meta.heading_deg)
+        .bind(&meta.captured_at)
         .bind(i64::from(panorama.width))
         .bind(i64::from(panorama.height))
         .bind(&panorama.image_sha256)

@@ -29,7 +29,7 @@ use serde::Serialize;
 use tokio::sync::Mutex;
 
 pub use ann::{AnnIndex, AnnParams};
-pub use catalog::{Catalog, NewPanorama, PanoramaRow};
+pub use catalog::{Catalog, NewPanorama, PanoramaMeta, PanoramaRow};
 pub use segment::{Dtype, Segment, SegmentWriter};
 pub use snapshot::{GalleryConfig, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
 
@@ -75,10 +75,7 @@ impl AddOutcome {
 
 /// A panorama ready to store: its metadata, encoded image bytes, windows and their descriptors.
 pub struct IndexedPanorama<'a> {
-    pub external_id: Option<String>,
-    pub position: Option<(f64, f64)>,
-    pub heading_deg: Option<f64>,
-    pub captured_at: Option<String>,
+    pub meta: PanoramaMeta,
     pub width: u32,
     pub height: u32,
     pub image_bytes: &'a [u8],
@@ -219,7 +216,7 @@ impl Gallery {
         ensure!(!panorama.windows.is_empty(), "a panorama needs at least one window");
         let planned = config.windows.plan(panorama.width, panorama.height)?;
         ensure!(planned.as_slice() == panorama.windows, "windows do not follow the gallery's window plan");
-        if let Some((lat, lon)) = panorama.position {
+        if let Some((lat, lon)) = panorama.meta.position {
             ensure!((-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon), "lat/lon out of range");
         }
         for d in panorama.descriptors {
@@ -239,10 +236,7 @@ impl Gallery {
             .map(|(w, d)| (w.index, w.yaw_deg, w.fov_deg, d.as_slice()))
             .collect();
         let new = NewPanorama {
-            external_id: panorama.external_id,
-            position: panorama.position,
-            heading_deg: panorama.heading_deg,
-            captured_at: panorama.captured_at,
+            meta: panorama.meta,
             width: panorama.width,
             height: panorama.height,
             image_sha256: panorama.image_sha256,

@@ -122,10 +122,7 @@ pub async fn index(
                 let extension = file.extension().and_then(|e| e.to_str()).unwrap_or("jpg").to_ascii_lowercase();
                 let outcome = gallery
                     .add(IndexedPanorama {
-                        external_id: p.source.external_id,
-                        position: p.source.position,
-                        heading_deg: p.source.heading_deg,
-                        captured_at: p.source.captured_at,
+                        meta: p.source.meta,
                         width: p.width,
                         height: p.height,
                         image_bytes: &p.bytes,

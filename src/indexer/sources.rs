@@ -13,16 +13,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
+use crate::gallery::PanoramaMeta;
 use crate::geo::{self, UtmZone};
 
 /// A panorama to index, with the metadata found beside or inside it.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct SourcePanorama {
     pub path: PathBuf,
-    pub external_id: Option<String>,
-    pub position: Option<(f64, f64)>,
-    pub heading_deg: Option<f64>,
-    pub captured_at: Option<String>,
+    pub meta: PanoramaMeta,
 }
 
 /// The Pitts250k-P2E gallery folder.
@@ -109,10 +107,12 @@ pub fn read_manifest(path: &Path) -> anyhow::Result<Vec<SourcePanorama>> {
             field(Some(file_col)).with_context(|| format!("{} line {}: empty file", path.display(), line + 2))?;
         out.push(SourcePanorama {
             path: dir.join(file),
-            external_id: field(id_col).map(str::to_owned),
-            position,
-            heading_deg: number(heading_col, "heading_deg")?.map(|h| h.rem_euclid(360.0)),
-            captured_at: field(date_col).map(str::to_owned),
+            meta: PanoramaMeta {
+                external_id: field(id_col).map(str::to_owned),
+                position,
+                heading_deg: number(heading_col, "heading_deg")?.map(|h| h.rem_euclid(360.0)),
+                captured_at: field(date_col).map(str::to_owned),
+            },
         });
     }
     Ok(out)
@@ -139,9 +139,11 @@ pub fn pitts_panorama(path: &Path, zone: Option<UtmZone>) -> anyhow::Result<Sour
     let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned();
     Ok(SourcePanorama {
         path: path.to_path_buf(),
-        external_id: Some(stem),
-        position: Some(geo::utm_to_wgs84(zone, easting, northing)),
-        ..Default::default()
+        meta: PanoramaMeta {
+            external_id: Some(stem),
+            position: Some(geo::utm_to_wgs84(zone, easting, northing)),
+            ..Default::default()
+        },
     })
 }
 
@@ -169,12 +171,12 @@ pub fn from_image_metadata(path: &Path) -> anyhow::Result<SourcePanorama> {
     let bytes = fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let mut source = SourcePanorama { path: path.to_path_buf(), ..Default::default() };
     if let Ok(exif) = exif::Reader::new().read_from_container(&mut std::io::Cursor::new(&bytes)) {
-        source.position = exif_position(&exif);
-        source.captured_at = exif
+        source.meta.position = exif_position(&exif);
+        source.meta.captured_at = exif
             .get_field(exif::Tag::DateTimeOriginal, exif::In::PRIMARY)
             .map(|f| f.display_value().to_string().trim_matches('"').to_owned());
     }
-    source.heading_deg = xmp_number(&bytes, "GPano:PoseHeadingDegrees").map(|h| h.rem_euclid(360.0));
+    source.meta.heading_deg = xmp_number(&bytes, "GPano:PoseHeadingDegrees").map(|h| h.rem_euclid(360.0));
     Ok(source)
 }
 
@@ -228,7 +230,7 @@ mod tests {
         assert_eq!((e, n), (585001.41, 4477058.02));
         assert_eq!(zone, Some(UtmZone { number: 17, north: true }));
         let source = pitts_panorama(path, None).unwrap();
-        let (lat, lon) = source.position.unwrap();
+        let (lat, lon) = source.meta.position.unwrap();
         // pyproj gives 40.439829, -79.997746 for this easting/northing in zone 17N.
         assert!((lat - 40.439_829).abs() < 1e-6 && (lon + 79.997_746).abs() < 1e-6, "{lat} {lon}");
         assert!(parse_pitts_name(Path::new("pano_0001.jpg")).is_err());
@@ -248,9 +250,9 @@ mod tests {
         .unwrap();
         let rows = read_manifest(&manifest).unwrap();
         assert_eq!(rows.len(), 2);
-        assert_eq!(rows[0].position, Some((48.5, 7.7)));
-        assert_eq!(rows[0].heading_deg, Some(10.0));
-        assert_eq!(rows[0].external_id.as_deref(), Some("A"));
+        assert_eq!(rows[0].meta.position, Some((48.5, 7.7)));
+        assert_eq!(rows[0].meta.heading_deg, Some(10.0));
+        assert_eq!(rows[0].meta.external_id.as_deref(), Some("A"));
         assert_eq!(rows[1], SourcePanorama { path: dir.path().join("b.jpg"), ..Default::default() });
         fs::write(&manifest, "file,lat,lon\na.jpg,95,7\n").unwrap();
         assert!(read_manifest(&manifest).is_err(), "latitude out of range");
