@@ -172,3 +172,28 @@ async fn rendered_views_localize_to_their_own_panorama_and_yaw() {
         assert_eq!(near, inside);
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_image_deleted_and_ingested_again_survives_compaction() {
+    let encoder = encoder();
+    let dir = tempfile::tempdir().unwrap();
+    let config = default_gallery_config(encoder.config());
+    let mut gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+    gallery.set_seal_threshold(16);
+    let first = geovisio_panoramas()[..1].to_vec();
+    let options = IndexOptions { progress: false, ..Default::default() };
+    let sources = || indexer::discover(&first, None).unwrap();
+    let report = indexer::index(&gallery, Arc::clone(&encoder), sources(), options).await.unwrap();
+    assert_eq!(report.added, 1);
+    let old = gallery.snapshot().panoramas().next().unwrap().clone();
+    assert!(gallery.delete(old.id).await.unwrap());
+    let again = indexer::index(&gallery, Arc::clone(&encoder), sources(), options).await.unwrap();
+    assert_eq!((again.added, again.skipped_duplicates), (1, 0), "a tombstoned image can be ingested again");
+    let new = gallery.snapshot().panoramas().next().unwrap().clone();
+    assert_ne!(new.id, old.id);
+    assert_eq!(new.image_path, old.image_path, "the same bytes, the same stored file");
+    let report = gallery.compact().await.unwrap();
+    assert_eq!(report.purged_panoramas, 1, "{report:?}");
+    assert!(gallery.image_path(&new).exists(), "the live panorama keeps its image");
+    assert!(gallery.verify().await.unwrap().is_empty());
+}

@@ -31,7 +31,7 @@ pub struct IndexArgs {
     /// UTM zone for Pitts250k-style names that do not carry one, e.g. 17T.
     #[arg(long)]
     utm_zone: Option<String>,
-    /// Encode band/strip windows from one shared CNN feature map per panorama.
+    /// Encode band windows from one shared CNN feature map per panorama (CNN encoders only).
     #[arg(long)]
     shared_map: bool,
     /// Seal the head into a new segment whenever it holds this many windows. Bulk indexing seals

@@ -206,7 +206,7 @@ impl Gallery {
     pub async fn add(&self, panorama: IndexedPanorama<'_>) -> anyhow::Result<AddOutcome> {
         self.ensure_writable()?;
         let config = self.config();
-        let dim = config_dim(&self.snapshot(), panorama.descriptors);
+        let dim = self.snapshot().dim().or_else(|| panorama.descriptors.first().map(Vec::len)).unwrap_or(0);
         ensure!(
             panorama.windows.len() == panorama.descriptors.len(),
             "{} windows but {} descriptors",
@@ -385,11 +385,22 @@ impl Gallery {
         next.segments.insert(segment_id, Arc::new(SealedSegment { id: segment_id, data: segment, ann, owners, files }));
         self.current.store(Arc::new(next));
         drop(_guard);
+        self.remove_unreferenced_images(&purged).await?;
+        Ok(segment_id)
+    }
 
-        for p in &purged {
+    /// Removes the stored images of purged panoramas, unless a remaining panorama (the same image
+    /// ingested again) still uses the file. Under the write lock, so no add can race it.
+    async fn remove_unreferenced_images(&self, purged: &[PanoramaRow]) -> anyhow::Result<()> {
+        if purged.is_empty() {
+            return Ok(());
+        }
+        let _guard = self.write_lock.lock().await;
+        let used: HashSet<String> = self.catalog.panoramas().await?.into_iter().map(|p| p.image_path).collect();
+        for p in purged.iter().filter(|p| !used.contains(&p.image_path)) {
             remove_quietly(&self.dir.join(&p.image_path));
         }
-        Ok(segment_id)
+        Ok(())
     }
 
     /// File names for a new segment that no catalog row or file on disk uses yet.
@@ -419,9 +430,7 @@ impl Gallery {
             let _guard = self.write_lock.lock().await;
             self.catalog.purge_head_tombstones().await?
         };
-        for p in &head_purged {
-            remove_quietly(&self.dir.join(&p.image_path));
-        }
+        self.remove_unreferenced_images(&head_purged).await?;
         report.purged_panoramas += head_purged.len();
         if segments.len() <= 1 && dead_rows == 0 {
             report.segments_after = segments.len();
@@ -443,14 +452,13 @@ impl Gallery {
             let dead: Vec<PanoramaRow> =
                 self.catalog.panoramas().await?.into_iter().filter(|p| p.state == "deleted").collect();
             self.catalog.retire_segments(&retired, &dead.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
-            for p in &dead {
-                remove_quietly(&self.dir.join(&p.image_path));
-            }
             let mut next = (*self.snapshot()).clone();
             for id in &retired {
                 next.segments.remove(id);
             }
             self.current.store(Arc::new(next));
+            drop(_guard);
+            self.remove_unreferenced_images(&dead).await?;
         } else {
             self.write_segment(&snapshot, rows, &retired).await?;
         }
@@ -604,16 +612,6 @@ async fn read_config(catalog: &Catalog) -> anyhow::Result<GalleryConfig> {
         windows: serde_json::from_str(&get("windows").await?).context("gallery window settings")?,
         dtype: serde_json::from_str(&get("dtype").await?).context("gallery dtype")?,
     })
-}
-
-fn config_dim(snapshot: &Snapshot, descriptors: &[Vec<f32>]) -> usize {
-    snapshot
-        .segments()
-        .next()
-        .map(|s| s.data.dim())
-        .or_else(|| snapshot.head().next().map(|h| h.dim))
-        .or_else(|| descriptors.first().map(|d| d.len()))
-        .unwrap_or(0)
 }
 
 fn record_from_row(row: &PanoramaRow, windows: WindowSpan) -> anyhow::Result<PanoramaRecord> {

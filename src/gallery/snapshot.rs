@@ -119,6 +119,11 @@ impl Snapshot {
         self.head.values()
     }
 
+    /// The descriptor length, once anything is stored.
+    pub fn dim(&self) -> Option<usize> {
+        self.segments.values().next().map(|s| s.data.dim()).or_else(|| self.head.values().next().map(|h| h.dim))
+    }
+
     /// Windows of live panoramas, sealed and in the head.
     pub fn live_window_count(&self) -> usize {
         self.panoramas.values().map(|p| p.windows.count() as usize).sum()

@@ -28,6 +28,7 @@ use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IndexOptions {
     /// Encode band windows from one shared CNN feature map (Orhan et al.) instead of one by one.
+    /// Band windows only.
     pub shared_map: bool,
     /// Redraw a progress line on stderr (when it is a terminal).
     pub progress: bool,
@@ -84,8 +85,9 @@ pub async fn index(
 ) -> anyhow::Result<IndexReport> {
     let config = gallery.config();
     config.encoder.ensure_same(encoder.id())?;
-    if options.shared_map && matches!(config.windows.kind, WindowKind::Gnomonic { .. }) {
-        bail!("a shared feature map needs band or strip windows; gnomonic views are rendered one by one");
+    if options.shared_map && config.windows.kind != WindowKind::Band {
+        // Gnomonic views are separate renders; strip windows live on a squashed copy, not the band.
+        bail!("a shared feature map needs band windows");
     }
     let encoding = if options.shared_map { "shared-map" } else { "per-window" };
     gallery.catalog().set_meta_once("window_encoding", encoding).await.context("window encoding")?;
@@ -165,7 +167,6 @@ struct Rendered {
     panorama: image::RgbImage,
     windows: Vec<Window>,
     crops: Vec<image::RgbImage>,
-    config: WindowConfig,
 }
 
 fn fail(source: &SourcePanorama, err: anyhow::Error) -> IndexFailure {
@@ -190,27 +191,14 @@ fn read_and_render(
     } else {
         config.render(&panorama).map_err(|e| fail(source, e))?
     };
-    Ok(Some(Rendered {
-        source: source.clone(),
-        bytes,
-        sha256,
-        width,
-        height,
-        panorama,
-        windows,
-        crops,
-        config: *config,
-    }))
+    Ok(Some(Rendered { source: source.clone(), bytes, sha256, width, height, panorama, windows, crops }))
 }
 
 fn encode(encoder: &Encoder, r: Rendered, options: &IndexOptions) -> Result<Prepared, IndexFailure> {
     let descriptors = if options.shared_map {
         let band_box =
             r.windows.first().map(|w| w.bbox).ok_or_else(|| fail(&r.source, anyhow::anyhow!("no windows")))?;
-        let band = match r.config.kind {
-            WindowKind::Band => crop_wrapped(&r.panorama, 0, band_box.y, r.width, band_box.height),
-            _ => r.panorama.clone(),
-        };
+        let band = crop_wrapped(&r.panorama, 0, band_box.y, r.width, band_box.height);
         let spans: Vec<(u32, u32)> = r.windows.iter().map(|w| (w.bbox.x, w.bbox.width)).collect();
         encoder.encode_band_windows(&band, &spans)
     } else {

@@ -72,6 +72,9 @@ pub fn search(
     snapshot.config().encoder.ensure_same(&query.encoder)?;
     ensure!(params.top_n > 0, "top_n must be at least 1");
     let q = query.values.as_slice();
+    if let Some(dim) = snapshot.dim() {
+        ensure!(q.len() == dim, "query has {} values; the gallery's descriptors have {dim}", q.len());
+    }
     if let Some(p) = params.prior {
         let valid = p.radius_m.is_finite()
             && p.radius_m > 0.0
