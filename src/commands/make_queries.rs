@@ -41,9 +41,13 @@ pub fn run(args: MakeQueriesArgs) -> anyhow::Result<()> {
         .flat_map(|i| (0..args.per_panorama).map(move |k| (i, k)))
         .map(|(i, k)| (i, k, QueryParams::draw(&mut rng)))
         .collect();
-    let rows: Vec<String> = jobs
+    let unmatched = sources.iter().filter(|s| s.meta.external_id.is_none() && s.meta.position.is_none()).count();
+    if unmatched > 0 {
+        tracing::warn!(unmatched, "panoramas without external_id or GPS: their queries will have no ground truth");
+    }
+    let rows: Vec<Vec<String>> = jobs
         .par_chunks(args.per_panorama.max(1))
-        .map(|chunk| -> anyhow::Result<Vec<String>> {
+        .map(|chunk| -> anyhow::Result<Vec<Vec<String>>> {
             let source = &sources[chunk[0].0];
             let pano = preprocess::open_image(&source.path, preprocess::DEFAULT_MAX_PIXELS)?;
             chunk
@@ -52,30 +56,41 @@ pub fn run(args: MakeQueriesArgs) -> anyhow::Result<()> {
                     let name = format!("q{i:05}_{k}.jpg");
                     fs::write(args.out.join(&name), render_query(&pano, q)?)?;
                     let (lat, lon) = source.meta.position.map(|(a, b)| (a.to_string(), b.to_string())).unzip();
-                    Ok(format!(
-                        "{name},{},{},{},{:.3},{:.3},{:.3},{:.3},{},{}",
-                        source.meta.external_id.as_deref().unwrap_or(""),
+                    Ok(vec![
+                        name,
+                        source.meta.external_id.clone().unwrap_or_default(),
                         lat.unwrap_or_default(),
                         lon.unwrap_or_default(),
-                        q.yaw_deg,
-                        q.pitch_deg,
-                        q.roll_deg,
-                        q.hfov_deg,
-                        q.width,
-                        q.height
-                    ))
+                        format!("{:.3}", q.yaw_deg),
+                        format!("{:.3}", q.pitch_deg),
+                        format!("{:.3}", q.roll_deg),
+                        format!("{:.3}", q.hfov_deg),
+                        q.width.to_string(),
+                        q.height.to_string(),
+                    ])
                 })
                 .collect()
         })
         .collect::<anyhow::Result<Vec<_>>>()?
         .concat();
-    let mut csv = String::from("file,external_id,lat,lon,yaw_deg,pitch_deg,roll_deg,hfov_deg,width,height\n");
-    for row in &rows {
-        csv.push_str(row);
-        csv.push('\n');
-    }
     let path = args.out.join("queries.csv");
-    fs::write(&path, csv)?;
+    let mut csv = csv::Writer::from_path(&path)?;
+    csv.write_record([
+        "file",
+        "external_id",
+        "lat",
+        "lon",
+        "yaw_deg",
+        "pitch_deg",
+        "roll_deg",
+        "hfov_deg",
+        "width",
+        "height",
+    ])?;
+    for row in &rows {
+        csv.write_record(row)?;
+    }
+    csv.flush()?;
     eprintln!("wrote {} queries and {}", rows.len(), path.display());
     Ok(())
 }

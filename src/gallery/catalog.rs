@@ -124,10 +124,6 @@ impl Catalog {
         Ok(Self { pool })
     }
 
-    pub async fn close(self) {
-        self.pool.close().await;
-    }
-
     pub async fn meta(&self, key: &str) -> anyhow::Result<Option<String>> {
         let row =
             sqlx::query("SELECT value FROM gallery_meta WHERE key = ?").bind(key).fetch_optional(&self.pool).await?;
@@ -211,13 +207,6 @@ impl Catalog {
         .execute(&self.pool)
         .await?;
         Ok(done.rows_affected() == 1)
-    }
-
-    pub async fn panorama(&self, id: i64) -> anyhow::Result<Option<PanoramaRow>> {
-        Ok(sqlx::query_as(&format!("SELECT {PANORAMA_COLUMNS} FROM panoramas WHERE id = ?"))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?)
     }
 
     /// Every panorama, tombstones included, by id.

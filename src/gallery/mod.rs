@@ -183,10 +183,6 @@ impl Gallery {
         self.seal_threshold = windows.max(1);
     }
 
-    pub fn set_ann_params(&mut self, params: AnnParams) {
-        self.ann_params = params;
-    }
-
     pub fn catalog(&self) -> &Catalog {
         &self.catalog
     }
