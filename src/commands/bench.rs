@@ -25,6 +25,9 @@ pub struct EncoderBenchArgs {
     /// Batch sizes to time.
     #[arg(long, default_values_t = [1usize, 24])]
     batch: Vec<usize>,
+    /// Transformers only: the readout block, 1..=12, or `final`; default the model's default (8).
+    #[arg(long, value_parser = parse_block)]
+    block: Option<Readout>,
     /// Square input side in pixels.
     #[arg(long, default_value_t = 224)]
     size: u32,
@@ -59,6 +62,9 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     println!("{:<20} {:>6} {:>12} {:>10}", "model", "batch", "ms/crop", "GFLOP/s");
     for model in models {
         let mut config = EncoderConfig::default_for(model);
+        if let (Some(Readout(block)), ModelKind::Dinov2S14) = (args.block, model) {
+            config.block = block;
+        }
         config.preprocess.width = args.size;
         config.preprocess.height = args.size;
         let encoder = Encoder::load(config, &Device::Cpu)?;
@@ -77,6 +83,17 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// A transformer readout: `Some(k)` after block k, `None` after the final layer.
+#[derive(Clone, Copy)]
+struct Readout(Option<usize>);
+
+fn parse_block(value: &str) -> Result<Readout, String> {
+    match value {
+        "final" => Ok(Readout(None)),
+        k => k.parse().map(|k| Readout(Some(k))).map_err(|_| format!("expected a block number or `final`, got {k:?}")),
+    }
 }
 
 /// Mean time of one forward pass: one warm-up, then passes until `budget` is spent (at least 3).
