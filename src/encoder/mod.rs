@@ -5,12 +5,14 @@
 //! input size; descriptors of different ids are never compared.
 
 pub mod aggregate;
+mod dense;
 pub mod dinov2;
 pub mod efficientnet_lite0;
 pub mod mobilenetv2;
 pub mod ops;
 pub mod preprocess;
 mod shared_map;
+mod vector;
 
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};

@@ -1,0 +1,181 @@
+//! Linear layers on row-major f32 buffers, with gemm doing the bias and the residual add.
+//!
+//! A candle `Linear` is a matmul, then a broadcast add of the bias, and the residual connection
+//! after it another pass: two extra trips over every activation. Here the output starts as the
+//! bias (or as the residual plus the bias) and gemm accumulates the product into it.
+
+use candle_core::{Result, Tensor, bail};
+use rayon::prelude::*;
+
+/// Rows per parallel task of the element-wise passes: enough to amortise a task.
+pub const ROWS_PER_TASK: usize = 64;
+
+/// `y = x W^T + b` with W stored as torch does, [outputs, inputs].
+pub struct Dense {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    inputs: usize,
+}
+
+impl Dense {
+    /// `weight` [outputs, inputs] and `bias` [outputs], any float dtype (kept as f32).
+    pub fn new(weight: &Tensor, bias: &Tensor) -> Result<Self> {
+        let (outputs, inputs) = weight.dims2()?;
+        if bias.dims1()? != outputs {
+            bail!("bias {:?} does not fit weight {:?}", bias.dims(), weight.dims());
+        }
+        let to_vec = |t: &Tensor| t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>();
+        Ok(Self { weight: to_vec(weight)?, bias: to_vec(bias)?, inputs })
+    }
+
+    pub fn inputs(&self) -> usize {
+        self.inputs
+    }
+
+    pub fn outputs(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// `out = x W^T + b` for the rows of `x` [rows, inputs]; `out` is [rows, outputs].
+    pub fn forward(&self, x: &[f32], out: &mut [f32]) {
+        self.for_rows(out, |row| row.copy_from_slice(&self.bias));
+        self.accumulate(x, out);
+    }
+
+    /// `out += x W^T + b`: a residual connection, added in place.
+    pub fn forward_add(&self, x: &[f32], out: &mut [f32]) {
+        self.for_rows(out, |row| row.iter_mut().zip(&self.bias).for_each(|(o, &b)| *o += b));
+        self.accumulate(x, out);
+    }
+
+    /// Runs `f` on every output row, in parallel blocks of rows.
+    fn for_rows(&self, out: &mut [f32], f: impl Fn(&mut [f32]) + Sync) {
+        let outputs = self.outputs();
+        out.par_chunks_mut(ROWS_PER_TASK * outputs).for_each(|rows| rows.chunks_exact_mut(outputs).for_each(&f));
+    }
+
+    fn accumulate(&self, x: &[f32], out: &mut [f32]) {
+        let (inputs, outputs) = (self.inputs, self.outputs());
+        let rows = x.len() / inputs;
+        assert!(x.len() == rows * inputs && out.len() == rows * outputs, "Dense: buffer sizes do not match");
+        // SAFETY: x is [rows, inputs], weight [outputs, inputs] read as its transpose, out
+        // [rows, outputs]; all row-major and in bounds as just checked.
+        unsafe {
+            matmul(
+                MatrixMut { ptr: out.as_mut_ptr(), row_stride: outputs },
+                Matrix { ptr: x.as_ptr(), row_stride: inputs, col_stride: 1 },
+                Matrix { ptr: self.weight.as_ptr(), row_stride: 1, col_stride: inputs },
+                (rows, outputs, inputs),
+                true,
+                gemm::Parallelism::Rayon(rayon::current_num_threads()),
+            )
+        }
+    }
+}
+
+/// A buffer that parallel tasks write in disjoint parts of, each through its own offset.
+#[derive(Clone, Copy)]
+pub struct SharedMut(pub *mut f32);
+
+// SAFETY: users write disjoint elements of an allocation that outlives the parallel loop.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+
+impl SharedMut {
+    /// A method, so closures capture the `Sync` wrapper rather than the raw pointer field.
+    pub fn at(&self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+/// A read-only strided view: element (i, j) at `ptr + i * row_stride + j * col_stride`.
+#[derive(Clone, Copy)]
+pub struct Matrix {
+    pub ptr: *const f32,
+    pub row_stride: usize,
+    pub col_stride: usize,
+}
+
+/// A writable view with unit column stride.
+#[derive(Clone, Copy)]
+pub struct MatrixMut {
+    pub ptr: *mut f32,
+    pub row_stride: usize,
+}
+
+/// `dst (+)= lhs · rhs` for an [m, k] by [k, n] product; `accumulate` keeps what `dst` held.
+///
+/// # Safety
+/// Every element the shapes and strides address must be in bounds; `dst` must not overlap the
+/// inputs, nor be written by anyone else meanwhile.
+pub unsafe fn matmul(
+    dst: MatrixMut,
+    lhs: Matrix,
+    rhs: Matrix,
+    (m, n, k): (usize, usize, usize),
+    accumulate: bool,
+    parallelism: gemm::Parallelism,
+) {
+    // SAFETY: forwarded from the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.ptr,
+            1,
+            dst.row_stride as isize,
+            accumulate,
+            lhs.ptr,
+            lhs.col_stride as isize,
+            lhs.row_stride as isize,
+            rhs.ptr,
+            rhs.col_stride as isize,
+            rhs.row_stride as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Module};
+
+    use super::*;
+
+    #[test]
+    fn forward_and_residual_match_candle_linear() {
+        let device = Device::Cpu;
+        let (rows, inputs, outputs) = (37, 24, 19);
+        let weight = Tensor::randn(0f32, 1.0, (outputs, inputs), &device).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, outputs, &device).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (rows, inputs), &device).unwrap();
+        let residual = Tensor::randn(0f32, 1.0, (rows, outputs), &device).unwrap();
+        let expected = candle_nn::Linear::new(weight.clone(), Some(bias.clone())).forward(&x).unwrap();
+
+        let dense = Dense::new(&weight, &bias).unwrap();
+        let x = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut out = vec![f32::NAN; rows * outputs];
+        dense.forward(&x, &mut out);
+        let mut summed = residual.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        dense.forward_add(&x, &mut summed);
+
+        let expected_sum = (&expected + &residual).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let expected = expected.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (got, want) in out.iter().zip(&expected).chain(summed.iter().zip(&expected_sum)) {
+            assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn mismatched_bias_is_an_error() {
+        let weight = Tensor::zeros((4, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let bias = Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap();
+        assert!(Dense::new(&weight, &bias).is_err());
+    }
+}
