@@ -63,7 +63,8 @@ fn lane_max(values: &[f32]) -> f32 {
     let tail = chunks.remainder().iter().copied().fold(f32::NEG_INFINITY, f32::max);
     for chunk in chunks {
         for (lane, &v) in lanes.iter_mut().zip(chunk) {
-            *lane = lane.max(v);
+            // Not `f32::max`, whose NaN handling costs a compare and a blend per vector.
+            *lane = if v > *lane { v } else { *lane };
         }
     }
     lanes.into_iter().fold(tail, f32::max)
@@ -135,7 +136,10 @@ pub fn exp(x: f32) -> f32 {
         p = p * r + c;
     }
     let y = p * r * r + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n from its biased exponent n + 127 in 1..=254. Adding 2^23 puts that integer in the low
+    // mantissa bits; unlike `as i32`, which LLVM does lane by lane, this stays in vector registers.
+    let biased = (n + (127.0 + 8_388_608.0)).to_bits() & 0x7f_ffff;
+    y * f32::from_bits(biased << 23)
 }
 
 #[cfg(test)]
