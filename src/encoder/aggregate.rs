@@ -1,12 +1,13 @@
 //! Aggregators: from backbone features to one L2-normalised descriptor per image.
 
 use anyhow::bail;
-use candle_core::{D, Tensor};
+use candle_core::{D, DType, Tensor};
+use rayon::prelude::*;
 
 use super::Features;
 
 /// Clamp floor before GeM's power, so negative activations (ViT tokens) cannot produce NaN.
-const GEM_EPS: f64 = 1e-6;
+const GEM_EPS: f32 = 1e-6;
 
 /// How a backbone's features become a global descriptor.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -72,12 +73,12 @@ impl Aggregator {
     pub fn apply(&self, features: &Features) -> anyhow::Result<Tensor> {
         let pooled = match (self, features) {
             (Self::Mean, Features::Map(map)) => map.flatten_from(2)?.mean(D::Minus1)?,
-            (Self::Gem { p }, Features::Map(map)) => gem(&map.flatten_from(2)?, *p, D::Minus1)?,
+            (Self::Gem { p }, Features::Map(map)) => gem(&map.flatten_from(2)?, *p, Axis::Last)?,
             (Self::Mean, Features::Tokens { patches, .. }) => patches.mean(1)?,
-            (Self::Gem { p }, Features::Tokens { patches, .. }) => gem(patches, *p, 1)?,
+            (Self::Gem { p }, Features::Tokens { patches, .. }) => gem(patches, *p, Axis::Middle)?,
             (Self::Cls, Features::Tokens { cls, .. }) => cls.clone(),
             (Self::ClsGem { p }, Features::Tokens { cls, patches, .. }) => {
-                Tensor::cat(&[l2_normalise(cls)?, l2_normalise(&gem(patches, *p, 1)?)?], 1)?
+                Tensor::cat(&[l2_normalise(cls)?, l2_normalise(&gem(patches, *p, Axis::Middle)?)?], 1)?
             }
             (Self::Cls | Self::ClsGem { .. }, Features::Map(_)) => {
                 bail!("aggregator {} needs a class token; CNN backbones have none", self.id())
@@ -87,10 +88,51 @@ impl Aggregator {
     }
 }
 
-/// GeM over dimension `dim`: (mean(max(x, eps)^p))^(1/p).
-fn gem<Dim: candle_core::shape::Dim>(x: &Tensor, p: f32, dim: Dim) -> candle_core::Result<Tensor> {
-    let p = f64::from(p);
-    x.clamp(GEM_EPS, f64::INFINITY)?.powf(p)?.mean(dim)?.powf(1.0 / p)
+/// Which axis of a [B, X, Y] tensor GeM averages over.
+#[derive(Clone, Copy)]
+enum Axis {
+    /// Patch tokens [B, positions, channels].
+    Middle,
+    /// Flattened feature maps [B, channels, positions].
+    Last,
+}
+
+/// GeM, (mean(max(x, eps)^p))^(1/p), over `axis` of a [B, X, Y] tensor, pooled on the CPU in one
+/// pass. candle's chain of clamp, powf, strided mean and powf made four passes, the powf scalar:
+/// about 1 ms per 224-px ViT crop, a fortieth of the backbone.
+fn gem(x: &Tensor, p: f32, axis: Axis) -> candle_core::Result<Tensor> {
+    let (batch, rows, cols) = x.dims3()?;
+    let values = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let (positions, channels) = match axis {
+        Axis::Middle => (rows, cols),
+        Axis::Last => (cols, rows),
+    };
+    // Integer exponents (the default 3) by multiplication, which vectorises; others by powf.
+    let integer = (p.fract() == 0.0 && (1.0..=8.0).contains(&p)).then_some(p as u32);
+    let power = |v: f32| {
+        let v = v.max(GEM_EPS);
+        match integer {
+            Some(n) => (1..n).fold(v, |acc, _| acc * v),
+            None => v.powf(p),
+        }
+    };
+    let mut pooled = vec![0f32; batch * channels];
+    pooled.par_chunks_mut(channels).zip(values.par_chunks(rows * cols)).for_each(|(sums, image)| {
+        match axis {
+            Axis::Middle => {
+                for token in image.chunks_exact(channels) {
+                    sums.iter_mut().zip(token).for_each(|(s, &v)| *s += power(v));
+                }
+            }
+            Axis::Last => {
+                for (s, channel) in sums.iter_mut().zip(image.chunks_exact(positions)) {
+                    *s = channel.iter().map(|&v| power(v)).sum();
+                }
+            }
+        }
+        sums.iter_mut().for_each(|s| *s = (*s / positions as f32).powf(1.0 / p));
+    });
+    Tensor::from_vec(pooled, (batch, channels), x.device())
 }
 
 /// Divides each row of a [B, D] tensor by its L2 norm.
@@ -123,6 +165,20 @@ mod tests {
         let n = (4. + g1 * g1).sqrt();
         let got = rows(&gem);
         assert!((got[0][0] - 2. / n).abs() < 1e-5 && (got[0][1] - g1 / n).abs() < 1e-5, "{got:?}");
+    }
+
+    #[test]
+    fn gem_matches_its_formula_on_both_axes_and_any_exponent() {
+        let x = Tensor::randn(0f32, 1.0, (3, 5, 7), &Device::Cpu).unwrap();
+        for p in [1.0, 3.0, 2.5] {
+            for (axis, dim) in [(Axis::Middle, 1), (Axis::Last, 2)] {
+                let expected = x.clamp(1e-6, f64::INFINITY).unwrap().powf(p as f64).unwrap().mean(dim).unwrap();
+                let expected = expected.powf(1.0 / p as f64).unwrap();
+                let diff = (gem(&x, p, axis).unwrap() - expected).unwrap().abs().unwrap();
+                let worst: f32 = diff.flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+                assert!(worst < 1e-5, "p {p}, dim {dim}: max error {worst}");
+            }
+        }
     }
 
     #[test]

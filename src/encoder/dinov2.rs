@@ -9,7 +9,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use candle_core::{DType, IndexOp, Result, Tensor, bail};
+use candle_core::{CpuStorage, DType, IndexOp, Result, Storage, Tensor, bail};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
@@ -241,9 +241,16 @@ impl Dinov2 {
         let grid = (height / PATCH_SIZE, width / PATCH_SIZE);
         let tokens = 1 + grid.0 * grid.1;
 
-        let pixels = flat(x.clone())?;
+        // Read in place: a copy of the batch would cost a few ms at batch 24.
+        let x = x.to_dtype(DType::F32)?.contiguous()?;
+        let (storage, layout) = x.storage_and_layout();
+        let pixels = match (&*storage, layout.contiguous_offsets()) {
+            (Storage::Cpu(CpuStorage::F32(data)), Some((start, end))) => &data[start..end],
+            _ => bail!("DINOv2 runs on the CPU, got a batch on {:?}", x.device()),
+        };
         let mut hidden = vec![0f32; batch * tokens * EMBED_DIM];
-        self.embed(&pixels, (height, width), grid, &mut hidden)?;
+        self.embed(pixels, (height, width), grid, &mut hidden)?;
+        drop(storage);
         let mut scratch = Scratch::new(batch * tokens);
         for block in &self.blocks[..depth] {
             block.forward(&mut hidden, tokens, &mut scratch);
