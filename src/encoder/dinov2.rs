@@ -182,6 +182,9 @@ fn attention(qkv: &[f32], out: &mut [f32], tokens: usize) {
     );
 }
 
+/// Patch position embeddings for one grid, [rows*cols*384], shared by the forward passes.
+type Positions = Arc<Vec<f32>>;
+
 /// DINOv2 ViT-S/14 without register tokens: 384 wide, 12 blocks of 6 heads.
 pub struct Dinov2 {
     /// The 14x14/14 patch convolution as a matmul over unrolled patches, [384, 3*14*14].
@@ -191,7 +194,7 @@ pub struct Dinov2 {
     /// The patch position embeddings of the 37x37 grid, [1, 37*37, 384].
     patch_positions: Tensor,
     /// Patch position embeddings by grid (rows, cols), [rows*cols*384].
-    resized_positions: Mutex<HashMap<(usize, usize), Arc<Vec<f32>>>>,
+    resized_positions: Mutex<HashMap<(usize, usize), Positions>>,
     blocks: Vec<Block>,
     norm: Norm,
     readout_block: Option<usize>,
@@ -305,7 +308,7 @@ impl Dinov2 {
 
     /// The patch position embeddings for a `grid`, [rows*cols*384]: the 37x37 grid resized like
     /// Hugging Face's `interpolate_pos_encoding` (bicubic, `size=`, align_corners false).
-    fn patch_position_embeddings(&self, grid: (usize, usize)) -> Result<Arc<Vec<f32>>> {
+    fn patch_position_embeddings(&self, grid: (usize, usize)) -> Result<Positions> {
         // A poisoned lock still holds only complete entries, so keep using it.
         let cache = || self.resized_positions.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(positions) = cache().get(&grid) {
