@@ -7,7 +7,7 @@
 use candle_core::{Result, Tensor, bail};
 use candle_nn::VarBuilder;
 
-use super::ops::{Activation, ConvBnAct, ConvSpec, Padding, PaddingMode};
+use super::ops::{Activation, ConvBnAct, ConvSpec, InvertedResidual, InvertedResidualNet, Padding, PaddingMode};
 use super::{Backbone, Features};
 
 /// Channels of the feature map [`MobileNetV2::forward`] returns.
@@ -23,52 +23,34 @@ const STAGES: [(usize, usize, usize, usize); 7] =
 /// Torch pads 3x3 convolutions by one pixel on every side.
 const PAD_3X3: PaddingMode = PaddingMode::Fixed(Padding { top: 1, bottom: 1, left: 1, right: 1 });
 
-/// Expand (1x1) to a wider hidden width, filter depthwise (3x3), project (1x1, linear) back down.
-struct InvertedResidual {
-    expand: Option<ConvBnAct>,
-    depthwise: ConvBnAct,
-    project: ConvBnAct,
-    /// Adds the input back, where stride 1 and equal widths allow it.
-    residual: bool,
-}
-
-impl InvertedResidual {
-    fn load(vb: VarBuilder, in_channels: usize, out_channels: usize, stride: usize, expansion: usize) -> Result<Self> {
-        let hidden = in_channels * expansion;
-        let conv = vb.pp("conv");
-        // The layers sit in an nn.Sequential with a ReLU6 after each BatchNorm but the last: conv
-        // and BN at 0/1, 3/4 and 6/7, where an expansion of 1 leaves out the expanding pair.
-        let layer = |index: usize, spec, activation| {
-            ConvBnAct::load(conv.pp(index), conv.pp(index + 1), spec, BN_EPS, activation)
-        };
-        let (expand, depthwise_index) = if expansion == 1 {
-            (None, 0)
-        } else {
-            (Some(layer(0, ConvSpec::pointwise(in_channels, hidden), Activation::Relu6)?), 3)
-        };
-        Ok(Self {
-            expand,
-            depthwise: layer(depthwise_index, ConvSpec::depthwise(hidden, 3, stride, PAD_3X3), Activation::Relu6)?,
-            project: layer(depthwise_index + 3, ConvSpec::pointwise(hidden, out_channels), Activation::Identity)?,
-            residual: stride == 1 && in_channels == out_channels,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let hidden = match &self.expand {
-            Some(expand) => expand.forward(x)?,
-            None => x.clone(),
-        };
-        let out = self.project.forward(&self.depthwise.forward(&hidden)?)?;
-        if self.residual { x + out } else { Ok(out) }
-    }
+/// Expand (1x1) to a wider hidden width, filter depthwise (3x3), project (1x1, linear) back down,
+/// and add the input back where stride 1 and equal widths allow it.
+fn load_block(
+    vb: VarBuilder,
+    in_channels: usize,
+    out_channels: usize,
+    stride: usize,
+    expansion: usize,
+) -> Result<InvertedResidual> {
+    let hidden = in_channels * expansion;
+    let conv = vb.pp("conv");
+    // The layers sit in an nn.Sequential with a ReLU6 after each BatchNorm but the last: conv
+    // and BN at 0/1, 3/4 and 6/7, where an expansion of 1 leaves out the expanding pair.
+    let layer =
+        |index: usize, spec, activation| ConvBnAct::load(conv.pp(index), conv.pp(index + 1), spec, BN_EPS, activation);
+    let (expand, depthwise_index) = if expansion == 1 {
+        (None, 0)
+    } else {
+        (Some(layer(0, ConvSpec::pointwise(in_channels, hidden), Activation::Relu6)?), 3)
+    };
+    let depthwise = layer(depthwise_index, ConvSpec::depthwise(hidden, 3, stride, PAD_3X3), Activation::Relu6)?;
+    let project = layer(depthwise_index + 3, ConvSpec::pointwise(hidden, out_channels), Activation::Identity)?;
+    InvertedResidual::new(expand.as_ref(), &depthwise, &project, stride == 1 && in_channels == out_channels)
 }
 
 /// MobileNetV2 without its classifier: stem, 17 inverted residual blocks, 1x1 conv to 1280.
 pub struct MobileNetV2 {
-    stem: ConvBnAct,
-    blocks: Vec<InvertedResidual>,
-    head: ConvBnAct,
+    net: InvertedResidualNet,
 }
 
 impl MobileNetV2 {
@@ -82,14 +64,14 @@ impl MobileNetV2 {
             for repeat in 0..repeats {
                 let stride = if repeat == 0 { first_stride } else { 1 };
                 let block_vb = features.pp(blocks.len() + 1);
-                blocks.push(InvertedResidual::load(block_vb, in_channels, out_channels, stride, expansion)?);
+                blocks.push(load_block(block_vb, in_channels, out_channels, stride, expansion)?);
                 in_channels = out_channels;
             }
         }
         let head_vb = features.pp(blocks.len() + 1);
         let head_spec = ConvSpec::pointwise(in_channels, FEATURE_CHANNELS);
         let head = ConvBnAct::load(head_vb.pp(0), head_vb.pp(1), head_spec, BN_EPS, Activation::Relu6)?;
-        Ok(Self { stem, blocks, head })
+        Ok(Self { net: InvertedResidualNet::new(&stem, blocks, &head)? })
     }
 
     /// ImageNet-normalised RGB [B, 3, H, W] to the feature map [B, 1280, H/32, W/32].
@@ -98,11 +80,7 @@ impl MobileNetV2 {
         if channels != 3 {
             bail!("MobileNetV2 takes RGB input [B, 3, H, W], got {:?}", x.dims());
         }
-        let mut x = self.stem.forward(x)?;
-        for block in &self.blocks {
-            x = block.forward(&x)?;
-        }
-        self.head.forward(&x)
+        self.net.forward(x)
     }
 }
 

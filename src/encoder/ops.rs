@@ -10,6 +10,16 @@ use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, b
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
+mod depthwise;
+mod inverted_residual;
+mod network;
+mod pointwise;
+mod scratch;
+mod unrolled;
+
+pub use inverted_residual::InvertedResidual;
+pub use network::InvertedResidualNet;
+
 /// The nonlinearity fused into a convolution's output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
