@@ -8,7 +8,7 @@
 use candle_core::{Module, Result, Tensor, bail};
 use candle_nn::{Linear, VarBuilder};
 
-use super::ops::{Activation, ConvBnAct, ConvSpec, PaddingMode};
+use super::ops::{Activation, ConvBnAct, ConvSpec, InvertedResidual, InvertedResidualNet, PaddingMode};
 use super::{Backbone, Features};
 
 /// Channels of the feature map [`EfficientNetLite0::forward_features`] returns.
@@ -31,56 +31,33 @@ const STAGES: [(usize, usize, usize, usize, usize); 7] = [
 ];
 
 /// The mobile inverted bottleneck, here without squeeze-excite: expand (1x1), depthwise (k x k),
-/// project (1x1, linear).
-struct MbConv {
-    expand: Option<ConvBnAct>,
-    depthwise: ConvBnAct,
-    project: ConvBnAct,
-    /// Adds the input back, where stride 1 and equal widths allow it (drop-connect is training only).
-    skip: bool,
-}
-
-impl MbConv {
-    fn load(
-        vb: VarBuilder,
-        in_channels: usize,
-        out_channels: usize,
-        kernel: usize,
-        stride: usize,
-        expansion: usize,
-    ) -> Result<Self> {
-        let hidden = in_channels * expansion;
-        let layer =
-            |conv: &str, bn: &str, spec, activation| ConvBnAct::load(vb.pp(conv), vb.pp(bn), spec, BN_EPS, activation);
-        let expand = if expansion == 1 {
-            None
-        } else {
-            Some(layer("_expand_conv", "_bn0", ConvSpec::pointwise(in_channels, hidden), Activation::Relu6)?)
-        };
-        let depthwise_spec = ConvSpec::depthwise(hidden, kernel, stride, PaddingMode::TfSame);
-        Ok(Self {
-            expand,
-            depthwise: layer("_depthwise_conv", "_bn1", depthwise_spec, Activation::Relu6)?,
-            project: layer("_project_conv", "_bn2", ConvSpec::pointwise(hidden, out_channels), Activation::Identity)?,
-            skip: stride == 1 && in_channels == out_channels,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let hidden = match &self.expand {
-            Some(expand) => expand.forward(x)?,
-            None => x.clone(),
-        };
-        let out = self.project.forward(&self.depthwise.forward(&hidden)?)?;
-        if self.skip { x + out } else { Ok(out) }
-    }
+/// project (1x1, linear), and the input added back where stride 1 and equal widths allow it
+/// (drop-connect is training only).
+fn load_block(
+    vb: VarBuilder,
+    in_channels: usize,
+    out_channels: usize,
+    kernel: usize,
+    stride: usize,
+    expansion: usize,
+) -> Result<InvertedResidual> {
+    let hidden = in_channels * expansion;
+    let layer =
+        |conv: &str, bn: &str, spec, activation| ConvBnAct::load(vb.pp(conv), vb.pp(bn), spec, BN_EPS, activation);
+    let expand = if expansion == 1 {
+        None
+    } else {
+        Some(layer("_expand_conv", "_bn0", ConvSpec::pointwise(in_channels, hidden), Activation::Relu6)?)
+    };
+    let depthwise_spec = ConvSpec::depthwise(hidden, kernel, stride, PaddingMode::TfSame);
+    let depthwise = layer("_depthwise_conv", "_bn1", depthwise_spec, Activation::Relu6)?;
+    let project = layer("_project_conv", "_bn2", ConvSpec::pointwise(hidden, out_channels), Activation::Identity)?;
+    InvertedResidual::new(expand.as_ref(), &depthwise, &project, stride == 1 && in_channels == out_channels)
 }
 
 /// EfficientNet-Lite0: stem, 16 MBConv blocks, 1x1 head conv to 1280, and the ImageNet classifier.
 pub struct EfficientNetLite0 {
-    stem: ConvBnAct,
-    blocks: Vec<MbConv>,
-    head: ConvBnAct,
+    net: InvertedResidualNet,
     classifier: Linear,
 }
 
@@ -94,14 +71,14 @@ impl EfficientNetLite0 {
             for repeat in 0..repeats {
                 let stride = if repeat == 0 { first_stride } else { 1 };
                 let block_vb = vb.pp("_blocks").pp(blocks.len());
-                blocks.push(MbConv::load(block_vb, in_channels, out_channels, kernel, stride, expansion)?);
+                blocks.push(load_block(block_vb, in_channels, out_channels, kernel, stride, expansion)?);
                 in_channels = out_channels;
             }
         }
         let head_spec = ConvSpec::pointwise(in_channels, FEATURE_CHANNELS);
         let head = ConvBnAct::load(vb.pp("_conv_head"), vb.pp("_bn1"), head_spec, BN_EPS, Activation::Relu6)?;
         let classifier = candle_nn::linear(FEATURE_CHANNELS, CLASSES, vb.pp("_fc"))?;
-        Ok(Self { stem, blocks, head, classifier })
+        Ok(Self { net: InvertedResidualNet::new(&stem, blocks, &head)?, classifier })
     }
 
     /// ImageNet-normalised RGB [B, 3, H, W] to the feature map [B, 1280, H/32, W/32].
@@ -110,11 +87,7 @@ impl EfficientNetLite0 {
         if channels != 3 {
             bail!("EfficientNet-Lite0 takes RGB input [B, 3, H, W], got {:?}", x.dims());
         }
-        let mut x = self.stem.forward(x)?;
-        for block in &self.blocks {
-            x = block.forward(&x)?;
-        }
-        self.head.forward(&x)
+        self.net.forward(x)
     }
 
     /// ImageNet logits [B, 1000]: the feature map, global average pooled, through the classifier.
