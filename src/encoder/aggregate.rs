@@ -1,7 +1,7 @@
 //! Aggregators: from backbone features to one L2-normalised descriptor per image.
 
 use anyhow::bail;
-use candle_core::{D, DType, Tensor};
+use candle_core::{D, Tensor};
 use rayon::prelude::*;
 
 use super::Features;
@@ -102,7 +102,7 @@ enum Axis {
 /// about 1 ms per 224-px ViT crop, a fortieth of the backbone.
 fn gem(x: &Tensor, p: f32, axis: Axis) -> candle_core::Result<Tensor> {
     let (batch, rows, cols) = x.dims3()?;
-    let values = x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let values = super::dense::flat(x)?;
     let (positions, channels) = match axis {
         Axis::Middle => (rows, cols),
         Axis::Last => (cols, rows),

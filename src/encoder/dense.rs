@@ -10,6 +10,11 @@ use rayon::prelude::*;
 /// Rows per parallel task of the element-wise passes: enough to amortise a task.
 pub const ROWS_PER_TASK: usize = 64;
 
+/// A tensor's elements as a flat, row-major f32 vector.
+pub(super) fn flat(t: &Tensor) -> Result<Vec<f32>> {
+    t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()
+}
+
 /// `y = x W^T + b` for a torch-style weight W [outputs, inputs].
 pub struct Dense {
     /// W^T, [inputs, outputs] row-major: gemm ran up to 20 % faster on that layout than on W's
@@ -26,8 +31,7 @@ impl Dense {
         if bias.dims1()? != outputs {
             bail!("bias {:?} does not fit weight {:?}", bias.dims(), weight.dims());
         }
-        let to_vec = |t: &Tensor| t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>();
-        Ok(Self { weight_t: to_vec(&weight.t()?.contiguous()?)?, bias: to_vec(bias)?, inputs })
+        Ok(Self { weight_t: flat(&weight.t()?)?, bias: flat(bias)?, inputs })
     }
 
     pub fn inputs(&self) -> usize {

@@ -13,7 +13,7 @@ use candle_core::{CpuStorage, DType, IndexOp, Result, Storage, Tensor, bail};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::dense::{Dense, Matrix, MatrixMut, ROWS_PER_TASK, SharedMut, matmul};
+use super::dense::{Dense, Matrix, MatrixMut, ROWS_PER_TASK, SharedMut, flat, matmul};
 use super::{Backbone, Features, vector};
 
 /// Side of a square patch, in pixels; input sides must be multiples of it.
@@ -32,11 +32,6 @@ const POS_GRID: usize = 37;
 /// The cubic convolution coefficient of PyTorch's (and ONNX Resize's) bicubic mode.
 const CUBIC_A: f64 = -0.75;
 
-/// Reads a tensor as a flat f32 vector.
-fn flat(t: Tensor) -> Result<Vec<f32>> {
-    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1()
-}
-
 /// LayerNorm over the 384 features of every token.
 struct Norm {
     weight: Vec<f32>,
@@ -45,7 +40,7 @@ struct Norm {
 
 impl Norm {
     fn load(vb: VarBuilder) -> Result<Self> {
-        Ok(Self { weight: flat(vb.get(EMBED_DIM, "weight")?)?, bias: flat(vb.get(EMBED_DIM, "bias")?)? })
+        Ok(Self { weight: flat(&vb.get(EMBED_DIM, "weight")?)?, bias: flat(&vb.get(EMBED_DIM, "bias")?)? })
     }
 
     /// Normalises each token of `x` [tokens, 384] into `out`.
@@ -211,7 +206,7 @@ impl Dinov2 {
         let patch_embed = Dense::new(&patch_weight.flatten_from(1)?, &projection.get(EMBED_DIM, "bias")?)?;
         let cls_token = embeddings.get((1, 1, EMBED_DIM), "cls_token")?;
         let positions = embeddings.get((1, 1 + POS_GRID * POS_GRID, EMBED_DIM), "position_embeddings")?;
-        let cls_embedding = flat((cls_token + positions.narrow(1, 0, 1)?)?)?;
+        let cls_embedding = flat(&(cls_token + positions.narrow(1, 0, 1)?)?)?;
         let patch_positions = positions.narrow(1, 1, POS_GRID * POS_GRID)?.contiguous()?;
         let blocks = (0..DEPTH).map(|i| Block::load(vb.pp(format!("encoder.layer.{i}")))).collect::<Result<_>>()?;
         Ok(Self {
@@ -328,7 +323,7 @@ impl Dinov2 {
                 .reshape((rows, POS_GRID, EMBED_DIM))?;
             col_weights.broadcast_left(rows)?.contiguous()?.matmul(&by_rows)?
         };
-        let positions = Arc::new(flat(positions)?);
+        let positions = Arc::new(flat(&positions)?);
         cache().insert(grid, positions.clone());
         Ok(positions)
     }
