@@ -258,6 +258,7 @@ paths:
               schema: {$ref: "#/components/schemas/Job"}
         "500": {$ref: "#/components/responses/Internal"}
         "503": {$ref: "#/components/responses/Unavailable"}
+        "507": {$ref: "#/components/responses/InsufficientStorage"}
   /v1/admin/panoramas/{id}:
     delete:
       summary: Delete a panorama (admin).
@@ -374,6 +375,14 @@ components:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: overloaded, message: the server is busy encoding other photos; retry shortly}}
+    InsufficientStorage:
+      description: "The server's disk is full (insufficient_storage). Nothing was stored; retry after the Retry-After seconds."
+      headers:
+        Retry-After: {schema: {type: integer}}
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+          example: {error: {code: insufficient_storage, message: "the server's disk is full; nothing was stored, retry later"}}
   schemas:
     Error:
       type: object

@@ -38,17 +38,49 @@ pub fn part_path(dest: &Path) -> PathBuf {
 pub fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
     fs::rename(part, dest).with_context(|| format!("renaming {} to {}", part.display(), dest.display()))?;
     if let Some(dir) = dest.parent() {
-        sync_dir(dir);
+        sync_dir(dir)?;
     }
     Ok(())
 }
 
-/// Makes renames and creations inside `dir` durable (best effort: not every filesystem can).
-pub fn sync_dir(dir: &Path) {
-    File::open(dir).and_then(|d| d.sync_all()).ok();
+/// Makes renames and creations inside `dir` durable. A filesystem that cannot sync a directory at
+/// all (EINVAL, as some network and FUSE filesystems answer) is accepted; any other failure (EIO,
+/// ENOSPC) means the rename may not survive a crash, and is an error.
+pub fn sync_dir(dir: &Path) -> anyhow::Result<()> {
+    let result = File::open(dir).and_then(|d| d.sync_all());
+    match result {
+        Err(err) if err.kind() != std::io::ErrorKind::InvalidInput => {
+            Err(err).with_context(|| format!("syncing directory {}", dir.display()))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Whether `path` is a leftover of an interrupted [`write_atomic`] (or any `.part` write).
 pub fn is_part(path: &Path) -> bool {
     path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with(".part"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_directory_that_cannot_be_opened_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(sync_dir(dir.path()).is_ok());
+        let err = sync_dir(&dir.path().join("missing")).unwrap_err();
+        assert!(format!("{err:#}").contains("syncing directory"), "{err:#}");
+    }
+
+    #[test]
+    fn a_failed_write_leaves_no_part_file_and_no_destination() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("file");
+        let err = write_atomic(&dest, |_| anyhow::bail!("disk full")).unwrap_err();
+        assert_eq!(err.to_string(), "disk full");
+        assert!(!dest.exists() && !part_path(&dest).exists());
+        write_atomic(&dest, |f| Ok(f.write_all(b"ok")?)).unwrap();
+        assert_eq!(fs::read(&dest).unwrap(), b"ok");
+    }
 }

@@ -141,7 +141,7 @@ pub async fn ingest(
         .await
         .map_err(|e| match e {
             EnqueueError::ExternalIdTaken(..) => ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string()),
-            EnqueueError::Other(e) => ApiError::internal(&e),
+            EnqueueError::Other(e) => ApiError::from(e),
         })?;
     service.ingest_wakeup.notify_one();
     if !wait || job.state != JobState::Queued {

@@ -12,7 +12,7 @@ pub struct ApiError {
     pub code: &'static str,
     /// For people; may change.
     pub message: String,
-    /// Seconds, for 503 and 429.
+    /// Seconds, for 503, 507 and 429.
     pub retry_after: Option<u64>,
 }
 
@@ -44,6 +44,18 @@ impl ApiError {
         Self { retry_after: Some(retry_after), ..Self::new(StatusCode::SERVICE_UNAVAILABLE, "overloaded", message) }
     }
 
+    /// The disk is full: nothing was stored, and the same request may succeed later.
+    pub fn insufficient_storage(retry_after: u64) -> Self {
+        Self {
+            retry_after: Some(retry_after),
+            ..Self::new(
+                StatusCode::INSUFFICIENT_STORAGE,
+                "insufficient_storage",
+                "the server's disk is full; nothing was stored, retry later",
+            )
+        }
+    }
+
     /// Logs the cause and tells the client only that it was our fault.
     pub fn internal(err: &anyhow::Error) -> Self {
         tracing::error!(error = %format!("{err:#}"), "internal error");
@@ -53,9 +65,16 @@ impl ApiError {
 
 impl From<anyhow::Error> for ApiError {
     fn from(err: anyhow::Error) -> Self {
+        if crate::gallery::is_disk_full(&err) {
+            tracing::warn!(error = %format!("{err:#}"), "disk full");
+            return Self::insufficient_storage(DISK_FULL_RETRY_S);
+        }
         Self::internal(&err)
     }
 }
+
+/// What a client is told to wait after a full disk: space usually comes back by an operator's hand.
+const DISK_FULL_RETRY_S: u64 = 30;
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {

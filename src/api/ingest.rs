@@ -3,18 +3,28 @@
 //! It reads each job's stored image, decodes, renders and encodes its windows on a blocking thread,
 //! and adds the panorama under the id the job reserved. A job cancelled (deleted) while it was being
 //! indexed is deleted again right after. Failures are recorded on the job; they never stop the
-//! worker. On shutdown it finishes the current job; the rest stay queued for the next start.
+//! worker. A full disk is not a failure of the job: it stays queued, and the worker waits (with a
+//! growing pause, never a busy loop) until a write succeeds again. On shutdown it finishes the
+//! current job; the rest stay queued for the next start.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context;
 
 use super::Service;
 use crate::encoder::preprocess;
-use crate::gallery::{AddOutcome, IndexedPanorama, IngestJob};
+use crate::gallery::{AddOutcome, IndexedPanorama, IngestJob, is_disk_full};
 use crate::indexer;
 
-pub async fn run_worker(service: Arc<Service>, max_pixels: u64, stop: tokio::sync::watch::Receiver<bool>) {
+/// The first pause after a full disk; it doubles up to [`MAX_FULL_DISK_PAUSE`].
+const FULL_DISK_PAUSE: Duration = Duration::from_millis(250);
+/// Short, so indexing resumes within seconds of space coming back.
+const MAX_FULL_DISK_PAUSE: Duration = Duration::from_secs(4);
+
+pub async fn run_worker(service: Arc<Service>, max_pixels: u64, mut stop: tokio::sync::watch::Receiver<bool>) {
+    let mut pause = FULL_DISK_PAUSE;
+    let mut retained = None;
     loop {
         if *stop.borrow() {
             return;
@@ -23,7 +33,7 @@ pub async fn run_worker(service: Arc<Service>, max_pixels: u64, stop: tokio::syn
             Ok(jobs) => jobs,
             Err(err) => {
                 tracing::error!(error = %format!("{err:#}"), "reading the ingest queue");
-                tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                tokio::time::sleep(Duration::from_secs(1)).await;
                 continue;
             }
         };
@@ -36,27 +46,120 @@ pub async fn run_worker(service: Arc<Service>, max_pixels: u64, stop: tokio::syn
                 return;
             }
             let id = job.id;
-            let outcome = index_job(&service, job, max_pixels).await;
-            if let Err(err) = &outcome {
-                tracing::warn!(job = id, error = %format!("{err:#}"), "ingest failed");
+            match index_job(&service, job, max_pixels, &mut retained).await {
+                Ok(()) => pause = FULL_DISK_PAUSE,
+                Err(JobError::DiskFull(err)) => {
+                    tracing::warn!(job = id, error = %format!("{err:#}"), pause_ms = pause.as_millis() as u64,
+                        "disk full; the job stays queued");
+                    tokio::select! {
+                        _ = tokio::time::sleep(pause) => {}
+                        _ = stop.changed() => {}
+                    }
+                    pause = (pause * 2).min(MAX_FULL_DISK_PAUSE);
+                    // Re-read the queue: the job may have been cancelled meanwhile.
+                    break;
+                }
+                Err(JobError::Failed(err)) => {
+                    pause = FULL_DISK_PAUSE;
+                    tracing::warn!(job = id, error = %format!("{err:#}"), "ingest failed");
+                }
             }
             let _ = service.job_finished.send(id);
         }
     }
 }
 
-async fn index_job(service: &Service, job: IngestJob, max_pixels: u64) -> anyhow::Result<()> {
-    let result = encode_and_add(service, &job, max_pixels).await;
-    let finished =
-        service.gallery.finish_job(job.id, result.as_ref().map(|_| ()).map_err(|e| format!("{e:#}"))).await?;
-    if !finished && result.is_ok() {
+/// How indexing a job went wrong.
+enum JobError {
+    /// Nothing was recorded; the job stays queued and is retried.
+    DiskFull(anyhow::Error),
+    /// Recorded on the job (or, if recording failed too, the job stays queued).
+    Failed(anyhow::Error),
+}
+
+impl From<anyhow::Error> for JobError {
+    fn from(err: anyhow::Error) -> Self {
+        if is_disk_full(&err) { Self::DiskFull(err) } else { Self::Failed(err) }
+    }
+}
+
+async fn index_job(
+    service: &Service,
+    job: IngestJob,
+    max_pixels: u64,
+    retained: &mut Option<EncodedJob>,
+) -> Result<(), JobError> {
+    let result = add_job(service, &job, max_pixels, retained).await;
+    if let Err(err) = result {
+        if is_disk_full(&err) {
+            return Err(JobError::DiskFull(err));
+        }
+        service.gallery.finish_job(job.id, Err(format!("{err:#}"))).await?;
+        return Err(JobError::Failed(err));
+    }
+    // A retry after a crash or a full disk finds the panorama already added under its id, so a
+    // failure to record `done` here is healed by the next attempt.
+    if !service.gallery.finish_job(job.id, Ok(())).await? {
         // Cancelled while it was being indexed: the delete wins.
         service.gallery.delete(job.panorama_id).await?;
     }
-    result.map(|_| ())
+    Ok(())
 }
 
-async fn encode_and_add(service: &Service, job: &IngestJob, max_pixels: u64) -> anyhow::Result<AddOutcome> {
+/// A job's panorama, decoded, cut into windows and encoded: what a retry after a full disk reuses.
+struct EncodedJob {
+    job_id: i64,
+    bytes: Vec<u8>,
+    extension: String,
+    width: u32,
+    height: u32,
+    plan: Vec<crate::windows::Window>,
+    descriptors: Vec<Vec<f32>>,
+}
+
+/// Encodes the job (or takes what an attempt that met a full disk kept) and adds the panorama. On a
+/// full disk the encoding is kept in `retained`, so waiting for space costs no encoder time.
+async fn add_job(
+    service: &Service,
+    job: &IngestJob,
+    max_pixels: u64,
+    retained: &mut Option<EncodedJob>,
+) -> anyhow::Result<AddOutcome> {
+    let encoded = match retained.take() {
+        Some(encoded) if encoded.job_id == job.id => encoded,
+        _ => encode_job(service, job, max_pixels).await?,
+    };
+    let outcome = service
+        .gallery
+        .add(IndexedPanorama {
+            meta: job.meta.clone(),
+            width: encoded.width,
+            height: encoded.height,
+            image_bytes: &encoded.bytes,
+            image_extension: &encoded.extension,
+            image_sha256: job.image_sha256.clone(),
+            windows: &encoded.plan,
+            descriptors: &encoded.descriptors,
+            reserved_id: Some(job.panorama_id),
+        })
+        .await;
+    let outcome = match outcome {
+        Err(err) if is_disk_full(&err) => {
+            *retained = Some(encoded);
+            return Err(err);
+        }
+        other => other?,
+    };
+    anyhow::ensure!(
+        outcome.panorama_id() == job.panorama_id,
+        "the image is already panorama {}, not {}",
+        outcome.panorama_id(),
+        job.panorama_id
+    );
+    Ok(outcome)
+}
+
+async fn encode_job(service: &Service, job: &IngestJob, max_pixels: u64) -> anyhow::Result<EncodedJob> {
     let path = service.gallery.dir().join(&job.image_path);
     let bytes = tokio::fs::read(&path).await.with_context(|| format!("reading {}", path.display()))?;
     let encoder = Arc::clone(&service.encoder);
@@ -70,25 +173,5 @@ async fn encode_and_add(service: &Service, job: &IngestJob, max_pixels: u64) -> 
     .await
     .context("the indexing thread panicked")??;
     let extension = path.extension().and_then(|e| e.to_str()).unwrap_or("jpg").to_string();
-    let outcome = service
-        .gallery
-        .add(IndexedPanorama {
-            meta: job.meta.clone(),
-            width,
-            height,
-            image_bytes: &bytes,
-            image_extension: &extension,
-            image_sha256: job.image_sha256.clone(),
-            windows: &plan,
-            descriptors: &descriptors,
-            reserved_id: Some(job.panorama_id),
-        })
-        .await?;
-    anyhow::ensure!(
-        outcome.panorama_id() == job.panorama_id,
-        "the image is already panorama {}, not {}",
-        outcome.panorama_id(),
-        job.panorama_id
-    );
-    Ok(outcome)
+    Ok(EncodedJob { job_id: job.id, bytes, extension, width, height, plan, descriptors })
 }

@@ -7,6 +7,7 @@
 //! `/readyz` turns ready when the gallery and the encoder are loaded.
 
 pub mod admin;
+mod drain;
 pub mod error;
 pub mod ingest;
 pub mod localize;
@@ -179,11 +180,13 @@ async fn method_not_allowed(method: Method, uri: axum::http::Uri) -> ApiError {
 }
 
 /// Runs each request in its own task, so a panic becomes a JSON 500 rather than a dropped
-/// connection; bounds its time; records its latency; logs it.
+/// connection; bounds its time; records its latency; logs it; drains what the handler left of the
+/// body, so an early answer is read rather than reset.
 async fn guard(State(state): State<SharedState>, request: Request, next: Next) -> Response {
     let route = request.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str()).to_string();
     let method = request.method().clone();
     let start = Instant::now();
+    let (request, leftover) = drain::tap(request);
     let task = tokio::spawn(next.run(request));
     let abort = task.abort_handle();
     let response = match tokio::time::timeout(state.config.request_timeout, task).await {
@@ -204,6 +207,10 @@ async fn guard(State(state): State<SharedState>, request: Request, next: Next) -
     let status = response.status().as_u16();
     state.metrics.observe(&route, status, elapsed);
     tracing::info!(%method, %route, status, ms = elapsed.as_secs_f64() * 1e3, "request");
+    let drained = leftover.drain().await;
+    if drained > 0 {
+        tracing::debug!(%route, status, drained, "read the unread rest of the body before answering");
+    }
     response
 }
 

@@ -75,7 +75,7 @@ impl AnnIndex {
         for entry in fs::read_dir(&part)? {
             fs::File::open(entry?.path())?.sync_all()?;
         }
-        durable::sync_dir(&part);
+        durable::sync_dir(&part)?;
         durable::publish(&part, dir)
     }
 

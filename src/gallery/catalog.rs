@@ -8,8 +8,11 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::{Context, bail};
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Row, Sqlite, Transaction};
+use sqlx::pool::PoolConnection;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{Row, Sqlite};
 
 use crate::windows::Coverage;
 
@@ -114,7 +117,90 @@ impl Catalog {
     pub(super) fn pool(&self) -> &SqlitePool {
         &self.pool
     }
+
+    /// Starts a write transaction (see [`WriteTx`]).
+    pub(super) async fn begin_write(&self) -> anyhow::Result<WriteTx> {
+        WriteTx::begin(&self.pool).await
+    }
 }
+
+/// One write transaction on the catalog's connection, with `BEGIN IMMEDIATE` and `COMMIT` issued
+/// by hand. Dropped without a commit, or after any failed statement of its own, it closes the
+/// connection, which makes SQLite roll back whatever was open; the pool then opens a clean one.
+///
+/// Why not sqlx's `Transaction`: when SQLite aborts a transaction by itself (a full disk, an I/O
+/// error), sqlx's `ROLLBACK TO SAVEPOINT` fails and its nesting counter stays up, so every later
+/// `begin` on the pooled connection became a savepoint inside a transaction that never commits:
+/// writes were acknowledged, served from memory, and lost at the next restart.
+pub(super) struct WriteTx {
+    conn: PoolConnection<Sqlite>,
+    committed: bool,
+}
+
+impl WriteTx {
+    async fn begin(pool: &SqlitePool) -> anyhow::Result<Self> {
+        let conn = pool.acquire().await?;
+        let mut tx = Self { conn, committed: false };
+        sqlx::query("BEGIN IMMEDIATE").execute(tx.conn()).await?;
+        Ok(tx)
+    }
+
+    pub(super) fn conn(&mut self) -> &mut SqliteConnection {
+        &mut self.conn
+    }
+
+    pub(super) async fn commit(mut self) -> anyhow::Result<()> {
+        sqlx::query("COMMIT").execute(self.conn()).await?;
+        self.committed = true;
+        Ok(())
+    }
+
+    /// Runs `step` inside a savepoint. An error that only concerns this step (a constraint
+    /// violation) rolls the savepoint back and is returned as `Ok(Err(..))`, keeping the rest of
+    /// the transaction; any other error is the transaction's and comes back as `Err`.
+    async fn savepoint<T>(
+        &mut self,
+        step: impl AsyncFnOnce(&mut SqliteConnection) -> anyhow::Result<T>,
+    ) -> anyhow::Result<anyhow::Result<T>> {
+        sqlx::query("SAVEPOINT step").execute(self.conn()).await?;
+        match step(self.conn()).await {
+            Ok(value) => {
+                sqlx::query("RELEASE step").execute(self.conn()).await?;
+                Ok(Ok(value))
+            }
+            Err(err) if is_constraint_violation(&err) => {
+                sqlx::query("ROLLBACK TO step").execute(self.conn()).await?;
+                sqlx::query("RELEASE step").execute(self.conn()).await?;
+                Ok(Err(err))
+            }
+            Err(err) => Err(err),
+        }
+    }
+}
+
+impl Drop for WriteTx {
+    fn drop(&mut self) {
+        if !self.committed {
+            self.conn.close_on_drop();
+        }
+    }
+}
+
+/// A unique or other constraint violation: the row's fault, not the database's.
+fn is_constraint_violation(err: &anyhow::Error) -> bool {
+    err.chain().any(|cause| {
+        cause.downcast_ref::<ConstraintViolation>().is_some()
+            || cause
+                .downcast_ref::<sqlx::Error>()
+                .and_then(|e| e.as_database_error())
+                .is_some_and(|d| d.is_unique_violation() || d.is_check_violation() || d.is_foreign_key_violation())
+    })
+}
+
+/// A row refused by a constraint, with a message for people.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct ConstraintViolation(&'static str);
 
 const PANORAMA_COLUMNS: &str = "id, external_id, lat, lon, heading_deg, captured_at, width, height, image_sha256, \
      image_path, h_coverage_deg, v_coverage_deg, state, created_at, updated_at";
@@ -208,35 +294,26 @@ impl Catalog {
         &self,
         batch: &[(&NewPanorama, &[WindowInsert<'_>])],
     ) -> anyhow::Result<Vec<anyhow::Result<Inserted>>> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let mut out = Vec::with_capacity(batch.len());
         for (panorama, windows) in batch {
             let existing = sqlx::query("SELECT id FROM panoramas WHERE image_sha256 = ? AND state = 'ready'")
                 .bind(&panorama.image_sha256)
-                .fetch_optional(&mut *tx)
+                .fetch_optional(tx.conn())
                 .await?;
             if let Some(row) = existing {
                 out.push(Ok(Inserted::Existing(row.get(0))));
                 continue;
             }
-            let mut savepoint = sqlx::Acquire::begin(&mut tx).await?;
-            match Self::insert_one(&mut savepoint, panorama, windows).await {
-                Ok(row) => {
-                    savepoint.commit().await?;
-                    out.push(Ok(Inserted::Added(Box::new(row))));
-                }
-                Err(err) => {
-                    savepoint.rollback().await?;
-                    out.push(Err(err));
-                }
-            }
+            let inserted = tx.savepoint(async |conn| Self::insert_one(conn, panorama, windows).await).await?;
+            out.push(inserted.map(|row| Inserted::Added(Box::new(row))));
         }
         tx.commit().await?;
         Ok(out)
     }
 
     async fn insert_one(
-        tx: &mut Transaction<'_, Sqlite>,
+        conn: &mut SqliteConnection,
         panorama: &NewPanorama,
         windows: &[(u32, f64, f64, &[f32])],
     ) -> anyhow::Result<PanoramaRow> {
@@ -244,7 +321,7 @@ impl Catalog {
         let (lat, lon) = meta.position.unzip();
         let id = match panorama.reserved_id {
             Some(id) => id,
-            None => allocate_panorama_id(tx).await?,
+            None => allocate_panorama_id(conn).await?,
         };
         let inserted: PanoramaRow = sqlx::query_as(&format!(
             "INSERT INTO panoramas (id, external_id, lat, lon, heading_deg, captured_at, width, height, image_sha256, \
@@ -263,10 +340,10 @@ impl Catalog {
         .bind(&panorama.image_path)
         .bind(meta.coverage.map(|c| c.horizontal_deg))
         .bind(meta.coverage.map(|c| c.vertical_deg))
-        .fetch_one(&mut **tx)
+        .fetch_one(&mut *conn)
         .await
         .map_err(|e| match e.as_database_error().map(|d| d.is_unique_violation()) {
-            Some(true) => anyhow::anyhow!("a live panorama already has this image or external id"),
+            Some(true) => ConstraintViolation("a live panorama already has this image or external id").into(),
             _ => anyhow::Error::from(e),
         })?;
         for &(index, yaw, fov, descriptor) in windows {
@@ -278,7 +355,7 @@ impl Catalog {
             .bind(yaw)
             .bind(fov)
             .bind(f32s_to_blob(descriptor))
-            .execute(&mut **tx)
+            .execute(&mut *conn)
             .await?;
         }
         Ok(inserted)
@@ -350,13 +427,13 @@ impl Catalog {
         retired: &[i64],
         purged_panoramas: &[i64],
     ) -> anyhow::Result<i64> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let segment_id: i64 =
             sqlx::query("INSERT INTO segments (file, ann_dir, row_count) VALUES (?, ?, ?) RETURNING id")
                 .bind(file)
                 .bind(ann_dir)
                 .bind(rows.len() as i64)
-                .fetch_one(&mut *tx)
+                .fetch_one(tx.conn())
                 .await?
                 .get(0);
         for a in rows {
@@ -367,39 +444,42 @@ impl Catalog {
             .bind(i64::from(a.row))
             .bind(a.panorama_id)
             .bind(i64::from(a.window_index))
-            .execute(&mut *tx)
+            .execute(tx.conn())
             .await?;
             if done.rows_affected() != 1 {
                 bail!("window {} of panorama {} vanished while sealing", a.window_index, a.panorama_id);
             }
         }
-        purge(&mut tx, purged_panoramas).await?;
-        retire(&mut tx, retired).await?;
+        purge(tx.conn(), purged_panoramas).await?;
+        retire(tx.conn(), retired).await?;
         tx.commit().await?;
-        // The head's descriptors were most of the file; give their pages back.
-        sqlx::query("PRAGMA incremental_vacuum").execute(&self.pool).await?;
+        // The head's descriptors were most of the file; give their pages back. Committed already,
+        // so a failure here (a full disk) must not report the seal as failed.
+        if let Err(err) = sqlx::query("PRAGMA incremental_vacuum").execute(&self.pool).await {
+            tracing::warn!(%err, "incremental vacuum after sealing failed");
+        }
         Ok(segment_id)
     }
 
     /// Drops segments that no window uses any more, with the tombstones `purged_panoramas`.
     pub async fn retire_segments(&self, retired: &[i64], purged_panoramas: &[i64]) -> anyhow::Result<()> {
-        let mut tx = self.pool.begin().await?;
-        purge(&mut tx, purged_panoramas).await?;
-        retire(&mut tx, retired).await?;
+        let mut tx = self.begin_write().await?;
+        purge(tx.conn(), purged_panoramas).await?;
+        retire(tx.conn(), retired).await?;
         tx.commit().await?;
         Ok(())
     }
 
     /// Removes tombstoned panoramas that hold no segment rows any more (they were in the head).
     pub async fn purge_head_tombstones(&self) -> anyhow::Result<Vec<PanoramaRow>> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.begin_write().await?;
         let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
             "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
              (SELECT 1 FROM windows w WHERE w.panorama_id = p.id AND w.segment_id IS NOT NULL)"
         ))
-        .fetch_all(&mut *tx)
+        .fetch_all(tx.conn())
         .await?;
-        purge(&mut tx, &gone.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
+        purge(tx.conn(), &gone.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
         tx.commit().await?;
         Ok(gone)
     }
@@ -411,45 +491,45 @@ impl Catalog {
     }
 }
 
-async fn retire(tx: &mut Transaction<'_, Sqlite>, segments: &[i64]) -> anyhow::Result<()> {
+async fn retire(conn: &mut SqliteConnection, segments: &[i64]) -> anyhow::Result<()> {
     for id in segments {
         let left: i64 = sqlx::query("SELECT count(*) FROM windows WHERE segment_id = ?")
             .bind(id)
-            .fetch_one(&mut **tx)
+            .fetch_one(&mut *conn)
             .await?
             .get(0);
         if left != 0 {
             bail!("segment {id} still holds {left} windows; it cannot be retired");
         }
-        sqlx::query("DELETE FROM segments WHERE id = ?").bind(id).execute(&mut **tx).await?;
+        sqlx::query("DELETE FROM segments WHERE id = ?").bind(id).execute(&mut *conn).await?;
     }
     Ok(())
 }
 
-async fn purge(tx: &mut Transaction<'_, Sqlite>, panoramas: &[i64]) -> anyhow::Result<()> {
+async fn purge(conn: &mut SqliteConnection, panoramas: &[i64]) -> anyhow::Result<()> {
     for id in panoramas {
-        sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(id).execute(&mut **tx).await?;
-        sqlx::query("DELETE FROM panoramas WHERE id = ? AND state = 'deleted'").bind(id).execute(&mut **tx).await?;
+        sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(id).execute(&mut *conn).await?;
+        sqlx::query("DELETE FROM panoramas WHERE id = ? AND state = 'deleted'").bind(id).execute(&mut *conn).await?;
     }
     Ok(())
 }
 
 /// A panorama id never used before: above every panorama, every job's reservation and every id
 /// handed out earlier (compaction purges tombstones, so the maximum alone could go back down).
-pub(super) async fn allocate_panorama_id(tx: &mut Transaction<'_, Sqlite>) -> anyhow::Result<i64> {
+pub(super) async fn allocate_panorama_id(conn: &mut SqliteConnection) -> anyhow::Result<i64> {
     let id: i64 = sqlx::query_scalar(
         "SELECT 1 + max(coalesce((SELECT max(id) FROM panoramas), 0), \
          coalesce((SELECT max(panorama_id) FROM ingest_jobs), 0), \
          coalesce((SELECT CAST(value AS INTEGER) FROM gallery_meta WHERE key = 'last_panorama_id'), 0))",
     )
-    .fetch_one(&mut **tx)
+    .fetch_one(&mut *conn)
     .await?;
     sqlx::query(
         "INSERT INTO gallery_meta (key, value) VALUES ('last_panorama_id', ?) \
          ON CONFLICT (key) DO UPDATE SET value = excluded.value",
     )
     .bind(id.to_string())
-    .execute(&mut **tx)
+    .execute(&mut *conn)
     .await?;
     Ok(id)
 }

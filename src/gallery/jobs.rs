@@ -102,6 +102,30 @@ async fn job_where(catalog: &Catalog, condition: &str, value: i64) -> anyhow::Re
     row.as_ref().map(job_from_row).transpose()
 }
 
+/// Records a queued job for a stored upload, reserving its panorama id, in one transaction.
+async fn insert_queued_job(catalog: &Catalog, upload: &Upload<'_>, image_path: &str) -> anyhow::Result<IngestJob> {
+    let mut tx = catalog.begin_write().await?;
+    let panorama_id = allocate_panorama_id(tx.conn()).await?;
+    let meta = &upload.meta;
+    let (lat, lon) = meta.position.unzip();
+    let row = sqlx::query(&format!(
+        "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
+         image_sha256, image_path) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
+    ))
+    .bind(panorama_id)
+    .bind(&meta.external_id)
+    .bind(lat)
+    .bind(lon)
+    .bind(meta.heading_deg)
+    .bind(&meta.captured_at)
+    .bind(&upload.image_sha256)
+    .bind(image_path)
+    .fetch_one(tx.conn())
+    .await?;
+    tx.commit().await?;
+    job_from_row(&row)
+}
+
 /// Why an upload was refused before anything was stored.
 #[derive(Debug, thiserror::Error)]
 pub enum EnqueueError {
@@ -163,28 +187,13 @@ impl Gallery {
             }
         }
         // The image first: a crash after this leaves an unnamed file, which the next writer sweeps.
-        let image_path = self.store_image(upload.image_bytes, &upload.image_sha256, upload.image_extension)?;
-        let mut tx = pool.begin().await.map_err(anyhow::Error::from)?;
-        let panorama_id = allocate_panorama_id(&mut tx).await?;
-        let meta = &upload.meta;
-        let (lat, lon) = meta.position.unzip();
-        let row = sqlx::query(&format!(
-            "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
-             image_sha256, image_path) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
-        ))
-        .bind(panorama_id)
-        .bind(&meta.external_id)
-        .bind(lat)
-        .bind(lon)
-        .bind(meta.heading_deg)
-        .bind(&meta.captured_at)
-        .bind(&upload.image_sha256)
-        .bind(&image_path)
-        .fetch_one(&mut *tx)
-        .await
-        .map_err(anyhow::Error::from)?;
-        tx.commit().await.map_err(anyhow::Error::from)?;
-        Ok((job_from_row(&row)?, true))
+        let image = self.store_image(upload.image_bytes, &upload.image_sha256, upload.image_extension)?;
+        let committed = insert_queued_job(&self.catalog, &upload, &image.path).await;
+        if committed.is_err() {
+            // Not acknowledged, so not kept: its bytes would only fill the disk further.
+            self.discard_new_image(&image);
+        }
+        Ok((committed?, true))
     }
 
     pub async fn job(&self, id: i64) -> anyhow::Result<Option<IngestJob>> {

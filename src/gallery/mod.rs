@@ -14,6 +14,7 @@
 
 pub mod ann;
 pub mod catalog;
+mod disk;
 pub mod jobs;
 pub mod segment;
 pub mod snapshot;
@@ -31,6 +32,7 @@ use tokio::sync::Mutex;
 
 pub use ann::{AnnIndex, AnnParams};
 pub use catalog::{Catalog, NewPanorama, PanoramaMeta, PanoramaRow};
+pub use disk::is_disk_full;
 pub use jobs::{IngestJob, JobState, Upload};
 pub use segment::{Dtype, Segment, SegmentWriter};
 pub use snapshot::{GalleryConfig, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
@@ -76,6 +78,13 @@ impl AddOutcome {
             Self::Added(id) | Self::Duplicate(id) => id,
         }
     }
+}
+
+/// An image file in the gallery, and whether this call wrote it (rather than finding it there).
+struct StoredImage {
+    /// Relative to the gallery directory.
+    path: String,
+    created: bool,
 }
 
 /// A panorama ready to store: its metadata, encoded image bytes, windows and their descriptors.
@@ -258,28 +267,29 @@ impl Gallery {
 
         let _guard = self.write_lock.lock().await;
         let mut news = Vec::new();
+        let mut stored = Vec::new();
         let mut windows = Vec::new();
         let mut positions = Vec::new();
         for (i, panorama) in batch.iter().enumerate() {
             if outcomes[i].is_some() {
                 continue;
             }
-            let image_path =
-                match self.store_image(panorama.image_bytes, &panorama.image_sha256, panorama.image_extension) {
-                    Ok(path) => path,
-                    Err(err) => {
-                        outcomes[i] = Some(Err(err));
-                        continue;
-                    }
-                };
+            let image = match self.store_image(panorama.image_bytes, &panorama.image_sha256, panorama.image_extension) {
+                Ok(image) => image,
+                Err(err) => {
+                    outcomes[i] = Some(Err(err));
+                    continue;
+                }
+            };
             news.push(NewPanorama {
                 meta: panorama.meta.clone(),
                 width: panorama.width,
                 height: panorama.height,
                 image_sha256: panorama.image_sha256.clone(),
-                image_path,
+                image_path: image.path.clone(),
                 reserved_id: panorama.reserved_id,
             });
+            stored.push(image);
             windows.push(
                 panorama
                     .windows
@@ -291,7 +301,19 @@ impl Gallery {
             positions.push(i);
         }
         let inserts: Vec<_> = news.iter().zip(&windows).map(|(n, w)| (n, w.as_slice())).collect();
-        let inserted = self.catalog.insert_panoramas(&inserts).await?;
+        // The snapshot changes only after the commit, so a failed one leaves memory equal to disk.
+        let inserted = match self.catalog.insert_panoramas(&inserts).await {
+            Ok(inserted) => inserted,
+            Err(err) => {
+                stored.iter().for_each(|image| self.discard_new_image(image));
+                return Err(err);
+            }
+        };
+        for (image, result) in stored.iter().zip(&inserted) {
+            if result.is_err() {
+                self.discard_new_image(image);
+            }
+        }
         let mut next = (*self.snapshot()).clone();
         for (i, result) in positions.into_iter().zip(inserted) {
             outcomes[i] = Some(match result {
@@ -311,13 +333,17 @@ impl Gallery {
         let head_windows: usize = next.head.values().map(|e| e.values.len() / e.dim).sum();
         self.current.store(Arc::new(next));
         drop(_guard);
-        if head_windows >= self.seal_threshold {
-            self.seal().await?;
+        // The batch has committed: a failed seal (a full disk) leaves it in the head, searchable, and
+        // must not be reported as a failed add. The next add tries again.
+        if head_windows >= self.seal_threshold
+            && let Err(err) = self.seal().await
+        {
+            tracing::warn!(error = %format!("{err:#}"), "sealing the head failed; it stays in the catalog");
         }
         Ok(outcomes.into_iter().map(|o| o.expect("every panorama has an outcome")).collect())
     }
 
-    fn store_image(&self, bytes: &[u8], sha256: &str, extension: &str) -> anyhow::Result<String> {
+    fn store_image(&self, bytes: &[u8], sha256: &str, extension: &str) -> anyhow::Result<StoredImage> {
         ensure!(sha256.len() == 64 && sha256.bytes().all(|b| b.is_ascii_hexdigit()), "bad sha256 {sha256:?}");
         ensure!(
             !extension.is_empty() && extension.bytes().all(|b| b.is_ascii_alphanumeric()),
@@ -325,11 +351,20 @@ impl Gallery {
         );
         let relative = format!("{IMAGES}/{}/{sha256}.{}", &sha256[..2], extension.to_ascii_lowercase());
         let path = self.dir.join(&relative);
-        if !path.exists() {
+        let created = !path.exists();
+        if created {
             fs::create_dir_all(path.parent().expect("has a parent"))?;
             durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))?;
         }
-        Ok(relative)
+        Ok(StoredImage { path: relative, created })
+    }
+
+    /// Removes an image this process just stored when the transaction that would have named it
+    /// failed. Under the write lock, so nothing else can have started to use the file.
+    fn discard_new_image(&self, image: &StoredImage) {
+        if image.created {
+            remove_quietly(&self.dir.join(&image.path));
+        }
     }
 
     /// Tombstones a panorama: it leaves search at once; compaction reclaims its rows later.
@@ -383,7 +418,8 @@ impl Gallery {
         let params = self.ann_params;
         let dtype = config.dtype;
         let encoder: EncoderId = config.encoder.clone();
-        let (segment, ann, rows) = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+        let files = [self.dir.join(&seg_rel), self.dir.join(&ann_rel)];
+        let written = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
             let mut writer = SegmentWriter::create(&seg_path, &encoder, dim, dtype)?;
             for (_, _, v) in &rows {
                 writer.push(v)?;
@@ -396,7 +432,18 @@ impl Gallery {
             }
             Ok((Segment::open(&seg_path)?, ann, rows))
         })
-        .await??;
+        .await
+        .context("the sealing thread panicked")
+        .and_then(|written| written);
+        let (segment, ann, rows) = match written {
+            Ok(written) => written,
+            Err(err) => {
+                // Nothing names these files yet: left behind, they would hold the space a full disk
+                // needs back, and `verify` would report them.
+                remove_segment_files(&files);
+                return Err(err);
+            }
+        };
         let assignments: Vec<RowAssignment> = rows
             .iter()
             .enumerate()
@@ -420,7 +467,15 @@ impl Gallery {
         }
         let purged_ids: Vec<i64> = purged.iter().map(|p| p.id).collect();
         let ann_dir = ann.as_ref().map(|_| ann_rel.as_str());
-        let segment_id = self.catalog.publish_segment(&seg_rel, ann_dir, &assignments, retired, &purged_ids).await?;
+        let segment_id = match self.catalog.publish_segment(&seg_rel, ann_dir, &assignments, retired, &purged_ids).await
+        {
+            Ok(id) => id,
+            Err(err) => {
+                drop((segment, ann));
+                remove_segment_files(&files);
+                return Err(err);
+            }
+        };
 
         let mut next = (*self.snapshot()).clone();
         let owners: Vec<(i64, u32)> = rows.iter().map(|r| (r.0, r.1)).collect();
@@ -440,7 +495,7 @@ impl Gallery {
         for id in retired {
             next.segments.remove(id);
         }
-        let files = vec![self.dir.join(&seg_rel), self.dir.join(&ann_rel)];
+        let files = files.to_vec();
         next.segments.insert(segment_id, Arc::new(SealedSegment { id: segment_id, data: segment, ann, owners, files }));
         self.current.store(Arc::new(next));
         drop(_guard);
@@ -839,6 +894,14 @@ async fn sweep_leftovers(dir: &Path, catalog: &Catalog) -> anyhow::Result<()> {
         tracing::warn!(removed, gallery = %dir.display(), "removed files left by an interrupted write");
     }
     Ok(())
+}
+
+/// Removes a segment and its graph that no catalog row names, with their `.part` files.
+fn remove_segment_files(files: &[PathBuf]) {
+    for file in files {
+        remove_quietly(file);
+        remove_quietly(&durable::part_path(file));
+    }
 }
 
 fn remove_quietly(path: &Path) {

@@ -80,7 +80,7 @@ impl SegmentWriter {
     pub fn create(path: &Path, encoder: &EncoderId, dim: usize, dtype: Dtype) -> anyhow::Result<Self> {
         ensure!(dim > 0, "a segment needs a positive dimension");
         ensure!(encoder.0.len() <= MAX_ENCODER_ID, "encoder id longer than {MAX_ENCODER_ID} bytes");
-        let part = path.with_extension("seg.part");
+        let part = crate::durable::part_path(path);
         let file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
         let mut out = BufWriter::new(file);
         out.write_all(&[0u8; HEADER_LEN])?;
