@@ -205,19 +205,15 @@ fn full_disk_scenario() {
     println!("OLD: {status} {body} {:?}", headers.get("retry-after"));
     assert_eq!(served_panoramas(&server) as usize, panoramas_on_disk(&gallery));
 
-    // 2. Room for the image and its job row, not for the panorama's windows: acknowledged, then the
-    // worker's commit fails. The job stays queued (not failed) and memory stays equal to disk.
-    let mut margin = 16u64 << 10;
-    let job = loop {
-        fs.leave_free(images[0].len() as u64 + margin);
-        let (status, _, body) = upload(&server, &images[0], false, 0);
-        if status == 202 {
-            break body["job_id"].as_i64().unwrap();
-        }
-        margin += 16 << 10;
-        assert!(margin < 1 << 20, "an upload never fitted");
-    };
-    println!("acknowledged with {} KiB to spare beyond the image", margin >> 10);
+    // 2. Acknowledged, then the disk fills before the worker has encoded the panorama, so its catalog
+    // commit fails. The job stays queued (not failed) and memory stays equal to disk. (Filling it
+    // right after the 202, rather than leaving a few KiB, is what makes the failure certain: a
+    // transaction that failed earlier leaves WAL pages that a later one can reuse without new space.)
+    fs.leave_free(images[0].len() as u64 + (256 << 10));
+    let (status, _, body) = upload(&server, &images[0], false, 0);
+    fs.leave_free(0);
+    assert_eq!(status, 202, "{body}");
+    let job = body["job_id"].as_i64().unwrap();
     let cpu_before = cpu_seconds(server.child.id());
     std::thread::sleep(Duration::from_secs(4));
     let cpu_used = cpu_seconds(server.child.id()) - cpu_before;
