@@ -142,3 +142,114 @@ fn eval_reads_positive_ids_and_pitts_folders_and_counts_queries_without_positive
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("UTM zone"));
 }
+
+/// `--protocol neighbour` end to end: two panoramas 11 m apart and one far away. Each view of one
+/// of the pair excludes its source, so eval must find it through the other one; the far panorama
+/// has no neighbour and yields no query.
+#[test]
+fn neighbour_queries_exclude_their_source_from_the_ranking() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("manifest.csv");
+    let rows = [("1.jpg", "48.0", "street_1"), ("5.jpg", "48.0001", "street_5"), ("d1.jpg", "49.0", "sphere")];
+    let rows: Vec<String> =
+        rows.iter().map(|(f, lat, id)| format!("{},{lat},7.0,,,{id}", geovisio(f).display())).collect();
+    std::fs::write(&manifest, format!("file,lat,lon,heading_deg,captured_at,external_id\n{}\n", rows.join("\n")))
+        .unwrap();
+    let gallery = dir.path().join("g");
+    run_ok(panoloc().arg("index").arg("--gallery").arg(&gallery).arg(&manifest));
+    let q = dir.path().join("q");
+    let out = panoloc()
+        .args(["make-queries", "--protocol", "neighbour", "--seed", "1", "--per-panorama", "2", "--panoramas"])
+        .arg(&manifest)
+        .arg("--out")
+        .arg(&q)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("2 of 3 panoramas") && stderr.contains("1 without a neighbour"), "{stderr}");
+    let csv = std::fs::read_to_string(q.join("queries.csv")).unwrap();
+    assert!(csv.starts_with("file,lat,lon,positives,exclude,protocol,source_yaw_deg,"), "{csv}");
+    assert_eq!(csv.lines().count(), 1 + 4);
+
+    let predictions = dir.path().join("p.jsonl");
+    let out = run_ok(
+        panoloc()
+            .args(["eval", "--json", "--gallery"])
+            .arg(&gallery)
+            .arg("--queries")
+            .arg(q.join("queries.csv"))
+            .arg("--predictions")
+            .arg(&predictions),
+    );
+    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(s["protocol"], "neighbour");
+    assert_eq!((s["queries"].as_u64(), s["queries_with_exclusions"].as_u64()), (Some(4), Some(4)));
+    assert_eq!(s["queries_without_positives"], 0);
+    assert_eq!(s["recall"]["r@20"], 100.0, "the neighbour is always among the two answers left");
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(&predictions).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for (line, (own, other)) in lines.iter().zip([
+        ("street_1", "street_5"),
+        ("street_1", "street_5"),
+        ("street_5", "street_1"),
+        ("street_5", "street_1"),
+    ]) {
+        let answers = line["answers"].as_array().unwrap();
+        let names: Vec<&str> = answers.iter().map(|a| a["external_id"].as_str().unwrap()).collect();
+        assert_eq!(names.len(), 2, "3 panoramas less the excluded one: {names:?}");
+        assert!(!names.contains(&own), "the source never ranks: {names:?}");
+        let positive: Vec<&str> =
+            answers.iter().filter(|a| a["positive"] == true).map(|a| a["external_id"].as_str().unwrap()).collect();
+        assert_eq!(positive, vec![other], "the other panorama within 25 m, not the source");
+        assert_eq!(line["excluded"].as_array().unwrap().len(), 1);
+        assert!(line["yaw_error_deg"].is_null(), "a yaw in the source is not compared with the neighbour's");
+    }
+}
+
+/// `--protocol hard` renders through the same CLI and `eval` names it; the same seed gives the
+/// same bytes.
+#[test]
+fn hard_queries_are_reproducible_and_named_by_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    setup(dir.path());
+    let make = |name: &str| {
+        let out = dir.path().join(name);
+        run_ok(
+            panoloc()
+                .args(["make-queries", "--protocol", "hard", "--seed", "4", "--per-panorama", "1", "--panoramas"])
+                .arg(dir.path().join("manifest.csv"))
+                .arg("--out")
+                .arg(&out),
+        );
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(&out)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
+            .collect();
+        files.sort();
+        files
+    };
+    let (a, b) = (make("h1"), make("h2"));
+    assert_eq!(a.len(), 4, "3 photos and queries.csv");
+    assert_eq!(a, b, "same seed, same files");
+    let out = run_ok(
+        panoloc()
+            .args(["eval", "--json", "--exact", "--gallery"])
+            .arg(dir.path().join("g"))
+            .arg("--queries")
+            .arg(dir.path().join("h1/queries.csv")),
+    );
+    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!((s["protocol"].as_str(), s["queries"].as_u64()), (Some("hard"), Some(3)));
+    assert_eq!(s["queries_with_exclusions"], 0);
+    // The synthetic set of `setup` has today's columns: eval cannot name its protocol.
+    let out = run_ok(
+        panoloc()
+            .args(["eval", "--json", "--exact", "--gallery"])
+            .arg(dir.path().join("g"))
+            .arg("--queries")
+            .arg(dir.path().join("q/queries.csv")),
+    );
+    assert!(serde_json::from_str::<serde_json::Value>(&out).unwrap()["protocol"].is_null());
+}

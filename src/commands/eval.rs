@@ -19,8 +19,8 @@ use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 pub struct EvalArgs {
     #[command(flatten)]
     dir: GalleryDir,
-    /// A query CSV (`file` plus panorama_id, positives, external_id or lat/lon; optional yaw_deg),
-    /// or a Pitts250k-P2E split folder (`queries_split/@utm_e@utm_n@...@.jpg`).
+    /// A query CSV (`file` plus panorama_id, positives, external_id or lat/lon; optional yaw_deg,
+    /// exclude, protocol), or a Pitts250k-P2E split folder (`queries_split/@utm_e@utm_n@...@.jpg`).
     #[arg(long)]
     queries: PathBuf,
     /// UTM zone of Pitts250k-style query names that do not carry one, e.g. 17T.
@@ -86,14 +86,18 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             &ReportOptions { sample: args.report_sample, context },
         )?;
     }
+    // One name when the queries agree (a `make-queries` set), null when the file does not say.
+    let protocol = (!s.protocols.is_empty()).then(|| s.protocols.join("+"));
     let summary = json!({
         "gallery": args.dir.gallery,
+        "protocol": protocol,
         "encoder": snapshot.config().encoder,
         "windows": snapshot.config().windows,
         "panoramas": snapshot.panorama_count(),
         "windows_indexed": snapshot.live_window_count(),
         "queries": s.queries,
         "queries_without_positives": s.queries_without_positives,
+        "queries_with_exclusions": s.queries_with_exclusions,
         "positive_dist_m": args.positive_dist,
         "search": search,
         "recall": percent(&s.recall),
@@ -124,6 +128,15 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         snapshot.panorama_count(),
         snapshot.live_window_count(),
     );
+    if let Some(p) = &protocol {
+        println!("protocol: {p}");
+    }
+    if s.queries_with_exclusions > 0 {
+        println!(
+            "queries excluding panoramas from their ranking (e.g. their source, for `neighbour`): {}",
+            s.queries_with_exclusions
+        );
+    }
     println!(
         "queries without any positive: {} (they stay in the denominator and count as misses, the standard protocol)",
         s.queries_without_positives

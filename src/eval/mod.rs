@@ -5,9 +5,14 @@
 //! The query's *own* panoramas are only the named ones (panorama-level). Recall@N counts a query
 //! as found when any of its first N answers is a positive. Queries with no positive stay in the
 //! denominator (the standard protocol), so they can only lower recall.
+//!
+//! A query may also exclude panoramas (the `neighbour` protocol excludes the panorama its view was
+//! rendered from): they are removed from its ranked answers before recall is computed, and are
+//! never its positives, so the query is found only through the *other* panoramas of its place.
 
 pub mod predictions;
 pub mod queries;
+pub mod query_set;
 pub mod report;
 pub mod synthetic;
 
@@ -40,6 +45,11 @@ pub struct QueryTruth {
     pub position: Option<(f64, f64)>,
     /// The view's centre yaw in its source panorama, when known.
     pub yaw_deg: Option<f64>,
+    /// Panoramas taken out of the ranking, by id or external id (the `exclude` column).
+    pub excluded_ids: Vec<i64>,
+    pub excluded_external_ids: Vec<String>,
+    /// The protocol that made the query (the `protocol` column), when the file says.
+    pub protocol: Option<String>,
 }
 
 impl QueryTruth {
@@ -54,7 +64,8 @@ impl QueryTruth {
     }
 
     /// Which of `panoramas` are named by the query or lie within `positive_dist_m` of it
-    /// (inclusive); a negative distance keeps only the named ones.
+    /// (inclusive); a negative distance keeps only the named ones. An excluded panorama is never
+    /// a positive, even when it is named or near.
     pub fn positives_among<'a>(
         &self,
         panoramas: impl IntoIterator<Item = &'a PanoramaRecord>,
@@ -67,10 +78,28 @@ impl QueryTruth {
                     || p.external_id.as_ref().is_some_and(|e| self.external_ids.contains(e));
                 let near = matches!((self.position, p.position),
                     (Some(a), Some(b)) if geo::haversine_m(a, b) <= positive_dist_m);
-                named || near
+                (named || near) && !self.excludes(p)
             })
             .map(|p| p.id)
             .collect()
+    }
+
+    /// Whether the query takes `p` out of its ranking.
+    pub fn excludes(&self, p: &PanoramaRecord) -> bool {
+        self.excluded_ids.contains(&p.id)
+            || p.external_id.as_ref().is_some_and(|e| self.excluded_external_ids.contains(e))
+    }
+
+    /// The gallery panoramas the query takes out of its ranking.
+    pub fn excluded(&self, snapshot: &Snapshot) -> HashSet<i64> {
+        self.excluded_among(snapshot.panoramas().map(|p| &**p))
+    }
+
+    pub fn excluded_among<'a>(&self, panoramas: impl IntoIterator<Item = &'a PanoramaRecord>) -> HashSet<i64> {
+        if self.excluded_ids.is_empty() && self.excluded_external_ids.is_empty() {
+            return HashSet::new();
+        }
+        panoramas.into_iter().filter(|p| self.excludes(p)).map(|p| p.id).collect()
     }
 
     /// Whether the query names a panorama at all (otherwise only its position can decide).
@@ -97,8 +126,10 @@ pub fn read_pitts_queries(dir: &Path, utm_zone: Option<UtmZone>) -> anyhow::Resu
         .collect())
 }
 
-/// Reads a query CSV: `file` and any of `panorama_id`, `positives` (ids joined by `;`),
-/// `external_id`, `lat`+`lon`, plus an optional `yaw_deg`. `file` is relative to the CSV.
+/// Reads a query CSV: `file` and any of `panorama_id`, `positives` (joined by `;`), `external_id`,
+/// `lat`+`lon`, plus an optional `yaw_deg`, `exclude` (joined by `;`) and `protocol`. In
+/// `positives` and `exclude` an integer is a gallery id and anything else an external id. `file`
+/// is relative to the CSV.
 pub fn read_queries(path: &Path) -> anyhow::Result<Vec<QueryTruth>> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut reader = csv::ReaderBuilder::new()
@@ -110,6 +141,7 @@ pub fn read_queries(path: &Path) -> anyhow::Result<Vec<QueryTruth>> {
     let file_col = col("file").with_context(|| format!("{} has no `file` column", path.display()))?;
     let (id_col, pos_col, ext_col, lat_col, lon_col, yaw_col) =
         (col("panorama_id"), col("positives"), col("external_id"), col("lat"), col("lon"), col("yaw_deg"));
+    let (exclude_col, protocol_col) = (col("exclude"), col("protocol"));
     if id_col.is_none() && pos_col.is_none() && ext_col.is_none() && lat_col.is_none() {
         bail!("{} needs a panorama_id, positives, external_id or lat/lon column", path.display());
     }
@@ -124,11 +156,14 @@ pub fn read_queries(path: &Path) -> anyhow::Result<Vec<QueryTruth>> {
                 .transpose()
         };
         let mut ids = Vec::new();
-        for text in get(id_col).into_iter().chain(get(pos_col).into_iter().flat_map(|p| p.split(';'))) {
-            ids.push(
-                text.trim().parse::<i64>().with_context(|| format!("{} line {line}: id {text:?}", path.display()))?,
-            );
+        if let Some(text) = get(id_col) {
+            ids.push(text.parse::<i64>().with_context(|| format!("{} line {line}: id {text:?}", path.display()))?);
         }
+        let (positive_ids, positive_external) = split_names(get(pos_col));
+        ids.extend(positive_ids);
+        let mut external_ids: Vec<String> = get(ext_col).map(|e| vec![e.to_owned()]).unwrap_or_default();
+        external_ids.extend(positive_external);
+        let (excluded_ids, excluded_external_ids) = split_names(get(exclude_col));
         let position = match (float(lat_col)?, float(lon_col)?) {
             (Some(lat), Some(lon)) => Some((lat, lon)),
             _ => None,
@@ -136,12 +171,36 @@ pub fn read_queries(path: &Path) -> anyhow::Result<Vec<QueryTruth>> {
         out.push(QueryTruth {
             file: dir.join(get(Some(file_col)).with_context(|| format!("{} line {line}: no file", path.display()))?),
             panorama_ids: ids,
-            external_ids: get(ext_col).map(|e| vec![e.to_owned()]).unwrap_or_default(),
+            external_ids,
             position,
             yaw_deg: float(yaw_col)?,
+            excluded_ids,
+            excluded_external_ids,
+            protocol: get(protocol_col).map(str::to_owned),
         });
     }
     Ok(out)
+}
+
+/// A `;`-joined list of panoramas: integers are gallery ids, anything else external ids.
+fn split_names(list: Option<&str>) -> (Vec<i64>, Vec<String>) {
+    let (mut ids, mut external) = (Vec::new(), Vec::new());
+    for name in list.into_iter().flat_map(|l| l.split(';')).map(str::trim).filter(|n| !n.is_empty()) {
+        match name.parse::<i64>() {
+            Ok(id) => ids.push(id),
+            Err(_) => external.push(name.to_owned()),
+        }
+    }
+    (ids, external)
+}
+
+/// The ranked `items` without the `excluded` panoramas, cut to `top_n`. Search is asked for
+/// `top_n` plus the number excluded, so the cut still leaves `top_n` answers when there are
+/// enough panoramas.
+pub fn without_excluded<T>(mut items: Vec<T>, id: impl Fn(&T) -> i64, excluded: &HashSet<i64>, top_n: usize) -> Vec<T> {
+    items.retain(|item| !excluded.contains(&id(item)));
+    items.truncate(top_n);
+    items
 }
 
 /// Ranks `items` as search does: by score, highest first, ties broken by the lower panorama id,
@@ -226,6 +285,9 @@ pub struct QueryOutcome {
     pub true_yaw_deg: Option<f64>,
     /// Place-level positives, by id.
     pub positives: Vec<i64>,
+    /// Panoramas removed from the answers, by id.
+    pub excluded: Vec<i64>,
+    pub protocol: Option<String>,
     pub names_a_panorama: bool,
     pub answers: Vec<Answer>,
     /// Rank of the first positive among the answers.
@@ -261,10 +323,14 @@ pub fn evaluate(
     queries: &[QueryTruth],
     options: &EvalOptions,
 ) -> anyhow::Result<Vec<QueryOutcome>> {
-    let exact_params = SearchParams { exact: true, prior: None, ..options.search };
     queries
         .iter()
         .map(|q| {
+            let excluded = q.excluded(snapshot);
+            // Ask for enough answers that removing the excluded ones still leaves top_n.
+            let params = SearchParams { top_n: options.search.top_n + excluded.len(), ..options.search };
+            let exact_params = SearchParams { exact: true, prior: None, ..params };
+            let keep = |hits| without_excluded(hits, |h: &search::Hit| h.panorama.id, &excluded, options.search.top_n);
             let mut timing = QueryTiming::default();
             let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
             let start = Instant::now();
@@ -273,16 +339,18 @@ pub fn evaluate(
             let start = Instant::now();
             let (exact, _) = search::search(snapshot, &descriptor, &exact_params)?;
             timing.exact_search = start.elapsed().as_secs_f64() * 1e3;
+            let exact = keep(exact);
             let (ranked, ann_equals_exact) = if options.search.exact {
                 (exact, None)
             } else {
-                let (ann, t) = search::search(snapshot, &descriptor, &options.search)?;
+                let (ann, t) = search::search(snapshot, &descriptor, &params)?;
                 (timing.ann, timing.rescore) = (t.ann, t.rescore);
+                let ann = keep(ann);
                 let ids = |h: &[search::Hit]| h.iter().take(10).map(|h| h.panorama.id).collect::<Vec<_>>();
                 let agree = ids(&ann) == ids(&exact);
                 (ann, Some(agree))
             };
-            Ok(outcome(snapshot, q, ranked, options.positive_dist_m, ann_equals_exact, timing))
+            Ok(outcome(snapshot, q, ranked, &excluded, options.positive_dist_m, ann_equals_exact, timing))
         })
         .collect()
 }
@@ -291,6 +359,7 @@ fn outcome(
     snapshot: &Snapshot,
     q: &QueryTruth,
     hits: Vec<search::Hit>,
+    excluded: &HashSet<i64>,
     positive_dist_m: f64,
     ann_equals_exact: Option<bool>,
     timing_ms: QueryTiming,
@@ -322,11 +391,15 @@ fn outcome(
     };
     let mut positives: Vec<i64> = positives.into_iter().collect();
     positives.sort_unstable();
+    let mut excluded: Vec<i64> = excluded.iter().copied().collect();
+    excluded.sort_unstable();
     QueryOutcome {
         file: q.file.clone(),
         position: q.position,
         true_yaw_deg: q.yaw_deg,
         positives,
+        excluded,
+        protocol: q.protocol.clone(),
         names_a_panorama: q.names_a_panorama(),
         answers,
         found_at,
@@ -363,6 +436,10 @@ pub struct EvalSummary {
     pub yaw_errors_deg: Vec<f64>,
     pub mean_ms: QueryTiming,
     pub ann_top10_equals_exact: Option<f64>,
+    /// The protocols named by the queries, in first-seen order (none for a file without the column).
+    pub protocols: Vec<String>,
+    /// Queries that exclude at least one gallery panorama.
+    pub queries_with_exclusions: usize,
 }
 
 pub fn summarize(outcomes: &[QueryOutcome]) -> EvalSummary {
@@ -388,6 +465,13 @@ pub fn summarize(outcomes: &[QueryOutcome]) -> EvalSummary {
         },
         ann_top10_equals_exact: (!agreements.is_empty())
             .then(|| agreements.iter().filter(|&&a| a).count() as f64 / agreements.len() as f64),
+        protocols: outcomes.iter().filter_map(|o| o.protocol.clone()).fold(Vec::new(), |mut seen, p| {
+            if !seen.contains(&p) {
+                seen.push(p);
+            }
+            seen
+        }),
+        queries_with_exclusions: outcomes.iter().filter(|o| !o.excluded.is_empty()).count(),
     }
 }
 
@@ -500,6 +584,64 @@ mod tests {
     }
 
     #[test]
+    fn an_excluded_panorama_leaves_the_ranking_and_is_never_a_positive() {
+        // The query was rendered from panorama 1 (external id "a"), which it excludes; panorama 2
+        // stands 22 m away and is the positive it must be found by.
+        let gallery = [
+            record(1, Some("a"), Some((48.0, 7.0))),
+            record(2, Some("b"), Some((48.0002, 7.0))),
+            record(3, Some("c"), Some((49.0, 7.0))),
+        ];
+        let q = QueryTruth {
+            position: Some((48.0, 7.0)),
+            external_ids: vec!["a".into(), "b".into()],
+            excluded_external_ids: vec!["a".into()],
+            ..Default::default()
+        };
+        let excluded = q.excluded_among(&gallery);
+        assert_eq!(excluded, HashSet::from([1]));
+        let positives = q.positives_among(&gallery, DEFAULT_POSITIVE_DIST_M);
+        assert_eq!(positives, HashSet::from([2]), "named and at distance 0, yet excluded");
+        assert_eq!(q.positives_among(&gallery, f64::NEG_INFINITY), HashSet::from([2]), "nor an own panorama");
+        let by_id = QueryTruth { panorama_ids: vec![1, 3], excluded_ids: vec![1], ..Default::default() };
+        assert_eq!(by_id.excluded_among(&gallery), HashSet::from([1]));
+        assert_eq!(by_id.positives_among(&gallery, DEFAULT_POSITIVE_DIST_M), HashSet::from([3]));
+
+        // Search answers the excluded panorama first (the same pixels); it is dropped before
+        // recall, so the neighbour is found at rank 1, not 2.
+        let ranked = vec![(1, 0.99), (2, 0.8), (3, 0.7)];
+        let kept = without_excluded(ranked.clone(), |s| s.0, &excluded, 20);
+        assert_eq!(kept, vec![(2, 0.8), (3, 0.7)]);
+        let flags = hit_flags(&kept, &positives);
+        assert_eq!(first_hit(&flags), Some(1));
+        assert_eq!(recall_at(&[flags], &[1]), vec![1.0]);
+        // Search was asked for top_n + 1, so the cut still leaves top_n answers.
+        assert_eq!(without_excluded(ranked.clone(), |s| s.0, &excluded, 1), vec![(2, 0.8)]);
+        assert_eq!(without_excluded(ranked.clone(), |s| s.0, &HashSet::new(), 2), ranked[..2].to_vec());
+    }
+
+    #[test]
+    fn positives_and_exclusions_are_read_by_id_or_external_id() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("q.csv");
+        std::fs::write(
+            &csv,
+            "file,lat,lon,positives,exclude,protocol\n\
+             a.jpg,48,7,pano_0007;12,pano_0005,neighbour\n\
+             b.jpg,48,7,3,,\n",
+        )
+        .unwrap();
+        let q = read_queries(&csv).unwrap();
+        assert_eq!(q[0].panorama_ids, vec![12]);
+        assert_eq!(q[0].external_ids, vec!["pano_0007".to_owned()]);
+        assert_eq!(q[0].excluded_external_ids, vec!["pano_0005".to_owned()]);
+        assert!(q[0].excluded_ids.is_empty());
+        assert_eq!(q[0].protocol.as_deref(), Some("neighbour"));
+        assert_eq!((q[1].panorama_ids.clone(), q[1].protocol.clone()), (vec![3], None));
+        assert!(q[1].excluded_external_ids.is_empty() && q[1].excluded_ids.is_empty());
+    }
+
+    #[test]
     fn recall_from_first_hit_ranks() {
         let ranks = [Some(1), Some(5), Some(6), None];
         assert_eq!(recall_from_ranks(&ranks, &[1, 5, 10, 20]), vec![0.25, 0.5, 0.75, 0.75]);
@@ -514,6 +656,8 @@ mod tests {
             position: None,
             true_yaw_deg: None,
             positives,
+            excluded: Vec::new(),
+            protocol: None,
             names_a_panorama: names,
             answers: Vec::new(),
             found_at,
@@ -541,5 +685,13 @@ mod tests {
         assert_eq!(s.yaw_errors_deg.len(), 2);
         assert_eq!(s.ann_top10_equals_exact, Some(0.5));
         assert_eq!(s.mean_ms.encode, 10.0);
+        assert!(s.protocols.is_empty() && s.queries_with_exclusions == 0);
+        let named = |protocol: &str| QueryOutcome {
+            protocol: Some(protocol.into()),
+            excluded: vec![1],
+            ..outcome(None, vec![], false, None)
+        };
+        let s = summarize(&[named("hard"), named("neighbour"), named("hard")]);
+        assert_eq!((s.protocols, s.queries_with_exclusions), (vec!["hard".to_owned(), "neighbour".to_owned()], 3));
     }
 }

@@ -5,8 +5,8 @@
 //!   window_yaw_deg,yaw_deg,positive,own,distance_m,found_at`; a query without answers gets one
 //!   row with rank 0.
 //! - `.jsonl` (or `.json`): one object per query, in input order: `{"file", "position",
-//!   "true_yaw_deg", "positives", "found_at", "own_found_at", "yaw_error_deg", "answers": [...]}`,
-//!   each answer with `rank`, `panorama_id`, `external_id`, `score`, `window` (index, yaw, FoV,
+//!   "true_yaw_deg", "positives", "excluded", "found_at", "own_found_at", "yaw_error_deg",
+//!   "answers": [...]}`, each answer with `rank`, `panorama_id`, `external_id`, `score`, `window` (index, yaw, FoV,
 //!   pixel box), `yaw_deg`, `positive`, `own`, `distance_m`.
 
 use std::io::Write;
@@ -37,6 +37,7 @@ fn to_jsonl(outcomes: &[QueryOutcome]) -> anyhow::Result<Vec<u8>> {
                 "position": o.position,
                 "true_yaw_deg": o.true_yaw_deg,
                 "positives": o.positives,
+                "excluded": o.excluded,
                 "found_at": o.found_at,
                 "own_found_at": o.own_found_at,
                 "yaw_error_deg": o.yaw_error_deg,

@@ -331,6 +331,8 @@ mod tests {
             position: None,
             true_yaw_deg: None,
             positives: vec![],
+            excluded: vec![],
+            protocol: None,
             names_a_panorama: true,
             answers: vec![],
             found_at,
