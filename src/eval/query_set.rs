@@ -15,6 +15,7 @@
 //!   not comparable with the yaw of a neighbour `eval` finds.
 
 use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -116,7 +117,7 @@ pub fn write_query_set(
                 // Decoded per query: a cache of other panoramas would hold hundreds of MB.
                 let mut others: HashMap<usize, RgbImage> = HashMap::new();
                 for o in &h.occluders {
-                    if let std::collections::hash_map::Entry::Vacant(e) = others.entry(o.source) {
+                    if let Entry::Vacant(e) = others.entry(o.source) {
                         e.insert(open(&sources[o.source])?);
                     }
                 }
