@@ -52,7 +52,11 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     for q in &queries {
         let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
         let descriptor = encoder.encode_images(std::slice::from_ref(&photo))?.remove(0);
-        let (hits, _) = search::search(&snapshot, &descriptor, &params)?;
+        // A query's excluded panoramas (its source, for `neighbour`) are not answers, as in eval.
+        let excluded = q.excluded(&snapshot);
+        let wider = SearchParams { top_n: params.top_n + excluded.len(), ..params };
+        let (hits, _) = search::search(&snapshot, &descriptor, &wider)?;
+        let hits = eval::without_excluded(hits, |h| h.panorama.id, &excluded, params.top_n);
         let positives = q.positives(&snapshot, args.positive_dist);
         without_positive += usize::from(positives.is_empty());
         let scores: Vec<f32> = hits.iter().map(|h| h.score).collect();

@@ -374,8 +374,11 @@ mod tests {
         assert_eq!(neighbours_within(&positions[..2], d - 1e-6), vec![Vec::<usize>::new(), vec![]]);
     }
 
+    /// A test panorama's position and external id.
+    type Meta<'a> = (Option<(f64, f64)>, Option<&'a str>);
+
     /// Small distinct panoramas in `dir`, with these positions and external ids.
-    fn sources(dir: &Path, metas: &[(Option<(f64, f64)>, Option<&str>)]) -> Vec<SourcePanorama> {
+    fn sources(dir: &Path, metas: &[Meta]) -> Vec<SourcePanorama> {
         metas
             .iter()
             .enumerate()
