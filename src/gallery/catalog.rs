@@ -124,23 +124,26 @@ impl Catalog {
     }
 }
 
-/// One write transaction on the catalog's connection, with `BEGIN IMMEDIATE` and `COMMIT` issued
-/// by hand. Dropped without a commit, or after any failed statement of its own, it closes the
-/// connection, which makes SQLite roll back whatever was open; the pool then opens a clean one.
+/// One write transaction on the catalog's connection, with `BEGIN IMMEDIATE`, `COMMIT` and
+/// `ROLLBACK` issued by hand, and ended by [`WriteTx::finish`]: a failed body or commit is rolled
+/// back on the spot, so the connection goes back to the pool outside any transaction.
 ///
 /// Why not sqlx's `Transaction`: when SQLite aborts a transaction by itself (a full disk, an I/O
 /// error), sqlx's `ROLLBACK TO SAVEPOINT` fails and its nesting counter stays up, so every later
 /// `begin` on the pooled connection became a savepoint inside a transaction that never commits:
-/// writes were acknowledged, served from memory, and lost at the next restart.
+/// writes were acknowledged, served from memory, and lost at the next restart. A `ROLLBACK` that
+/// finds no transaction is what we want here; one that fails otherwise, or a `WriteTx` dropped
+/// unfinished (a cancelled request), closes the connection instead, which rolls back too. Closing
+/// is the last resort: reopening may need disk space (SQLite's WAL index) that a full disk lacks.
 pub(super) struct WriteTx {
     conn: PoolConnection<Sqlite>,
-    committed: bool,
+    finished: bool,
 }
 
 impl WriteTx {
     async fn begin(pool: &SqlitePool) -> anyhow::Result<Self> {
         let conn = pool.acquire().await?;
-        let mut tx = Self { conn, committed: false };
+        let mut tx = Self { conn, finished: false };
         sqlx::query("BEGIN IMMEDIATE").execute(tx.conn()).await?;
         Ok(tx)
     }
@@ -149,38 +152,53 @@ impl WriteTx {
         &mut self.conn
     }
 
-    pub(super) async fn commit(mut self) -> anyhow::Result<()> {
-        sqlx::query("COMMIT").execute(self.conn()).await?;
-        self.committed = true;
-        Ok(())
-    }
-
-    /// Runs `step` inside a savepoint. An error that only concerns this step (a constraint
-    /// violation) rolls the savepoint back and is returned as `Ok(Err(..))`, keeping the rest of
-    /// the transaction; any other error is the transaction's and comes back as `Err`.
-    async fn savepoint<T>(
-        &mut self,
-        step: impl AsyncFnOnce(&mut SqliteConnection) -> anyhow::Result<T>,
-    ) -> anyhow::Result<anyhow::Result<T>> {
-        sqlx::query("SAVEPOINT step").execute(self.conn()).await?;
-        match step(self.conn()).await {
-            Ok(value) => {
-                sqlx::query("RELEASE step").execute(self.conn()).await?;
-                Ok(Ok(value))
-            }
-            Err(err) if is_constraint_violation(&err) => {
-                sqlx::query("ROLLBACK TO step").execute(self.conn()).await?;
-                sqlx::query("RELEASE step").execute(self.conn()).await?;
-                Ok(Err(err))
-            }
+    /// Commits when the body succeeded, else rolls back; a failed commit is rolled back too.
+    pub(super) async fn finish<T>(mut self, body: anyhow::Result<T>) -> anyhow::Result<T> {
+        let outcome = match body {
+            Ok(value) => match sqlx::query("COMMIT").execute(self.conn()).await {
+                Ok(_) => {
+                    self.finished = true;
+                    return Ok(value);
+                }
+                Err(err) => Err(anyhow::Error::from(err).context("committing the catalog transaction")),
+            },
             Err(err) => Err(err),
+        };
+        match sqlx::query("ROLLBACK").execute(self.conn()).await {
+            Ok(_) => self.finished = true,
+            // SQLite already rolled it back (as it does on a full disk).
+            Err(err) if err.to_string().contains("no transaction is active") => self.finished = true,
+            Err(err) => tracing::warn!(%err, "rolling back a catalog transaction failed; closing its connection"),
         }
+        outcome
+    }
+}
+
+/// Runs `step` inside a savepoint. An error that only concerns this step (a constraint violation)
+/// rolls the savepoint back and is returned as `Ok(Err(..))`, keeping the rest of the transaction;
+/// any other error is the transaction's and comes back as `Err`.
+async fn savepoint<T>(
+    conn: &mut SqliteConnection,
+    step: impl AsyncFnOnce(&mut SqliteConnection) -> anyhow::Result<T>,
+) -> anyhow::Result<anyhow::Result<T>> {
+    sqlx::query("SAVEPOINT step").execute(&mut *conn).await?;
+    match step(&mut *conn).await {
+        Ok(value) => {
+            sqlx::query("RELEASE step").execute(&mut *conn).await?;
+            Ok(Ok(value))
+        }
+        Err(err) if is_constraint_violation(&err) => {
+            sqlx::query("ROLLBACK TO step").execute(&mut *conn).await?;
+            sqlx::query("RELEASE step").execute(&mut *conn).await?;
+            Ok(Err(err))
+        }
+        Err(err) => Err(err),
     }
 }
 
 impl Drop for WriteTx {
     fn drop(&mut self) {
-        if !self.committed {
+        if !self.finished {
             self.conn.close_on_drop();
         }
     }
@@ -295,21 +313,25 @@ impl Catalog {
         batch: &[(&NewPanorama, &[WindowInsert<'_>])],
     ) -> anyhow::Result<Vec<anyhow::Result<Inserted>>> {
         let mut tx = self.begin_write().await?;
-        let mut out = Vec::with_capacity(batch.len());
-        for (panorama, windows) in batch {
-            let existing = sqlx::query("SELECT id FROM panoramas WHERE image_sha256 = ? AND state = 'ready'")
-                .bind(&panorama.image_sha256)
-                .fetch_optional(tx.conn())
-                .await?;
-            if let Some(row) = existing {
-                out.push(Ok(Inserted::Existing(row.get(0))));
-                continue;
+        let body = async {
+            let conn = tx.conn();
+            let mut out = Vec::with_capacity(batch.len());
+            for (panorama, windows) in batch {
+                let existing = sqlx::query("SELECT id FROM panoramas WHERE image_sha256 = ? AND state = 'ready'")
+                    .bind(&panorama.image_sha256)
+                    .fetch_optional(&mut *conn)
+                    .await?;
+                if let Some(row) = existing {
+                    out.push(Ok(Inserted::Existing(row.get(0))));
+                    continue;
+                }
+                let inserted = savepoint(conn, async |conn| Self::insert_one(conn, panorama, windows).await).await?;
+                out.push(inserted.map(|row| Inserted::Added(Box::new(row))));
             }
-            let inserted = tx.savepoint(async |conn| Self::insert_one(conn, panorama, windows).await).await?;
-            out.push(inserted.map(|row| Inserted::Added(Box::new(row))));
+            anyhow::Ok(out)
         }
-        tx.commit().await?;
-        Ok(out)
+        .await;
+        tx.finish(body).await
     }
 
     async fn insert_one(
@@ -428,31 +450,37 @@ impl Catalog {
         purged_panoramas: &[i64],
     ) -> anyhow::Result<i64> {
         let mut tx = self.begin_write().await?;
-        let segment_id: i64 =
-            sqlx::query("INSERT INTO segments (file, ann_dir, row_count) VALUES (?, ?, ?) RETURNING id")
-                .bind(file)
-                .bind(ann_dir)
-                .bind(rows.len() as i64)
-                .fetch_one(tx.conn())
-                .await?
-                .get(0);
-        for a in rows {
-            let done = sqlx::query(
-                "UPDATE windows SET segment_id = ?, row = ?, descriptor = NULL WHERE panorama_id = ? AND window_index = ?",
-            )
-            .bind(segment_id)
-            .bind(i64::from(a.row))
-            .bind(a.panorama_id)
-            .bind(i64::from(a.window_index))
-            .execute(tx.conn())
-            .await?;
-            if done.rows_affected() != 1 {
-                bail!("window {} of panorama {} vanished while sealing", a.window_index, a.panorama_id);
+        let body = async {
+            let conn = tx.conn();
+            let segment_id: i64 =
+                sqlx::query("INSERT INTO segments (file, ann_dir, row_count) VALUES (?, ?, ?) RETURNING id")
+                    .bind(file)
+                    .bind(ann_dir)
+                    .bind(rows.len() as i64)
+                    .fetch_one(&mut *conn)
+                    .await?
+                    .get(0);
+            for a in rows {
+                let done = sqlx::query(
+                    "UPDATE windows SET segment_id = ?, row = ?, descriptor = NULL \
+                     WHERE panorama_id = ? AND window_index = ?",
+                )
+                .bind(segment_id)
+                .bind(i64::from(a.row))
+                .bind(a.panorama_id)
+                .bind(i64::from(a.window_index))
+                .execute(&mut *conn)
+                .await?;
+                if done.rows_affected() != 1 {
+                    bail!("window {} of panorama {} vanished while sealing", a.window_index, a.panorama_id);
+                }
             }
+            purge(conn, purged_panoramas).await?;
+            retire(conn, retired).await?;
+            anyhow::Ok(segment_id)
         }
-        purge(tx.conn(), purged_panoramas).await?;
-        retire(tx.conn(), retired).await?;
-        tx.commit().await?;
+        .await;
+        let segment_id = tx.finish(body).await?;
         // The head's descriptors were most of the file; give their pages back. Committed already,
         // so a failure here (a full disk) must not report the seal as failed.
         if let Err(err) = sqlx::query("PRAGMA incremental_vacuum").execute(&self.pool).await {
@@ -464,24 +492,29 @@ impl Catalog {
     /// Drops segments that no window uses any more, with the tombstones `purged_panoramas`.
     pub async fn retire_segments(&self, retired: &[i64], purged_panoramas: &[i64]) -> anyhow::Result<()> {
         let mut tx = self.begin_write().await?;
-        purge(tx.conn(), purged_panoramas).await?;
-        retire(tx.conn(), retired).await?;
-        tx.commit().await?;
-        Ok(())
+        let body = async {
+            purge(tx.conn(), purged_panoramas).await?;
+            retire(tx.conn(), retired).await
+        }
+        .await;
+        tx.finish(body).await
     }
 
     /// Removes tombstoned panoramas that hold no segment rows any more (they were in the head).
     pub async fn purge_head_tombstones(&self) -> anyhow::Result<Vec<PanoramaRow>> {
         let mut tx = self.begin_write().await?;
-        let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
-            "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
-             (SELECT 1 FROM windows w WHERE w.panorama_id = p.id AND w.segment_id IS NOT NULL)"
-        ))
-        .fetch_all(tx.conn())
-        .await?;
-        purge(tx.conn(), &gone.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
-        tx.commit().await?;
-        Ok(gone)
+        let body = async {
+            let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
+                "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
+                 (SELECT 1 FROM windows w WHERE w.panorama_id = p.id AND w.segment_id IS NOT NULL)"
+            ))
+            .fetch_all(tx.conn())
+            .await?;
+            purge(tx.conn(), &gone.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
+            anyhow::Ok(gone)
+        }
+        .await;
+        tx.finish(body).await
     }
 
     /// Runs SQLite's own consistency check.

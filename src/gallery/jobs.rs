@@ -105,24 +105,29 @@ async fn job_where(catalog: &Catalog, condition: &str, value: i64) -> anyhow::Re
 /// Records a queued job for a stored upload, reserving its panorama id, in one transaction.
 async fn insert_queued_job(catalog: &Catalog, upload: &Upload<'_>, image_path: &str) -> anyhow::Result<IngestJob> {
     let mut tx = catalog.begin_write().await?;
-    let panorama_id = allocate_panorama_id(tx.conn()).await?;
-    let meta = &upload.meta;
-    let (lat, lon) = meta.position.unzip();
-    let row = sqlx::query(&format!(
-        "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
-         image_sha256, image_path) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
-    ))
-    .bind(panorama_id)
-    .bind(&meta.external_id)
-    .bind(lat)
-    .bind(lon)
-    .bind(meta.heading_deg)
-    .bind(&meta.captured_at)
-    .bind(&upload.image_sha256)
-    .bind(image_path)
-    .fetch_one(tx.conn())
-    .await?;
-    tx.commit().await?;
+    let body = async {
+        let conn = tx.conn();
+        let panorama_id = allocate_panorama_id(conn).await?;
+        let meta = &upload.meta;
+        let (lat, lon) = meta.position.unzip();
+        let row = sqlx::query(&format!(
+            "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
+             image_sha256, image_path) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
+        ))
+        .bind(panorama_id)
+        .bind(&meta.external_id)
+        .bind(lat)
+        .bind(lon)
+        .bind(meta.heading_deg)
+        .bind(&meta.captured_at)
+        .bind(&upload.image_sha256)
+        .bind(image_path)
+        .fetch_one(conn)
+        .await?;
+        anyhow::Ok(row)
+    }
+    .await;
+    let row = tx.finish(body).await?;
     job_from_row(&row)
 }
 
