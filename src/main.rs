@@ -46,6 +46,11 @@ enum Command {
     },
     /// Fetch the models and the demo panoramas, then encode sample photos.
     Demo(commands::demo::DemoArgs),
+    /// Fit the VLAD vocabularies that encoder ids pin by hash.
+    Vocab {
+        #[command(subcommand)]
+        command: commands::vocab::VocabCommand,
+    },
 }
 
 fn main() -> ExitCode {
@@ -63,6 +68,7 @@ fn main() -> ExitCode {
         Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Bench { command } => commands::bench::run(command),
         Command::Demo(args) => commands::demo::run(args),
+        Command::Vocab { command } => commands::vocab::run(command),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

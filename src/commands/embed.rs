@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use clap::{Args, ValueEnum};
-use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, preprocess};
+use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, Facet, WhitenRef, preprocess, vlad};
 use panoloc::weights::ModelKind;
 use serde::Serialize;
 
@@ -32,12 +32,25 @@ pub struct EncoderArgs {
     /// dinov2-s14, mobilenetv2 or efficientnet-lite0.
     #[arg(long, default_value = "mobilenetv2", env = "PANOLOC_MODEL")]
     pub model: String,
-    /// mean, gem, cls or cls+gem; default: the model's best (mean for CNNs, gem for DINOv2).
+    /// mean, gem, cls, cls+gem or vlad (vladK for K centres, 32 by default; transformers only);
+    /// default: the model's best (mean for CNNs, gem for DINOv2).
     #[arg(long)]
     pub aggregator: Option<String>,
-    /// Transformer block to read tokens from (1-12); default 8 for DINOv2. 0 means the final layer.
+    /// Transformer block to read from (1-12); default 8 for DINOv2. 0 means the final layer.
     #[arg(long)]
     pub block: Option<usize>,
+    /// Transformers: `token` (the block's output tokens) or `value` (the attention's value
+    /// projection inside the block, AnyLoc's value facet).
+    #[arg(long, default_value = "token")]
+    pub facet: String,
+    /// VLAD's vocabulary file (from `panoloc vocab fit`); default: the one that ships for the
+    /// readout and K. It is copied into $PANOLOC_HOME/tables, where galleries find it by hash.
+    #[arg(long)]
+    pub vocab: Option<PathBuf>,
+    /// A PCA-whitening file (from `panoloc vocab whiten`) applied after the aggregator; it is
+    /// copied into $PANOLOC_HOME/tables like a vocabulary.
+    #[arg(long)]
+    pub whiten: Option<PathBuf>,
     /// Model input size, WxH.
     #[arg(long, default_value = "224x224")]
     pub size: String,
@@ -51,11 +64,29 @@ impl EncoderArgs {
     pub fn config(&self) -> anyhow::Result<EncoderConfig> {
         let model = ModelKind::from_name(&self.model)?;
         let mut config = EncoderConfig::default_for(model);
-        if let Some(name) = &self.aggregator {
-            config.aggregator = Aggregator::parse(name)?;
-        }
         if let Some(block) = self.block {
             config.block = (block != 0).then_some(block);
+        }
+        config.facet = Facet::parse(&self.facet)?;
+        if let Some(name) = &self.aggregator {
+            // `vlad` / `vlad32` choose the vocabulary (--vocab, or the one that ships);
+            // `vlad32-1a2b3c4d` names one by hash.
+            let vlad_k = name.strip_prefix("vlad").filter(|rest| !rest.contains('-'));
+            config.aggregator = match vlad_k {
+                Some(k) => {
+                    let k = if k.is_empty() { 32 } else { k.parse().context("--aggregator vladK")? };
+                    let vocab = vlad::choose(&config.readout(), k, self.vocab.as_deref())?;
+                    Aggregator::Vlad { k, vocab: vocab.hash }
+                }
+                None => Aggregator::parse(name)?,
+            };
+        }
+        if self.vocab.is_some() && !matches!(config.aggregator, Aggregator::Vlad { .. }) {
+            bail!("--vocab needs --aggregator vlad");
+        }
+        if let Some(path) = &self.whiten {
+            let whitening = panoloc::encoder::whiten::Whitening::install(path)?;
+            config.whiten = Some(WhitenRef { dims: whitening.out_dim, hash: whitening.hash });
         }
         let (w, h) = self.size.split_once('x').context("--size must look like 224x224")?;
         config.preprocess.width = w.parse().context("--size width")?;

@@ -13,3 +13,4 @@ pub mod localize;
 pub mod make_queries;
 pub mod models;
 pub mod serve;
+pub mod vocab;

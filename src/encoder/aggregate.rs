@@ -5,6 +5,7 @@ use candle_core::{D, Tensor};
 use rayon::prelude::*;
 
 use super::Features;
+use super::vlad::TableHash;
 
 /// Clamp floor before GeM's power, so negative activations (ViT tokens) cannot produce NaN.
 const GEM_EPS: f32 = 1e-6;
@@ -20,6 +21,9 @@ pub enum Aggregator {
     Cls,
     /// The class token and GeM over the patch tokens, each normalised, concatenated.
     ClsGem { p: f32 },
+    /// VLAD over the patch features with the `k`-centre vocabulary of hash `vocab` (see
+    /// [`super::vlad`]); the encoder holds the vocabulary, so [`Aggregator::apply`] refuses it.
+    Vlad { k: usize, vocab: TableHash },
 }
 
 impl Aggregator {
@@ -38,8 +42,12 @@ impl Aggregator {
                     Self::ClsGem { p }
                 } else if let Some(p) = other.strip_prefix("gem").and_then(exponent) {
                     Self::Gem { p }
+                } else if let Some((k, hash)) = other.strip_prefix("vlad").and_then(|rest| rest.split_once('-')) {
+                    let k = k.parse().ok().filter(|&k| k > 0);
+                    let k = k.ok_or_else(|| anyhow::anyhow!("VLAD needs a centre count, e.g. vlad32-1a2b3c4d"))?;
+                    Self::Vlad { k, vocab: TableHash::parse(hash)? }
                 } else {
-                    bail!("unknown aggregator {other:?}; use mean, gem, cls or cls+gem")
+                    bail!("unknown aggregator {other:?}; use mean, gem, cls, cls+gem or vlad")
                 }
             }
         })
@@ -53,6 +61,7 @@ impl Aggregator {
             Self::Gem { p } => format!("gem{}", gem(p)),
             Self::Cls => "cls".into(),
             Self::ClsGem { p } => format!("cls+gem{}", gem(p)),
+            Self::Vlad { k, vocab } => format!("vlad{k}-{vocab}"),
         }
     }
 
@@ -60,6 +69,7 @@ impl Aggregator {
     pub fn dim(&self, channels: usize) -> usize {
         match self {
             Self::ClsGem { .. } => 2 * channels,
+            Self::Vlad { k, .. } => k * channels,
             _ => channels,
         }
     }
@@ -83,6 +93,7 @@ impl Aggregator {
             (Self::Cls | Self::ClsGem { .. }, Features::Map(_)) => {
                 bail!("aggregator {} needs a class token; CNN backbones have none", self.id())
             }
+            (Self::Vlad { .. }, _) => bail!("aggregator {} needs its vocabulary: encode through an Encoder", self.id()),
         };
         l2_normalise(&pooled)
     }
@@ -205,5 +216,11 @@ mod tests {
             assert_eq!(Aggregator::parse(name).unwrap().id(), name);
         }
         assert!(Aggregator::parse("max").is_err());
+        let vlad = Aggregator::parse("vlad32-1a2b3c4d").unwrap();
+        assert_eq!(vlad, Aggregator::Vlad { k: 32, vocab: TableHash(0x1a2b_3c4d) });
+        assert_eq!((vlad.id().as_str(), vlad.dim(384)), ("vlad32-1a2b3c4d", 32 * 384));
+        for bad in ["vlad", "vlad32", "vlad0-1a2b3c4d", "vlad32-1a2b", "vladx-1a2b3c4d"] {
+            assert!(Aggregator::parse(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -14,7 +14,7 @@ use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
 use super::dense::{Dense, Matrix, MatrixMut, ROWS_PER_TASK, SharedMut, flat, matmul};
-use super::{Backbone, Features, vector};
+use super::{Backbone, Facet, Features, vector};
 
 /// Side of a square patch, in pixels; input sides must be multiples of it.
 pub const PATCH_SIZE: usize = 14;
@@ -193,13 +193,23 @@ pub struct Dinov2 {
     blocks: Vec<Block>,
     norm: Norm,
     readout_block: Option<usize>,
+    facet: Facet,
 }
 
 impl Dinov2 {
     /// Loads the weights; `readout_block` is what [`Backbone::forward_features`] reads out (see
-    /// [`Dinov2::forward_tokens`]).
+    /// [`Dinov2::forward_tokens`]), as tokens.
     pub fn load(vb: VarBuilder, readout_block: Option<usize>) -> Result<Self> {
+        Self::load_facet(vb, readout_block, Facet::Token)
+    }
+
+    /// Loads the weights to read `facet` of `readout_block` (see [`Dinov2::forward_value`]); the
+    /// value facet needs a block.
+    pub fn load_facet(vb: VarBuilder, readout_block: Option<usize>, facet: Facet) -> Result<Self> {
         blocks_to_run(readout_block)?;
+        if facet == Facet::Value && readout_block.is_none() {
+            bail!("the value facet needs a readout block (1..={DEPTH})");
+        }
         let embeddings = vb.pp("embeddings");
         let projection = embeddings.pp("patch_embeddings.projection");
         let patch_weight = projection.get((EMBED_DIM, 3, PATCH_SIZE, PATCH_SIZE), "weight")?;
@@ -217,6 +227,7 @@ impl Dinov2 {
             blocks,
             norm: Norm::load(vb.pp("layernorm"))?,
             readout_block,
+            facet,
         })
     }
 
@@ -229,6 +240,41 @@ impl Dinov2 {
     /// `get_intermediate_layers(norm=True)` does.
     pub fn forward_tokens(&self, x: &Tensor, readout_block: Option<usize>) -> Result<(Tensor, Tensor, (usize, usize))> {
         let depth = blocks_to_run(readout_block)?;
+        let (hidden, mut scratch, (batch, tokens, grid)) = self.run_blocks(x, depth)?;
+        self.norm.forward(&hidden, &mut scratch.normed);
+        drop(hidden);
+        let normed = Tensor::from_vec(std::mem::take(&mut scratch.normed), (batch, tokens, EMBED_DIM), x.device())?;
+        let cls = normed.i((.., 0))?.contiguous()?;
+        let patches = normed.i((.., 1..))?.contiguous()?;
+        Ok((cls, patches, grid))
+    }
+
+    /// The value facet of block `block` (1-based, as `--block` counts): the attention's value
+    /// projection of that block's input after its `norm1`, per token, before the heads mix them
+    /// (AnyLoc's `value` facet of layer `block - 1`, 0-based). Runs blocks 1..block-1 in full
+    /// and only norm1 and the value projection of block `block`. Returns the class token's value
+    /// [B, 384], the patch tokens' values [B, rows*cols, 384] and the grid, as
+    /// [`Dinov2::forward_tokens`] does.
+    pub fn forward_value(&self, x: &Tensor, block: usize) -> Result<(Tensor, Tensor, (usize, usize))> {
+        let depth = blocks_to_run(Some(block))?;
+        let (hidden, mut scratch, (batch, tokens, grid)) = self.run_blocks(x, depth - 1)?;
+        let last = &self.blocks[depth - 1];
+        last.norm1.forward(&hidden, &mut scratch.normed);
+        drop(hidden);
+        last.qkv.forward(&scratch.normed, &mut scratch.qkv);
+        let mut values = vec![0f32; batch * tokens * EMBED_DIM];
+        values.par_chunks_mut(EMBED_DIM).zip(scratch.qkv.par_chunks(3 * EMBED_DIM)).for_each(|(v, qkv)| {
+            v.copy_from_slice(&qkv[2 * EMBED_DIM..]);
+        });
+        let values = Tensor::from_vec(values, (batch, tokens, EMBED_DIM), x.device())?;
+        let cls = values.i((.., 0))?.contiguous()?;
+        let patches = values.i((.., 1..))?.contiguous()?;
+        Ok((cls, patches, grid))
+    }
+
+    /// Embeds a batch and runs its first `depth` blocks: the residual stream, the scratch buffers
+    /// and (batch, tokens per image, grid).
+    fn run_blocks(&self, x: &Tensor, depth: usize) -> Result<(Vec<f32>, Scratch, (usize, usize, (usize, usize)))> {
         let (batch, channels, height, width) = x.dims4()?;
         if channels != 3 || height == 0 || width == 0 {
             bail!("DINOv2 expects an RGB batch [B, 3, H, W], got {:?}", x.dims());
@@ -253,12 +299,7 @@ impl Dinov2 {
         for block in &self.blocks[..depth] {
             block.forward(&mut hidden, tokens, &mut scratch);
         }
-        self.norm.forward(&hidden, &mut scratch.normed);
-        drop(hidden);
-        let normed = Tensor::from_vec(std::mem::take(&mut scratch.normed), (batch, tokens, EMBED_DIM), x.device())?;
-        let cls = normed.i((.., 0))?.contiguous()?;
-        let patches = normed.i((.., 1..))?.contiguous()?;
-        Ok((cls, patches, grid))
+        Ok((hidden, scratch, (batch, tokens, grid)))
     }
 
     /// Writes each image's class token and position-embedded patch tokens into `hidden`
@@ -331,7 +372,10 @@ impl Dinov2 {
 
 impl Backbone for Dinov2 {
     fn forward_features(&self, images: &Tensor) -> Result<Features> {
-        let (cls, patches, grid) = self.forward_tokens(images, self.readout_block)?;
+        let (cls, patches, grid) = match (self.facet, self.readout_block) {
+            (Facet::Value, Some(block)) => self.forward_value(images, block)?,
+            _ => self.forward_tokens(images, self.readout_block)?,
+        };
         Ok(Features::Tokens { cls, patches, grid })
     }
 }

@@ -13,6 +13,10 @@ pub mod ops;
 pub mod preprocess;
 mod shared_map;
 mod vector;
+pub mod vlad;
+pub mod whiten;
+
+use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
@@ -38,13 +42,45 @@ pub trait Backbone: Send + Sync {
     fn forward_features(&self, images: &Tensor) -> candle_core::Result<Features>;
 }
 
+/// Which features of a transformer block are read out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Facet {
+    /// The block's output tokens, after the final LayerNorm (`--block K` reads block K's output).
+    #[default]
+    Token,
+    /// The attention's value projection of block K's input after its norm1 (AnyLoc's `value`
+    /// facet of layer K-1, 0-based); written `.bKv` in the encoder id.
+    Value,
+}
+
+impl Facet {
+    pub fn parse(name: &str) -> anyhow::Result<Self> {
+        match name {
+            "token" | "tokens" => Ok(Self::Token),
+            "value" => Ok(Self::Value),
+            other => bail!("unknown facet {other:?}; use token or value"),
+        }
+    }
+}
+
+/// An optional PCA-whitening after the aggregator: `dims` outputs, the pinned table of `hash`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WhitenRef {
+    pub dims: usize,
+    pub hash: vlad::TableHash,
+}
+
 /// Everything that decides what a descriptor means.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EncoderConfig {
     pub model: ModelKind,
     /// For transformers: read tokens after this block (1-based) instead of the final layer.
     pub block: Option<usize>,
+    /// For transformers: which features of `block` are read.
+    pub facet: Facet,
     pub aggregator: Aggregator,
+    /// PCA-whitening after the aggregator (then L2), named `+pcaD-hash` after it in the id.
+    pub whiten: Option<WhitenRef>,
     pub preprocess: Preprocess,
 }
 
@@ -57,7 +93,7 @@ impl EncoderConfig {
             ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => (None, Aggregator::Mean),
         };
         let preprocess = Preprocess { width: 224, height: 224, filter: ResizeFilter::Bilinear, center_crop: false };
-        Self { model, block, aggregator, preprocess }
+        Self { model, block, facet: Facet::Token, aggregator, whiten: None, preprocess }
     }
 
     /// Checks the combination before any weights are loaded.
@@ -71,6 +107,9 @@ impl EncoderConfig {
                 if let Some(k) = self.block.filter(|k| !(1..=12).contains(k)) {
                     bail!("{} has blocks 1..=12, got {k}", self.model);
                 }
+                if self.facet == Facet::Value && self.block.is_none() {
+                    bail!("the value facet needs a block (--block 1..=12)");
+                }
             }
             ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => {
                 if self.block.is_some() {
@@ -78,6 +117,12 @@ impl EncoderConfig {
                 }
                 if self.aggregator.needs_cls() {
                     bail!("aggregator {} needs a class token; {} has none", self.aggregator.id(), self.model);
+                }
+                if self.facet != Facet::Token {
+                    bail!("--facet applies to transformers only, not {}", self.model);
+                }
+                if matches!(self.aggregator, Aggregator::Vlad { .. }) {
+                    bail!("VLAD runs on transformer patch features, not on {}", self.model);
                 }
                 if width < 32 || height < 32 {
                     bail!("{} needs an input of at least 32x32, got {width}x{height}", self.model);
@@ -89,17 +134,28 @@ impl EncoderConfig {
 
     /// The id every descriptor made with this configuration carries.
     pub fn id(&self) -> EncoderId {
-        let block = self.block.map(|k| format!(".b{k}")).unwrap_or_default();
         let p = &self.preprocess;
         let crop = if p.center_crop { "+crop" } else { "" };
+        let whiten = self.whiten.map(|w| format!("+pca{}-{}", w.dims, w.hash)).unwrap_or_default();
         EncoderId(format!(
-            "{}{block}/{}/{}x{}{crop}/{}",
-            self.model,
+            "{}/{}{whiten}/{}x{}{crop}/{}",
+            self.readout(),
             self.aggregator.id(),
             p.width,
             p.height,
             p.filter.name()
         ))
+    }
+
+    /// The id's first part: the model and, for transformers, the block and facet, e.g.
+    /// `dinov2-s14.b8v` (block 8's value facet). A vocabulary records the readout it was fitted on.
+    pub fn readout(&self) -> String {
+        let facet = match self.facet {
+            Facet::Token => "",
+            Facet::Value => "v",
+        };
+        let block = self.block.map(|k| format!(".b{k}{facet}")).unwrap_or_default();
+        format!("{}{block}", self.model)
     }
 
     /// Parses what [`EncoderConfig::id`] writes, so a gallery can rebuild the encoder it was made with.
@@ -109,9 +165,23 @@ impl EncoderConfig {
         let [model_block, aggregator, size, filter] = parts[..] else {
             bail!("encoder id {text:?} is not model[.bK]/aggregator/WxH[+crop]/filter");
         };
-        let (model, block) = match model_block.split_once(".b") {
-            Some((model, block)) => (model, Some(block.parse().with_context(|| format!("block in {text:?}"))?)),
-            None => (model_block, None),
+        let (model, block, facet) = match model_block.split_once(".b") {
+            Some((model, block)) => {
+                let (block, facet) = match block.strip_suffix('v') {
+                    Some(block) => (block, Facet::Value),
+                    None => (block, Facet::Token),
+                };
+                (model, Some(block.parse().with_context(|| format!("block in {text:?}"))?), facet)
+            }
+            None => (model_block, None, Facet::Token),
+        };
+        let (aggregator, whiten) = match aggregator.rsplit_once("+pca") {
+            Some((aggregator, pca)) => {
+                let (dims, hash) = pca.split_once('-').with_context(|| format!("whitening in {text:?}"))?;
+                let dims = dims.parse().with_context(|| format!("whitening dimensions in {text:?}"))?;
+                (aggregator, Some(WhitenRef { dims, hash: vlad::TableHash::parse(hash)? }))
+            }
+            None => (aggregator, None),
         };
         let (size, center_crop) = match size.strip_suffix("+crop") {
             Some(size) => (size, true),
@@ -128,8 +198,14 @@ impl EncoderConfig {
             filter,
             center_crop,
         };
-        let config =
-            Self { model: ModelKind::from_name(model)?, block, aggregator: Aggregator::parse(aggregator)?, preprocess };
+        let config = Self {
+            model: ModelKind::from_name(model)?,
+            block,
+            facet,
+            aggregator: Aggregator::parse(aggregator)?,
+            whiten,
+            preprocess,
+        };
         config.validate()?;
         if &config.id() != id {
             bail!("encoder id {text:?} is not in canonical form (expected {})", config.id());
@@ -143,7 +219,15 @@ impl EncoderConfig {
             ModelKind::Dinov2S14 => 384,
             ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => 1280,
         };
-        self.aggregator.dim(channels)
+        match self.whiten {
+            Some(w) => w.dims,
+            None => self.aggregator.dim(channels),
+        }
+    }
+
+    /// This configuration without its whitening: what a whitening table is fitted on.
+    pub fn unwhitened(&self) -> Self {
+        Self { whiten: None, ..*self }
     }
 }
 
@@ -173,6 +257,9 @@ pub struct Encoder {
     config: EncoderConfig,
     id: EncoderId,
     backbone: Box<dyn Backbone>,
+    /// VLAD's centres, when the aggregator is VLAD.
+    vocabulary: Option<Arc<vlad::Vocabulary>>,
+    whitening: Option<Arc<whiten::Whitening>>,
     device: Device,
 }
 
@@ -180,13 +267,43 @@ impl Encoder {
     /// Loads `config`'s model from the weight cache, fetching it first if needed.
     pub fn load(config: EncoderConfig, device: &Device) -> anyhow::Result<Self> {
         config.validate()?;
+        let vocabulary = match config.aggregator {
+            Aggregator::Vlad { k, vocab } => {
+                let vocabulary = vlad::Vocabulary::resolve(vocab)?;
+                if vocabulary.k != k || vocabulary.info.readout != config.readout() {
+                    bail!(
+                        "vocabulary {vocab} has {} centres fitted on {}, not {k} on {}",
+                        vocabulary.k,
+                        vocabulary.info.readout,
+                        config.readout()
+                    );
+                }
+                Some(vocabulary)
+            }
+            _ => None,
+        };
+        let whitening = match config.whiten {
+            Some(WhitenRef { dims, hash }) => {
+                let whitening = whiten::Whitening::resolve(hash)?;
+                let input = config.unwhitened().id();
+                if whitening.out_dim != dims || whitening.info.input != input.0 {
+                    bail!(
+                        "whitening {hash} maps {} to {} dimensions, not {input} to {dims}",
+                        whitening.info.input,
+                        whitening.out_dim
+                    );
+                }
+                Some(whitening)
+            }
+            None => None,
+        };
         let vb = weights::var_builder(config.model, device)?;
         let backbone: Box<dyn Backbone> = match config.model {
-            ModelKind::Dinov2S14 => Box::new(dinov2::Dinov2::load(vb, config.block)?),
+            ModelKind::Dinov2S14 => Box::new(dinov2::Dinov2::load_facet(vb, config.block, config.facet)?),
             ModelKind::MobileNetV2 => Box::new(mobilenetv2::MobileNetV2::load(vb)?),
             ModelKind::EfficientNetLite0 => Box::new(efficientnet_lite0::EfficientNetLite0::load(vb)?),
         };
-        Ok(Self { config, id: config.id(), backbone, device: device.clone() })
+        Ok(Self { config, id: config.id(), backbone, vocabulary, whitening, device: device.clone() })
     }
 
     pub fn config(&self) -> &EncoderConfig {
@@ -218,7 +335,28 @@ impl Encoder {
     /// Encodes an already preprocessed [B, 3, H, W] batch into [B, dim] L2-normalised rows.
     pub fn encode_tensor(&self, batch: &Tensor) -> anyhow::Result<Tensor> {
         let features = self.backbone.forward_features(batch).context("backbone forward pass")?;
-        self.config.aggregator.apply(&features)
+        let descriptors = match (&self.vocabulary, &features) {
+            (Some(vocabulary), Features::Tokens { patches, .. }) => {
+                let (images, _, channels) = patches.dims3()?;
+                if channels != vocabulary.dim {
+                    bail!("vocabulary {} is {}-d, the features are {channels}-d", vocabulary.hash, vocabulary.dim);
+                }
+                let rows = vlad::vlad_batch(&dense::flat(patches)?, images, vocabulary);
+                Tensor::from_vec(rows, (images, vocabulary.k * vocabulary.dim), batch.device())?
+            }
+            _ => self.config.aggregator.apply(&features)?,
+        };
+        match &self.whitening {
+            Some(whitening) => {
+                let (images, dim) = descriptors.dims2()?;
+                if dim != whitening.in_dim {
+                    bail!("whitening {} takes {}-d descriptors, got {dim}", whitening.hash, whitening.in_dim);
+                }
+                let rows = whitening.apply(&dense::flat(&descriptors)?);
+                Ok(Tensor::from_vec(rows, (images, whitening.out_dim), batch.device())?)
+            }
+            None => Ok(descriptors),
+        }
     }
 
     /// The backbone's raw features, for callers that pool regions themselves.
@@ -264,6 +402,27 @@ mod tests {
         c.block = None;
         c.preprocess = Preprocess { width: 280, height: 210, filter: ResizeFilter::Bicubic, center_crop: true };
         configs.push(c);
+        let mut v = EncoderConfig::default_for(ModelKind::Dinov2S14);
+        v.facet = Facet::Value;
+        v.block = Some(7);
+        v.aggregator = Aggregator::Vlad { k: 32, vocab: vlad::TableHash(0x1a2b_3c4d) };
+        assert_eq!(v.id().0, "dinov2-s14.b7v/vlad32-1a2b3c4d/224x224/bilinear");
+        assert_eq!(v.dim(), 32 * 384);
+        configs.push(v);
+        let mut other = v;
+        other.aggregator = Aggregator::Vlad { k: 32, vocab: vlad::TableHash(0x1a2b_3c4e) };
+        assert_ne!(other.id(), v.id(), "another vocabulary, another id");
+        configs.push(other);
+        let mut w = v;
+        w.whiten = Some(WhitenRef { dims: 512, hash: vlad::TableHash(0xdead_beef) });
+        assert_eq!(w.id().0, "dinov2-s14.b7v/vlad32-1a2b3c4d+pca512-deadbeef/224x224/bilinear");
+        assert_eq!((w.dim(), w.unwhitened()), (512, v));
+        configs.push(w);
+        let mut g = EncoderConfig::default_for(ModelKind::Dinov2S14);
+        g.aggregator = Aggregator::ClsGem { p: 3.0 };
+        g.whiten = Some(WhitenRef { dims: 256, hash: vlad::TableHash(7) });
+        assert_eq!(g.id().0, "dinov2-s14.b8/cls+gem+pca256-00000007/224x224/bilinear");
+        configs.push(g);
         for config in configs {
             assert_eq!(EncoderConfig::from_id(&config.id()).unwrap(), config, "{}", config.id());
         }
@@ -283,6 +442,12 @@ mod tests {
         d.preprocess.width = 224;
         d.block = Some(13);
         assert!(d.validate().is_err());
+        d.block = None;
+        d.facet = Facet::Value;
+        assert!(d.validate().is_err(), "the value facet needs a block");
+        let mut m = EncoderConfig::default_for(ModelKind::MobileNetV2);
+        m.aggregator = Aggregator::Vlad { k: 32, vocab: vlad::TableHash(1) };
+        assert!(m.validate().is_err());
     }
 
     #[test]

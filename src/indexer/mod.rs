@@ -6,6 +6,7 @@
 //! before decoding, so re-running an interrupted index resumes it. A bad file is reported and
 //! skipped; it never stops the run.
 
+pub mod fit;
 pub mod sources;
 
 use std::collections::HashSet;

@@ -1,0 +1,68 @@
+//! Samples for the pinned tables that are fitted on gallery windows (VLAD vocabularies, PCA
+//! whitening): panoramas are decoded and cut into windows exactly as `index` does, then encoded.
+
+use anyhow::Context;
+use rayon::prelude::*;
+
+use super::SourcePanorama;
+use crate::encoder::vlad::SplitMix64;
+use crate::encoder::{Encoder, Features, preprocess};
+use crate::windows::WindowConfig;
+
+/// Decodes a panorama and renders its windows as the indexer does.
+fn windows_of(source: &SourcePanorama, windows: &WindowConfig) -> anyhow::Result<Vec<image::RgbImage>> {
+    let panorama = preprocess::open_image(&source.path, preprocess::DEFAULT_MAX_PIXELS)
+        .with_context(|| format!("decoding {}", source.path.display()))?;
+    Ok(windows.render_covering(&panorama, source.meta.coverage)?.1)
+}
+
+/// Up to `per_window` patch features [n * dim] of every window of every panorama, drawn without
+/// replacement by a generator seeded with `seed` (the same inputs give the same sample).
+pub fn sample_patch_features(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    sources: &[SourcePanorama],
+    per_window: usize,
+    seed: u64,
+) -> anyhow::Result<(Vec<f32>, usize)> {
+    let mut rng = SplitMix64(seed);
+    let mut sample = Vec::new();
+    let mut dim = 0;
+    for (i, source) in sources.iter().enumerate() {
+        let crops = windows_of(source, windows)?;
+        let batch = encoder.config().preprocess.batch(&crops, encoder.device())?;
+        let Features::Tokens { patches, .. } = encoder.features(&batch)? else {
+            anyhow::bail!("a vocabulary is fitted on transformer patch features");
+        };
+        let (images, positions, channels) = patches.dims3()?;
+        dim = channels;
+        let values = patches.flatten_all()?.to_vec1::<f32>()?;
+        for image in values.chunks_exact(positions * channels).take(images) {
+            // A partial Fisher-Yates shuffle picks `per_window` distinct positions.
+            let mut order: Vec<usize> = (0..positions).collect();
+            for j in 0..per_window.min(positions) {
+                let pick = j + rng.below(positions - j);
+                order.swap(j, pick);
+                sample.extend_from_slice(&image[order[j] * channels..(order[j] + 1) * channels]);
+            }
+        }
+        tracing::info!(panorama = i + 1, of = sources.len(), "sampled patch features");
+    }
+    Ok((sample, dim))
+}
+
+/// The descriptors [n * dim] of every window of every panorama, in order.
+pub fn window_descriptors(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    sources: &[SourcePanorama],
+) -> anyhow::Result<Vec<f32>> {
+    let mut out = Vec::new();
+    for (i, source) in sources.iter().enumerate() {
+        let crops = windows_of(source, windows)?;
+        let rows: Vec<Vec<f32>> = encoder.encode_images(&crops)?.into_par_iter().map(|d| d.values).collect();
+        rows.iter().for_each(|r| out.extend_from_slice(r));
+        tracing::info!(panorama = i + 1, of = sources.len(), "encoded windows");
+    }
+    Ok(out)
+}
