@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use panoloc::encoder::dinov2::{Dinov2, EMBED_DIM};
-use panoloc::encoder::{Backbone, Features};
+use panoloc::encoder::{Backbone, Facet, Features};
 use panoloc::weights::{self, ModelKind};
 
 fn load(readout_block: Option<usize>) -> Dinov2 {
@@ -149,4 +149,44 @@ fn time_224_crops() {
         let per_crop = start.elapsed().as_secs_f64() * 1e3 / (runs * batch) as f64;
         println!("batch {batch}: {per_crop:.1} ms per 224-px crop (final layer)");
     }
+}
+
+/// The value facet of block k, rebuilt from block k-1's tokens and the checkpoint's tensors: both
+/// LayerNorms (the final `layernorm` the token readout applies and block k's `norm1`) standardise
+/// the same residual stream, so norm1(h) = w1 * (tokens - bf) / wf + b1, and the facet is
+/// norm1(h) Wvᵀ + bv.
+#[test]
+fn value_facet_is_the_value_projection_of_the_blocks_normalised_input() {
+    let inputs = common::fixture("inputs.npy");
+    let block = 8;
+    let (cls, patches, grid) = model().forward_value(&inputs, block).unwrap();
+    assert_eq!((cls.dims(), patches.dims(), grid), (&[2, EMBED_DIM][..], &[2, 256, EMBED_DIM][..], (16, 16)));
+    let ours = with_cls(&cls, &patches);
+
+    let vb = weights::var_builder(ModelKind::Dinov2S14, &Device::Cpu).unwrap();
+    let get = |name: &str| vb.get_unchecked(name).unwrap();
+    let layer = format!("encoder.layer.{}", block - 1);
+    let (wf, bf) = (get("layernorm.weight"), get("layernorm.bias"));
+    let (w1, b1) = (get(&format!("{layer}.norm1.weight")), get(&format!("{layer}.norm1.bias")));
+    let (wv, bv) = (get(&format!("{layer}.attention.attention.value.weight")), get(&format!("{layer}.attention.attention.value.bias")));
+    let previous = tokens(model(), &inputs, Some(block - 1));
+    let standardised = previous.broadcast_sub(&bf).unwrap().broadcast_div(&wf).unwrap();
+    let normed = standardised.broadcast_mul(&w1).unwrap().broadcast_add(&b1).unwrap();
+    let reference = normed.broadcast_matmul(&wv.t().unwrap()).unwrap().broadcast_add(&bv).unwrap();
+    for image in 0..2 {
+        let cosines = token_cosines(&ours.get(image).unwrap(), &reference.get(image).unwrap());
+        let worst = cosines.iter().copied().fold(1f32, f32::min);
+        assert!(worst > 0.999, "image {image}: worst token cosine {worst}");
+    }
+    // The facet chosen at load is what the `Backbone` impl returns, and it is not the tokens.
+    let vb = weights::var_builder(ModelKind::Dinov2S14, &Device::Cpu).unwrap();
+    let backbone = Dinov2::load_facet(vb, Some(block), Facet::Value).unwrap();
+    let Features::Tokens { patches: from_backbone, .. } = backbone.forward_features(&inputs).unwrap() else {
+        panic!("DINOv2 yields tokens");
+    };
+    assert_eq!(max_abs_diff(&from_backbone, &patches), 0.0);
+    let (_, block_tokens, _) = model().forward_tokens(&inputs, Some(block)).unwrap();
+    assert!(max_abs_diff(&block_tokens, &patches) > 0.1);
+    let vb = weights::var_builder(ModelKind::Dinov2S14, &Device::Cpu).unwrap();
+    assert!(Dinov2::load_facet(vb, None, Facet::Value).is_err(), "the value facet needs a block");
 }
