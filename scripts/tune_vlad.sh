@@ -11,8 +11,9 @@
 # ones, disjoint from tune.csv: what vocabularies and whitenings are fitted on). Every row indexes
 # tune.csv with gnomonic 60° N = 16 windows and is evaluated on each query set that exists:
 # OUT_DIR/q (synthetic, `make-queries --seed 1 --per-panorama 2`, always made) and OUT_DIR/q-hard,
-# OUT_DIR/q-neighbour (made when `make-queries --protocol` exists). Vocabularies (OUT_DIR/vocab) and
-# whitenings (OUT_DIR/pca) are fitted when missing. A finished result is skipped, so a run resumes.
+# OUT_DIR/q-neighbour (made when `make-queries --protocol` exists; 8 views per eligible panorama).
+# Vocabularies (OUT_DIR/vocab) and whitenings (OUT_DIR/pca) are fitted when missing. A finished
+# result is skipped, so a run resumes.
 # CPU-bound: run it under `nice -n 10` on a shared machine.
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
@@ -32,6 +33,7 @@ rows=(
     "vlad32-b9-token|@VOCAB(9,token)"
     "vlad32-b6-token|@VOCAB(6,token)"
     "vlad32-b8-value-pca512|@PCA(8,value,512,1)"
+    "vlad32-b7-value-pca512|@PCA(7,value,512,1)"
     "vlad32-b8-value-pca512-nowhite|@PCA(8,value,512,0)"
 )
 if [ "${1:-}" = "--list" ]; then
@@ -48,8 +50,8 @@ import json, os, re, sys
 out, rows = sys.argv[1], sys.argv[2:]
 sets = [s for s in ("synthetic", "hard", "neighbour") if any(os.path.exists(f"{out}/results/{r.split('|')[0]}.{s}.json") for r in rows)]
 head = " | ".join(f"{s} R@1 / 5 / 10" for s in sets)
-print(f"| row | encoder | dim | {head} | encode ms/query* | index panoramas/min* | bytes/window |")
-print("|---|---|---|" + "---|" * len(sets) + "---|---|---|")
+print(f"| row | encoder | dim | {head} | encode ms/query* | index panoramas/min* | segment bytes/window | all bytes/window |")
+print("|---|---|---|" + "---|" * len(sets) + "---|---|---|---|")
 for r in rows:
     name = r.split("|")[0]
     res = {s: f"{out}/results/{name}.{s}.json" for s in sets}
@@ -70,15 +72,14 @@ for r in rows:
     m = re.search(r"\(([0-9.]+) panoramas/min\)", log)
     speed = m.group(1) if m else "-"
     stats = f"{out}/results/{name}.stats.json"
-    dim = bpw = "-"
+    dim = seg = bpw = "-"
     if os.path.exists(stats):
         st = json.load(open(stats))
-        dim = st.get("dim", "-")
-        windows = st.get("windows") or 1
-        b = st.get("bytes") or {}
-        total = sum(v for v in b.values() if isinstance(v, (int, float))) if isinstance(b, dict) else b
-        bpw = f"{total / windows:,.0f}" if total else "-"
-    print(f"| {name} | `{enc}` | {dim} | " + " | ".join(cells) + f" | {ms} | {speed} | {bpw} |")
+        seg = st["bytes"]["segments"] / st["windows"]
+        dim = f"{round(seg / 4 / 1024) * 1024 if seg > 8192 else round(seg / 4)}"
+        seg = f"{seg:,.0f}"
+        bpw = f"{st['bytes_per_window']:,.0f}"
+    print(f"| {name} | `{enc}` | {dim} | " + " | ".join(cells) + f" | {ms} | {speed} | {seg} | {bpw} |")
 print("\n\\* Wall-clock on a shared 2-core machine while other jobs ran: indicative, not benchmarks.")
 PY
     exit 0
@@ -102,7 +103,10 @@ fi
 [ -f "$out/q/queries.csv" ] || "$bin" make-queries --panoramas "$out/tune.csv" --out "$out/q" --seed 1 --per-panorama 2
 for protocol in hard neighbour; do
     if [ ! -f "$out/q-$protocol/queries.csv" ] && "$bin" make-queries --help | grep -q -- "--protocol"; then
-        "$bin" make-queries --panoramas "$out/tune.csv" --out "$out/q-$protocol" --seed 1 --per-panorama 2 \
+        # Only 8 of the 100 tuning panoramas have another within 25 m: 8 views each for neighbour.
+        per=2
+        [ "$protocol" = neighbour ] && per=8
+        "$bin" make-queries --panoramas "$out/tune.csv" --out "$out/q-$protocol" --seed 1 --per-panorama "$per" \
             --protocol "$protocol" >"$out/logs/make-queries-$protocol.log" 2>&1 || echo "make-queries $protocol failed" >&2
     fi
 done

@@ -168,7 +168,10 @@ fn value_facet_is_the_value_projection_of_the_blocks_normalised_input() {
     let layer = format!("encoder.layer.{}", block - 1);
     let (wf, bf) = (get("layernorm.weight"), get("layernorm.bias"));
     let (w1, b1) = (get(&format!("{layer}.norm1.weight")), get(&format!("{layer}.norm1.bias")));
-    let (wv, bv) = (get(&format!("{layer}.attention.attention.value.weight")), get(&format!("{layer}.attention.attention.value.bias")));
+    let (wv, bv) = (
+        get(&format!("{layer}.attention.attention.value.weight")),
+        get(&format!("{layer}.attention.attention.value.bias")),
+    );
     let previous = tokens(model(), &inputs, Some(block - 1));
     let standardised = previous.broadcast_sub(&bf).unwrap().broadcast_div(&wf).unwrap();
     let normed = standardised.broadcast_mul(&w1).unwrap().broadcast_add(&b1).unwrap();

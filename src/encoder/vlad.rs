@@ -22,8 +22,11 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-/// The vocabularies that ship with panoloc, compiled in.
-const BUILTIN_VOCABULARIES: &[&[u8]] = &[];
+/// The vocabularies that ship with panoloc, compiled in: 32 centres over the value facet of
+/// DINOv2 blocks 8 and 7, fitted on the training (odd) split by `panoloc vocab fit` (the command
+/// is in docs/RESULTS.md, "VLAD (issue 13)").
+const BUILTIN_VOCABULARIES: &[&[u8]] =
+    &[include_bytes!("vocab/dinov2-s14-b8v-k32.safetensors"), include_bytes!("vocab/dinov2-s14-b7v-k32.safetensors")];
 
 /// The first 32 bits of a pinned file's sha256, written as 8 hex digits in encoder ids.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -405,6 +408,22 @@ mod tests {
             assert!((c.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-5);
         }
         assert!(spherical_kmeans(&data[..6], 3, 3, 5, 1).is_err());
+    }
+
+    #[test]
+    fn the_shipped_vocabularies_are_pinned_by_hash() {
+        for (readout, hash) in [("dinov2-s14.b8v", "4a1a9a15"), ("dinov2-s14.b7v", "03e5c0b4")] {
+            let v = Vocabulary::builtin_for(readout, 32).unwrap();
+            assert_eq!((v.k, v.dim, v.hash.to_string().as_str()), (32, 384, hash), "{readout}");
+            assert_eq!(Vocabulary::resolve(v.hash).unwrap().centres, v.centres);
+            for c in v.centres.chunks_exact(v.dim) {
+                assert!((c.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
+            }
+            assert_eq!(choose(readout, 32, None).unwrap().hash, v.hash);
+        }
+        assert!(choose("dinov2-s14.b8v", 64, None).is_err(), "no 64-centre vocabulary ships");
+        assert!(choose("dinov2-s14.b11", 32, None).is_err());
+        assert!(Vocabulary::resolve(TableHash(0)).is_err());
     }
 
     #[test]
