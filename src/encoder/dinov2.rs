@@ -72,6 +72,18 @@ impl Scratch {
     }
 }
 
+/// The residual stream after some blocks, with the scratch buffers and the batch's shape.
+struct Stream {
+    /// [batch * tokens, 384].
+    hidden: Vec<f32>,
+    scratch: Scratch,
+    batch: usize,
+    /// Tokens per image: the class token and the patches.
+    tokens: usize,
+    /// The patch grid (rows, cols).
+    grid: (usize, usize),
+}
+
 /// One pre-norm transformer block with layer scale.
 struct Block {
     norm1: Norm,
@@ -240,7 +252,7 @@ impl Dinov2 {
     /// `get_intermediate_layers(norm=True)` does.
     pub fn forward_tokens(&self, x: &Tensor, readout_block: Option<usize>) -> Result<(Tensor, Tensor, (usize, usize))> {
         let depth = blocks_to_run(readout_block)?;
-        let (hidden, mut scratch, (batch, tokens, grid)) = self.run_blocks(x, depth)?;
+        let Stream { hidden, mut scratch, batch, tokens, grid } = self.run_blocks(x, depth)?;
         self.norm.forward(&hidden, &mut scratch.normed);
         drop(hidden);
         let normed = Tensor::from_vec(std::mem::take(&mut scratch.normed), (batch, tokens, EMBED_DIM), x.device())?;
@@ -257,7 +269,7 @@ impl Dinov2 {
     /// [`Dinov2::forward_tokens`] does.
     pub fn forward_value(&self, x: &Tensor, block: usize) -> Result<(Tensor, Tensor, (usize, usize))> {
         let depth = blocks_to_run(Some(block))?;
-        let (hidden, mut scratch, (batch, tokens, grid)) = self.run_blocks(x, depth - 1)?;
+        let Stream { hidden, mut scratch, batch, tokens, grid } = self.run_blocks(x, depth - 1)?;
         let last = &self.blocks[depth - 1];
         last.norm1.forward(&hidden, &mut scratch.normed);
         drop(hidden);
@@ -272,9 +284,8 @@ impl Dinov2 {
         Ok((cls, patches, grid))
     }
 
-    /// Embeds a batch and runs its first `depth` blocks: the residual stream, the scratch buffers
-    /// and (batch, tokens per image, grid).
-    fn run_blocks(&self, x: &Tensor, depth: usize) -> Result<(Vec<f32>, Scratch, (usize, usize, (usize, usize)))> {
+    /// Embeds a batch and runs its first `depth` blocks.
+    fn run_blocks(&self, x: &Tensor, depth: usize) -> Result<Stream> {
         let (batch, channels, height, width) = x.dims4()?;
         if channels != 3 || height == 0 || width == 0 {
             bail!("DINOv2 expects an RGB batch [B, 3, H, W], got {:?}", x.dims());
@@ -299,7 +310,7 @@ impl Dinov2 {
         for block in &self.blocks[..depth] {
             block.forward(&mut hidden, tokens, &mut scratch);
         }
-        Ok((hidden, scratch, (batch, tokens, grid)))
+        Ok(Stream { hidden, scratch, batch, tokens, grid })
     }
 
     /// Writes each image's class token and position-embedded patch tokens into `hidden`
