@@ -15,6 +15,7 @@
 //!   not comparable with the yaw of a neighbour `eval` finds.
 
 use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -116,7 +117,7 @@ pub fn write_query_set(
                 // Decoded per query: a cache of other panoramas would hold hundreds of MB.
                 let mut others: HashMap<usize, RgbImage> = HashMap::new();
                 for o in &h.occluders {
-                    if let std::collections::hash_map::Entry::Vacant(e) = others.entry(o.source) {
+                    if let Entry::Vacant(e) = others.entry(o.source) {
                         e.insert(open(&sources[o.source])?);
                     }
                 }
@@ -373,8 +374,11 @@ mod tests {
         assert_eq!(neighbours_within(&positions[..2], d - 1e-6), vec![Vec::<usize>::new(), vec![]]);
     }
 
+    /// A test panorama's position and external id.
+    type Meta<'a> = (Option<(f64, f64)>, Option<&'a str>);
+
     /// Small distinct panoramas in `dir`, with these positions and external ids.
-    fn sources(dir: &Path, metas: &[(Option<(f64, f64)>, Option<&str>)]) -> Vec<SourcePanorama> {
+    fn sources(dir: &Path, metas: &[Meta]) -> Vec<SourcePanorama> {
         metas
             .iter()
             .enumerate()
