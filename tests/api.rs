@@ -5,7 +5,7 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::server::{ADMIN_TOKEN, Server, base_gallery_copy, multipart, rendered_view};
+use common::server::{ADMIN_TOKEN, Part, Server, base_gallery_copy, multipart, multipart_parts, rendered_view};
 use serde_json::Value;
 
 fn localize(server: &Server, photo: &[u8], fields: &[(&str, &str)]) -> (u16, Value) {
@@ -199,6 +199,38 @@ fn admin_routes_are_disabled_without_a_configured_token() {
 }
 
 #[test]
+fn read_only_comes_from_1_yes_or_the_bare_flag_and_a_bad_value_is_refused() {
+    let (_dir, gallery) = base_gallery_copy();
+    // An unknown job: 404 where admin routes are on, 403 admin_disabled where the server is read-only.
+    let admin = |server: &Server| {
+        let (status, _, body) = server.request("GET", "/v1/admin/jobs/999999", None, Some(ADMIN_TOKEN), b"");
+        let body: Value = serde_json::from_slice(&body).unwrap();
+        (status, error_code(&body).to_string())
+    };
+    let read_only = (403, "admin_disabled".to_string());
+    for value in ["1", "Yes"] {
+        let server = Server::start_with_env(&gallery, &[], Some(ADMIN_TOKEN), &[("PANOLOC_READ_ONLY", value)]);
+        assert_eq!(admin(&server), read_only, "PANOLOC_READ_ONLY={value}");
+    }
+    let server = Server::start(&gallery, &["--read-only"], Some(ADMIN_TOKEN));
+    assert_eq!(admin(&server), read_only, "--read-only");
+    drop(server);
+    let server = Server::start_with_env(&gallery, &[], Some(ADMIN_TOKEN), &[("PANOLOC_READ_ONLY", "0")]);
+    assert_eq!(admin(&server), (404, "not_found".to_string()), "PANOLOC_READ_ONLY=0");
+    drop(server);
+
+    let out = common::server::panoloc()
+        .args(["serve", "--addr", "127.0.0.1:0", "--gallery"])
+        .arg(&gallery)
+        .env("PANOLOC_READ_ONLY", "maybe")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("'maybe'") && stderr.contains("1/0, true/false, yes/no"), "{stderr}");
+}
+
+#[test]
 fn a_kill_during_ingest_loses_no_acknowledged_upload() {
     let (_dir, gallery) = base_gallery_copy();
     let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
@@ -312,6 +344,45 @@ fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
     let (status, answer) = localize(&server, &good, &[]);
     assert_eq!(status, 200, "{answer}");
     assert_eq!(server.json("/healthz").0, 200);
+}
+
+#[test]
+fn a_file_under_another_name_than_image_is_named_in_the_error() {
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &[], None);
+    let photo = rendered_view(&common::geovisio_panoramas()[0], 30.0);
+    let photo = photo.as_slice();
+    let post = |parts: &[Part]| {
+        let (ct, body) = multipart_parts(parts);
+        let (status, _, body) = server.request("POST", "/v1/localize", Some(&ct), None, &body);
+        (status, serde_json::from_slice::<Value>(&body).unwrap())
+    };
+    let top_n: Part = ("top_n", None, None, &b"2"[..]);
+    // A file part (a filename, an image content type, or both) under another name.
+    for (filename, content_type) in
+        [(Some("IMG_0001.jpg"), Some("image/jpeg")), (None, Some("image/jpeg")), (Some("p.jpg"), None)]
+    {
+        let (status, body) = post(&[top_n, ("photo", filename, content_type, photo)]);
+        assert_eq!((status, error_code(&body)), (400, "missing_image"), "{filename:?} {content_type:?}: {body}");
+        assert_eq!(
+            body["error"]["message"], "expected a file field named `image` (got `photo`)",
+            "{filename:?} {content_type:?}"
+        );
+    }
+    // Even when its bytes happen to be text.
+    let (status, body) = post(&[("upload", Some("notes.txt"), Some("text/plain"), &b"hello"[..])]);
+    assert_eq!((status, error_code(&body)), (400, "missing_image"), "{body}");
+    assert_eq!(body["error"]["message"], "expected a file field named `image` (got `upload`)");
+    // A stray file beside the `image` part does no harm.
+    let (status, body) = post(&[
+        ("photo", Some("a.jpg"), Some("image/jpeg"), photo),
+        ("image", Some("b.jpg"), Some("image/jpeg"), photo),
+    ]);
+    assert_eq!(status, 200, "{body}");
+    // Without a filename or an image type, bytes that are not text are still a bad text field.
+    let (status, body) =
+        post(&[("image", Some("b.jpg"), Some("image/jpeg"), photo), ("note", None, None, &b"\xff\xfe"[..])]);
+    assert_eq!((status, error_code(&body)), (400, "invalid_field"), "{body}");
 }
 
 #[test]

@@ -2,7 +2,9 @@
 //! raw `image/jpeg` / `image/png` body (fields then come from the query string).
 //!
 //! Every rejection is an [`ApiError`]: 413 past the byte limit, 415 for other content types, 400
-//! for a malformed form. Decoding happens later, on the encode pool.
+//! for a malformed form. A file part under another name than `image` (one with a filename, an
+//! image content type or an image's magic bytes) is never read as a text field: without an `image`
+//! part the answer is `missing_image`, naming the part that was sent. Decoding happens later, on the encode pool.
 
 use std::collections::HashMap;
 
@@ -66,6 +68,8 @@ async fn read_multipart(
         .await
         .map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))?;
     let mut image = None;
+    // The first file part under another name (`photo`, `file`...), for the error if `image` is missing.
+    let mut stray_file: Option<String> = None;
     let mut total = 0usize;
     loop {
         let field = match form.next_field().await {
@@ -75,6 +79,7 @@ async fn read_multipart(
         };
         let name = field.name().unwrap_or("").to_string();
         let declared = field.content_type().map(str::to_ascii_lowercase);
+        let has_filename = field.file_name().is_some();
         let data = field.bytes().await.map_err(|e| multipart_error(e.status(), e.body_text(), limit))?;
         total += data.len();
         if total > limit {
@@ -85,20 +90,35 @@ async fn read_multipart(
                 return Err(ApiError::bad_request("invalid_multipart", "more than one `image` part"));
             }
             image = Some((data, declared));
+        } else if !name.is_empty() && is_file(has_filename, declared.as_deref(), &data) {
+            // A photo sent under another name: not a text field, and named in the error below.
+            stray_file.get_or_insert(name);
         } else if !name.is_empty() {
             let text = String::from_utf8(data.to_vec())
                 .map_err(|_| ApiError::bad_request("invalid_field", format!("field {name} is not UTF-8 text")))?;
             fields.insert(name, text);
         }
     }
-    let (bytes, declared) =
-        image.ok_or_else(|| ApiError::bad_request("missing_image", "no `image` part in the form"))?;
+    let (bytes, declared) = image.ok_or_else(|| match &stray_file {
+        Some(name) => {
+            ApiError::bad_request("missing_image", format!("expected a file field named `image` (got `{name}`)"))
+        }
+        None => ApiError::bad_request("missing_image", "no `image` part in the form"),
+    })?;
     let extension = match (sniff(&bytes), declared.as_deref()) {
         (Some(ext), _) => ext,
         (None, Some("image/png")) => "png",
         _ => "jpg",
     };
     Ok(UploadedImage { bytes, extension, fields })
+}
+
+/// Whether a form part is a file rather than a text field: it has a filename, declares an image
+/// (or opaque binary) content type, or starts with an image's magic bytes.
+fn is_file(has_filename: bool, declared: Option<&str>, data: &[u8]) -> bool {
+    has_filename
+        || declared.is_some_and(|t| t.starts_with("image/") || t == "application/octet-stream")
+        || sniff(data).is_some()
 }
 
 /// The file type from the magic bytes, when it is one we store.

@@ -5,6 +5,7 @@ pub mod bench_search;
 pub mod calibrate;
 pub mod demo;
 pub mod embed;
+pub mod env_bool;
 pub mod eval;
 pub mod gallery;
 pub mod gallery_args;

@@ -19,8 +19,9 @@ pub struct ServeArgs {
     #[arg(long, env = "PANOLOC_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
     /// Open the gallery read-only (beside another process that writes); no admin routes. It serves
-    /// the gallery as it was at start: restart it to see later writes.
-    #[arg(long, env = "PANOLOC_READ_ONLY")]
+    /// the gallery as it was at start: restart it to see later writes. PANOLOC_READ_ONLY takes
+    /// 1/0, true/false, yes/no or on/off.
+    #[arg(long, env = "PANOLOC_READ_ONLY", value_parser = super::env_bool::parse)]
     pub read_only: bool,
     /// Threads that decode and encode photos.
     #[arg(long, default_value_t = 1, env = "PANOLOC_ENCODE_WORKERS")]

@@ -60,6 +60,11 @@ pub struct Server {
 impl Server {
     /// Starts `panoloc serve` on a free port with `extra` flags and waits until it is ready.
     pub fn start(gallery: &Path, extra: &[&str], token: Option<&str>) -> Self {
+        Self::start_with_env(gallery, extra, token, &[])
+    }
+
+    /// [`Server::start`] with environment variables set for the child.
+    pub fn start_with_env(gallery: &Path, extra: &[&str], token: Option<&str>, env: &[(&str, &str)]) -> Self {
         let mut command = panoloc();
         command
             .arg("serve")
@@ -68,6 +73,8 @@ impl Server {
             .args(["--addr", "127.0.0.1:0"])
             .args(extra)
             .env_remove("PANOLOC_ADMIN_TOKEN")
+            .env_remove("PANOLOC_READ_ONLY")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
         if let Some(token) = token {
@@ -174,6 +181,31 @@ pub fn multipart(fields: &[(&str, &str)], image: Option<(&[u8], &str)>) -> (Stri
             )
             .as_bytes(),
         );
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+/// One form part: (name, filename, content type, bytes).
+pub type Part<'a> = (&'a str, Option<&'a str>, Option<&'a str>, &'a [u8]);
+
+/// A multipart/form-data body of arbitrary parts.
+pub fn multipart_parts(parts: &[Part]) -> (String, Vec<u8>) {
+    let boundary = "panoloc-test-boundary-7d1f";
+    let mut body = Vec::new();
+    for (name, filename, content_type, bytes) in parts {
+        let mut head = format!("--{boundary}\r\ncontent-disposition: form-data; name=\"{name}\"");
+        if let Some(filename) = filename {
+            head.push_str(&format!("; filename=\"{filename}\""));
+        }
+        head.push_str("\r\n");
+        if let Some(content_type) = content_type {
+            head.push_str(&format!("content-type: {content_type}\r\n"));
+        }
+        head.push_str("\r\n");
+        body.extend_from_slice(head.as_bytes());
         body.extend_from_slice(bytes);
         body.extend_from_slice(b"\r\n");
     }
