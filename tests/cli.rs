@@ -69,7 +69,7 @@ fn embed_refuses_a_cls_aggregator_on_a_cnn() {
 }
 
 #[test]
-fn index_then_localize_json_then_verify() {
+fn index_then_localize_json_and_text_then_verify() {
     let dir = tempfile::tempdir().unwrap();
     let gallery = dir.path().join("g");
     let out =
@@ -102,6 +102,21 @@ fn index_then_localize_json_then_verify() {
             assert!(answer["timing_ms"][key].is_f64(), "{key}");
         }
     }
+    // The text output: a calibrated confidence and the refined heading of the JSON answer, nothing
+    // about the window's own yaw.
+    let out = panoloc().args(["localize", "--top-n", "3", "--gallery"]).arg(&gallery).args(&photos).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit())).collect();
+    assert_eq!(lines.len(), 6, "{text}");
+    let json_results = answers.iter().flat_map(|a| a["results"].as_array().unwrap());
+    for (line, r) in lines.iter().zip(json_results) {
+        let confidence = format!("confidence {:.2}", r["confidence"].as_f64().unwrap());
+        let heading = format!("heading {:.0}°", r["window"]["heading_deg"].as_f64().unwrap());
+        assert!(line.contains(&confidence) && line.contains(&heading), "{line:?} lacks {confidence:?}, {heading:?}");
+        assert!(!line.contains("yaw"), "the window's yaw is not printed: {line:?}");
+    }
+
     let out = panoloc().args(["gallery", "verify", "--gallery"]).arg(&gallery).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
     // A gallery refuses to be extended with other settings.
@@ -117,4 +132,23 @@ fn index_then_localize_json_then_verify() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+#[test]
+fn demo_says_what_its_photos_are_and_what_to_try_next() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = panoloc().current_dir(dir.path()).args(["demo", "--no-serve", "--gallery", "g"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(dir.path().join("demo-queries/pano1_yaw070.jpg").is_file());
+    // e1..e5 were taken about 280 km from the demo panoramas: "no match" is the right answer.
+    assert!(!stdout.contains("taken at the same place"), "{stdout}");
+    assert!(stdout.contains("other places") && stdout.contains("no confident match"), "{stdout}");
+    // What to try next: the page, one curl, and where the gallery is.
+    assert!(stdout.contains("http://127.0.0.1:8080/ "), "{stdout}");
+    assert!(
+        stdout.contains("curl -F image=@demo-queries/pano1_yaw070.jpg http://127.0.0.1:8080/v1/localize"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("gallery: g ("), "{stdout}");
 }

@@ -69,11 +69,27 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     for path in &written {
         println!("  {}", path.display());
     }
-    println!("real phone photos taken at the same place: {}/e1.jpg .. e5.jpg", data.display());
+    // e1..e5 are geovisio's perspective photos, but of other places (about 280 km from these
+    // panoramas): they show what an answer without a match looks like.
+    println!(
+        "photos of other places (phone photos about 280 km away; the answer should be no confident match): \
+         {}/e1.jpg .. e5.jpg",
+        data.display()
+    );
+    let gallery = args.gallery.display();
+    println!("gallery: {gallery} ({} panoramas)", PANORAMAS.len());
+    let first = args.queries.join(format!("pano1_yaw{:03}.jpg", SAMPLE_YAWS[0]));
+    println!("try next:");
+    if args.no_serve {
+        println!("  panoloc serve --gallery {gallery} --addr {}", args.addr);
+    }
+    println!("  open http://{}/ and drop a photo from {} on the page", args.addr, args.queries.display());
+    println!("  curl -F image=@{} http://{}/v1/localize", first.display(), args.addr);
+    println!("  panoloc localize --gallery {gallery} {}", first.display());
     if args.no_serve {
         return Ok(());
     }
-    println!("open http://{}/ and drop one of the photos on the page (Ctrl-C stops the server)", args.addr);
+    println!("serving (Ctrl-C stops the server)");
     super::serve::run(flags(&[
         "--gallery".to_string(),
         args.gallery.display().to_string(),

@@ -78,15 +78,20 @@ fn print_answer(path: &std::path::Path, answer: &LocalizeResponse) {
             (Some(lat), Some(lon)) => format!("{lat:.6},{lon:.6}"),
             _ => "no position".into(),
         };
-        let heading = r.window.heading_deg.map(|h| format!("heading {h:.0}°")).unwrap_or_default();
+        // One direction: the compass heading of the refined yaw, as the JSON answer's
+        // `window.heading_deg`; the refined yaw itself when the panorama has no heading.
+        let direction = match r.window.heading_deg {
+            Some(h) => format!("heading {h:.0}°"),
+            None => format!("{:.0}° from the panorama's left edge (no heading)", r.yaw_deg),
+        };
+        let confidence = r.confidence.map_or_else(|| "confidence n/a".to_string(), |c| format!("confidence {c:.2}"));
         println!(
-            "  {}. panorama {} {}  score {:.3}  window {} yaw {:.1}° {heading}  [{place}]",
+            "  {}. panorama {} {}  {confidence}  score {:.3}  {direction}  window {}  [{place}]",
             r.rank,
             r.panorama_id,
             r.external_id.as_deref().unwrap_or(""),
             r.score,
             r.window.index,
-            r.window.yaw_deg
         );
     }
 }
