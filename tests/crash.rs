@@ -23,7 +23,10 @@ async fn check_consistent(dir: &Path) -> usize {
     if !dir.join("catalog.sqlite").exists() {
         return 0;
     }
-    let gallery = Gallery::open(dir, Access::Write, None).await.unwrap();
+    // With the settings `index` uses: a kill before a new gallery recorded them leaves a catalog
+    // without them, which the next `index` run (like this open) completes.
+    let config = common::default_gallery_config(&common::default_encoder_config());
+    let gallery = Gallery::open(dir, Access::Write, Some(&config)).await.unwrap();
     let problems = gallery.verify().await.unwrap();
     assert!(problems.is_empty(), "{problems:?}");
     let snapshot = gallery.snapshot();
