@@ -22,6 +22,8 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::rng::Rng;
+
 /// The vocabularies that ship with panoloc, compiled in: 32 centres over the value facet of
 /// DINOv2 blocks 8 and 7, fitted on the training (odd) split by `panoloc vocab fit` (the command
 /// is in docs/RESULTS.md, "VLAD (issue 13)").
@@ -229,30 +231,6 @@ pub fn vlad_batch(patches: &[f32], images: usize, vocab: &Vocabulary) -> Vec<f32
     out.concat()
 }
 
-/// A small deterministic generator (SplitMix64) for seeded sampling.
-#[derive(Debug, Clone)]
-pub struct SplitMix64(pub u64);
-
-impl SplitMix64 {
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    pub fn next_f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Uniform in 0..n.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.next_f64() * n as f64) as usize % n.max(1)
-    }
-}
-
 /// Spherical k-means on `data` [n * dim] (rows are L2-normalised first): k-means++ seeding by
 /// cosine distance from `seed`, then `iterations` rounds of hard assignment (largest dot product)
 /// and re-normalised means, stopping early when no assignment changes. An emptied centre is
@@ -266,7 +244,7 @@ pub fn spherical_kmeans(data: &[f32], dim: usize, k: usize, iterations: usize, s
     let mut points = data.to_vec();
     points.par_chunks_mut(dim).for_each(normalise);
     let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
-    let mut rng = SplitMix64(seed);
+    let mut rng = Rng::new(seed);
 
     // k-means++: each next centre drawn with probability proportional to its cosine distance
     // (1 - dot) from the nearest centre so far.
@@ -389,7 +367,7 @@ mod tests {
 
     #[test]
     fn kmeans_is_deterministic_for_a_seed_and_finds_separated_clusters() {
-        let mut rng = SplitMix64(7);
+        let mut rng = Rng::new(7);
         let axes = [[1f32, 0., 0.], [0., 1., 0.], [0., 0., 1.]];
         let mut data = Vec::new();
         for i in 0..300 {

@@ -191,12 +191,12 @@ fn symmetric_eigen(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::encoder::vlad::SplitMix64;
+    use crate::rng::Rng;
 
     #[test]
     fn jacobi_reconstructs_a_symmetric_matrix() {
         let n = 7;
-        let mut rng = SplitMix64(3);
+        let mut rng = Rng::new(3);
         let mut a = vec![0f64; n * n];
         for i in 0..n {
             for j in i..n {
@@ -217,7 +217,7 @@ mod tests {
     #[test]
     fn pca_whitening_decorrelates_and_equalises_the_kept_axes() {
         // 200 samples in 4-D with variances 9, 4, 1, 0.01 along rotated axes.
-        let mut rng = SplitMix64(11);
+        let mut rng = Rng::new(11);
         let (s, c) = (0.6f32, 0.8f32);
         let mut data = Vec::new();
         for _ in 0..200 {

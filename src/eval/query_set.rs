@@ -24,10 +24,11 @@ use image::RgbImage;
 use rayon::prelude::*;
 
 use super::DEFAULT_POSITIVE_DIST_M;
-use super::queries::{HardParams, Protocol, QueryParams, Rng, render_hard, render_query};
+use super::queries::{HardParams, Protocol, QueryParams, render_hard, render_query};
 use crate::encoder::preprocess;
 use crate::geo;
 use crate::indexer::sources::SourcePanorama;
+use crate::rng::Rng;
 
 #[derive(Debug, Clone, Copy)]
 pub struct QuerySetOptions {

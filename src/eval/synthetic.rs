@@ -5,9 +5,9 @@
 //! sits near a random place, and each of its windows near the panorama. A query is one window with
 //! fresh noise.
 
-use super::queries::Rng;
 use crate::encoder::EncoderId;
 use crate::gallery::{Dtype, Gallery, GalleryConfig, IndexedPanorama, PanoramaMeta};
+use crate::rng::Rng;
 use crate::windows::{WindowConfig, WindowKind};
 
 pub struct ClusteredVectors {

@@ -5,8 +5,8 @@ use anyhow::Context;
 use rayon::prelude::*;
 
 use super::SourcePanorama;
-use crate::encoder::vlad::SplitMix64;
 use crate::encoder::{Encoder, Features, preprocess};
+use crate::rng::Rng;
 use crate::windows::WindowConfig;
 
 /// Decodes a panorama and renders its windows as the indexer does.
@@ -25,7 +25,7 @@ pub fn sample_patch_features(
     per_window: usize,
     seed: u64,
 ) -> anyhow::Result<(Vec<f32>, usize)> {
-    let mut rng = SplitMix64(seed);
+    let mut rng = Rng::new(seed);
     let mut sample = Vec::new();
     let mut dim = 0;
     for (i, source) in sources.iter().enumerate() {
