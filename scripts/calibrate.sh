@@ -4,11 +4,12 @@
 # (seed 2) are made from each of the first 250 odd panoramas, so 100 queries come from places the
 # gallery lacks and wrong answers are well represented. Prints `panoloc calibrate` JSON.
 #
-#   scripts/calibrate.sh OUT_DIR
+#   scripts/calibrate.sh OUT_DIR [index flags...]     # e.g. --model mobilenetv2 for its built-in fit
 # Then check the fit on the evaluation split (a gallery and queries from scripts/eval_split.sh):
 #   panoloc calibrate --gallery EVAL_GALLERY --queries EVAL_QUERIES.csv --check
 set -euo pipefail
-out=${1:?usage: scripts/calibrate.sh OUT_DIR}
+out=${1:?usage: scripts/calibrate.sh OUT_DIR [index flags...]}
+shift
 data=${PANOLOC_SHARED_DATA:-$(cd "$(dirname "$0")/../.." && pwd)/shared/data/gallery}
 bin=${PANOLOC_BIN:-$(dirname "$0")/../target/release/panoloc}
 mkdir -p "$out"
@@ -24,5 +25,5 @@ for name, subset in [("gallery.csv", rows[:200]), ("queried.csv", rows[:250])]:
             w.writerow([f"{data}/{r['file']}", r["lat"], r["lon"], r["heading_deg"], r["capture_date"], r["id"]])
 PY
 [ -f "$out/q/queries.csv" ] || "$bin" make-queries --panoramas "$out/queried.csv" --out "$out/q" --seed 2 --per-panorama 2 >&2
-[ -f "$out/gallery/catalog.sqlite" ] || "$bin" index --gallery "$out/gallery" "$out/gallery.csv" >&2
+[ -f "$out/gallery.done" ] || { rm -rf "$out/gallery"; "$bin" index --gallery "$out/gallery" "$out/gallery.csv" "$@" >&2; touch "$out/gallery.done"; }
 "$bin" calibrate --gallery "$out/gallery" --queries "$out/q/queries.csv"

@@ -75,14 +75,11 @@ pub fn localize(
     let start = Instant::now();
     let (hits, _) = search::search(snapshot, &query, params)?;
     let search = start.elapsed().as_secs_f64() * 1e3;
-    let scores: Vec<f32> = hits.iter().map(|h| h.score).collect();
-    let features = confidence::features(&scores);
     Ok(LocalizeResponse {
         results: hits
             .iter()
-            .zip(features)
             .enumerate()
-            .map(|(i, (hit, (score, margin)))| answer(i + 1, hit, calibration.map(|c| c.probability(score, margin))))
+            .map(|(i, hit)| answer(i + 1, hit, calibration.map(|c| confidence::of_hit(c, hit))))
             .collect(),
         timing_ms: Timing { decode: decode_ms, encode, search, total: decode_ms + encode + search },
         encoder: encoder.id().0.clone(),

@@ -6,6 +6,9 @@ use std::process::Command;
 
 use common::{cosine, geovisio};
 
+/// What every command uses with no encoder flag.
+const DEFAULT_ENCODER: &str = "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear";
+
 fn panoloc() -> Command {
     Command::new(env!("CARGO_BIN_EXE_panoloc"))
 }
@@ -24,9 +27,9 @@ fn embed_prints_one_json_object_per_image_in_order() {
         .collect();
     for (line, image) in lines.iter().zip(&images) {
         assert_eq!(line["file"], image.display().to_string());
-        assert_eq!(line["encoder"], "mobilenetv2/mean/224x224+crop/bilinear");
+        assert_eq!(line["encoder"], DEFAULT_ENCODER);
     }
-    assert_eq!(vectors[0].len(), 1280);
+    assert_eq!(vectors[0].len(), 32 * 384, "VLAD: 32 centres x 384 channels");
     let norm: f32 = vectors[0].iter().map(|v| v * v).sum::<f32>().sqrt();
     assert!((norm - 1.0).abs() < 1e-4, "descriptors are L2-normalised, norm {norm}");
     assert!(cosine(&vectors[0], &vectors[2]) > 0.9999, "same image, same descriptor across batches");
@@ -63,7 +66,7 @@ fn embed_reports_a_bad_image_clearly() {
 
 #[test]
 fn embed_refuses_a_cls_aggregator_on_a_cnn() {
-    let out = panoloc().args(["embed", "--aggregator", "cls"]).arg(geovisio("e1.jpg")).output().unwrap();
+    let out = panoloc().args(["embed", "--model", "mobilenetv2", "--aggregator", "cls"]).arg(geovisio("e1.jpg")).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("class token"));
 }
@@ -87,7 +90,7 @@ fn index_then_localize_json_and_text_then_verify() {
     let answers = answers.as_array().unwrap();
     assert_eq!(answers.len(), 2, "one answer per image, in order");
     for answer in answers {
-        assert_eq!(answer["encoder"], "mobilenetv2/mean/224x224+crop/bilinear");
+        assert_eq!(answer["encoder"], DEFAULT_ENCODER);
         let results = answer["results"].as_array().unwrap();
         assert_eq!(results.len(), 3);
         for (rank, r) in results.iter().enumerate() {

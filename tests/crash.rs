@@ -25,14 +25,15 @@ async fn check_consistent(dir: &Path) -> usize {
     }
     // With the settings `index` uses: a kill before a new gallery recorded them leaves a catalog
     // without them, which the next `index` run (like this open) completes.
-    let config = common::default_gallery_config(&common::default_encoder_config());
+    let encoder = common::default_encoder_config();
+    let config = common::default_gallery_config(&encoder);
     let gallery = Gallery::open(dir, Access::Write, Some(&config)).await.unwrap();
     let problems = gallery.verify().await.unwrap();
     assert!(problems.is_empty(), "{problems:?}");
     let snapshot = gallery.snapshot();
     for p in snapshot.panoramas() {
         assert_eq!(p.windows.count(), 16, "panorama {} is fully indexed", p.id);
-        assert_eq!(snapshot.window_scores(p, &vec![0.0; 1280]).len(), 16);
+        assert_eq!(snapshot.window_scores(p, &vec![0.0; encoder.dim()]).len(), 16);
     }
     let leftovers: Vec<_> = std::fs::read_dir(dir.join("segments"))
         .unwrap()

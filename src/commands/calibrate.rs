@@ -59,8 +59,8 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         let hits = eval::without_excluded(hits, |h| h.panorama.id, &excluded, params.top_n);
         let positives = q.positives(&snapshot, args.positive_dist);
         without_positive += usize::from(positives.is_empty());
-        let scores: Vec<f32> = hits.iter().map(|h| h.score).collect();
-        for (hit, (score, margin)) in hits.iter().zip(confidence::features(&scores)) {
+        for hit in &hits {
+            let (score, margin) = confidence::features(hit);
             samples.push(Sample { score, margin, correct: positives.contains(&hit.panorama.id) });
         }
     }

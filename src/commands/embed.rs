@@ -26,23 +26,25 @@ pub struct EmbedArgs {
     batch: usize,
 }
 
-/// The encoder flags shared by every command that encodes images.
+/// The encoder flags shared by every command that encodes images. With none of them, the
+/// product default ([`EncoderConfig::product_default`]).
 #[derive(Args, Clone)]
 pub struct EncoderArgs {
-    /// dinov2-s14, mobilenetv2 or efficientnet-lite0.
-    #[arg(long, default_value = "mobilenetv2", env = "PANOLOC_MODEL")]
-    pub model: String,
+    /// dinov2-s14 (the default), mobilenetv2 or efficientnet-lite0.
+    #[arg(long, env = "PANOLOC_MODEL")]
+    pub model: Option<String>,
     /// mean, gem, cls, cls+gem or vlad (vladK for K centres, 32 by default; transformers only);
-    /// default: the model's best (mean for CNNs, gem for DINOv2).
+    /// default: the model's best (vlad for DINOv2, mean for the CNNs).
     #[arg(long)]
     pub aggregator: Option<String>,
-    /// Transformer block to read from (1-12); default 8 for DINOv2. 0 means the final layer.
+    /// Transformer block to read from (1-12); default 7 for VLAD, 8 for DINOv2's other aggregators.
+    /// 0 means the final layer.
     #[arg(long)]
     pub block: Option<usize>,
     /// Transformers: `token` (the block's output tokens) or `value` (the attention's value
-    /// projection inside the block, AnyLoc's value facet).
-    #[arg(long, default_value = "token")]
-    pub facet: String,
+    /// projection inside the block, AnyLoc's value facet); default value for VLAD, else token.
+    #[arg(long)]
+    pub facet: Option<String>,
     /// VLAD's vocabulary file (from `panoloc vocab fit`); default: the one that ships for the
     /// readout and K. It is copied into $PANOLOC_HOME/tables, where galleries find it by hash.
     #[arg(long)]
@@ -62,25 +64,36 @@ pub struct EncoderArgs {
 
 impl EncoderArgs {
     pub fn config(&self) -> anyhow::Result<EncoderConfig> {
-        let model = ModelKind::from_name(&self.model)?;
+        let model = match &self.model {
+            Some(name) => ModelKind::from_name(name)?,
+            None => EncoderConfig::DEFAULT_MODEL,
+        };
         let mut config = EncoderConfig::default_for(model);
+        // `vlad` / `vlad32` choose the vocabulary (--vocab, or the one that ships);
+        // `vlad32-1a2b3c4d` names one by hash. DINOv2 without --aggregator means VLAD.
+        let vlad_k = match &self.aggregator {
+            Some(name) => name.strip_prefix("vlad").filter(|rest| !rest.contains('-')).map(str::to_string),
+            None => (model == ModelKind::Dinov2S14).then(String::new),
+        };
+        if vlad_k.is_some() && model == ModelKind::Dinov2S14 {
+            config.block = Some(EncoderConfig::VLAD_BLOCK);
+            config.facet = Facet::Value;
+        }
         if let Some(block) = self.block {
             config.block = (block != 0).then_some(block);
         }
-        config.facet = Facet::parse(&self.facet)?;
-        if let Some(name) = &self.aggregator {
-            // `vlad` / `vlad32` choose the vocabulary (--vocab, or the one that ships);
-            // `vlad32-1a2b3c4d` names one by hash.
-            let vlad_k = name.strip_prefix("vlad").filter(|rest| !rest.contains('-'));
-            config.aggregator = match vlad_k {
-                Some(k) => {
-                    let k = if k.is_empty() { 32 } else { k.parse().context("--aggregator vladK")? };
-                    let vocab = vlad::choose(&config.readout(), k, self.vocab.as_deref())?;
-                    Aggregator::Vlad { k, vocab: vocab.hash }
-                }
-                None => Aggregator::parse(name)?,
-            };
+        if let Some(facet) = &self.facet {
+            config.facet = Facet::parse(facet)?;
         }
+        config.aggregator = match (vlad_k, &self.aggregator) {
+            (Some(k), _) => {
+                let k = if k.is_empty() { EncoderConfig::VLAD_K } else { k.parse().context("--aggregator vladK")? };
+                let vocab = vlad::choose(&config.readout(), k, self.vocab.as_deref())?;
+                Aggregator::Vlad { k, vocab: vocab.hash }
+            }
+            (None, Some(name)) => Aggregator::parse(name)?,
+            (None, None) => config.aggregator,
+        };
         if self.vocab.is_some() && !matches!(config.aggregator, Aggregator::Vlad { .. }) {
             bail!("--vocab needs --aggregator vlad");
         }
@@ -139,4 +152,37 @@ pub fn run(args: EmbedArgs) -> anyhow::Result<()> {
         eprintln!("wrote {n} x {} descriptors ({}) to {}", encoder.dim(), encoder.id(), args.out.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+    use panoloc::encoder::EncoderConfig;
+
+    use super::EncoderArgs;
+
+    #[derive(Parser)]
+    struct Flags {
+        #[command(flatten)]
+        encoder: EncoderArgs,
+    }
+
+    fn config(argv: &[&str]) -> EncoderConfig {
+        Flags::try_parse_from(std::iter::once("panoloc").chain(argv.iter().copied())).unwrap().encoder.config().unwrap()
+    }
+
+    #[test]
+    fn no_flags_mean_the_product_default() {
+        assert_eq!(config(&[]), EncoderConfig::product_default());
+        assert_eq!(config(&["--model", "dinov2-s14"]), EncoderConfig::product_default());
+        assert_eq!(config(&["--aggregator", "vlad"]), EncoderConfig::product_default());
+    }
+
+    #[test]
+    fn other_aggregators_keep_their_own_block_and_facet() {
+        assert_eq!(config(&["--model", "dinov2-s14", "--aggregator", "cls+gem"]).id().0, "dinov2-s14.b8/cls+gem/224x224+crop/bilinear");
+        assert_eq!(config(&["--model", "mobilenetv2"]).id().0, "mobilenetv2/mean/224x224+crop/bilinear");
+        // VLAD reads the value facet unless told otherwise, at the block asked for.
+        assert_eq!(config(&["--block", "8", "--aggregator", "vlad"]).id().0, "dinov2-s14.b8v/vlad32-4a1a9a15/224x224+crop/bilinear");
+    }
 }

@@ -96,6 +96,27 @@ impl EncoderConfig {
         Self { model, block, facet: Facet::Token, aggregator, whiten: None, preprocess }
     }
 
+    /// What `index`, `localize`, `serve` and `demo` use when no encoder flag is given: VLAD over
+    /// the shipped 32-word vocabulary of DINOv2 block 7's value facet, centre-cropped. It had the
+    /// best R@1 on the `hard` and `neighbour` protocols of the training split at the same
+    /// `synthetic` R@1 (docs/RESULTS.md, "The default (issue 13)", with its even-split figures).
+    pub fn product_default() -> Self {
+        let mut config = Self::default_for(ModelKind::Dinov2S14);
+        config.block = Some(Self::VLAD_BLOCK);
+        config.facet = Facet::Value;
+        let vocab = vlad::Vocabulary::builtin_for(&config.readout(), Self::VLAD_K)
+            .expect("a vocabulary ships for the default readout (encoder/vocab/)");
+        config.aggregator = Aggregator::Vlad { k: Self::VLAD_K, vocab: vocab.hash };
+        config.preprocess.center_crop = true;
+        config
+    }
+
+    /// The model the product default runs.
+    pub const DEFAULT_MODEL: ModelKind = ModelKind::Dinov2S14;
+    /// VLAD's defaults on DINOv2: block 7 (1-based) and 32 centres, as measured.
+    pub const VLAD_BLOCK: usize = 7;
+    pub const VLAD_K: usize = 32;
+
     /// Checks the combination before any weights are loaded.
     pub fn validate(&self) -> anyhow::Result<()> {
         let Preprocess { width, height, .. } = self.preprocess;
@@ -388,6 +409,14 @@ mod tests {
     fn ids_name_model_readout_aggregator_and_size() {
         assert_eq!(EncoderConfig::default_for(ModelKind::MobileNetV2).id().0, "mobilenetv2/mean/224x224/bilinear");
         assert_eq!(EncoderConfig::default_for(ModelKind::Dinov2S14).id().0, "dinov2-s14.b8/gem/224x224/bilinear");
+    }
+
+    #[test]
+    fn the_product_default_is_vlad_over_block_7s_value_facet_with_the_shipped_vocabulary() {
+        let config = EncoderConfig::product_default();
+        assert_eq!(config.id().0, "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear");
+        config.validate().unwrap();
+        assert_eq!(EncoderConfig::from_id(&config.id()).unwrap(), config);
     }
 
     #[test]

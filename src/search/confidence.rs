@@ -1,5 +1,6 @@
 //! Confidence: the probability that a returned panorama is a true match (within the positive
-//! radius of the photo's place), from its score and its margin over the best other result.
+//! radius of the photo's place), from its score and its margin over the best candidate at another
+//! place (`search::Hit::margin`).
 //!
 //! The model is Platt scaling, a logistic regression `p = σ(a + b·score + c·margin)`, fitted by
 //! `panoloc calibrate` on held-out queries (never the evaluation split). Cosine scores alone are
@@ -111,19 +112,16 @@ impl Calibration {
     }
 }
 
-/// The (score, margin) features of each result, in rank order: margin is the score minus the best
-/// other result's (0 when there is no other).
-pub fn features(scores: &[f32]) -> Vec<(f64, f64)> {
-    scores
-        .iter()
-        .enumerate()
-        .map(|(i, &s)| {
-            let best_other =
-                scores.iter().enumerate().filter(|&(j, _)| j != i).map(|(_, &o)| o).fold(f32::NEG_INFINITY, f32::max);
-            let margin = if best_other.is_finite() { s - best_other } else { 0.0 };
-            (f64::from(s), f64::from(margin))
-        })
-        .collect()
+/// The (score, margin) features of a hit: its score, and its margin over the best candidate at
+/// another place ([`super::Hit::margin`]).
+pub fn features(hit: &super::Hit) -> (f64, f64) {
+    (f64::from(hit.score), f64::from(hit.margin))
+}
+
+/// The calibrated probability that `hit` is a true match.
+pub fn of_hit(calibration: &Calibration, hit: &super::Hit) -> f64 {
+    let (score, margin) = features(hit);
+    calibration.probability(score, margin)
 }
 
 /// Expected calibration error over `bins` equal-width bins, and the Brier score.
@@ -201,21 +199,8 @@ mod tests {
     }
 
     #[test]
-    fn features_use_the_best_other_result() {
-        let f = features(&[0.9, 0.7, 0.6]);
-        assert!((f[0].1 - 0.2).abs() < 1e-6 && (f[1].1 + 0.2).abs() < 1e-6 && (f[2].1 + 0.3).abs() < 1e-6);
-        assert_eq!(features(&[0.5])[0].1, 0.0);
-    }
-
-    #[test]
     fn the_builtin_fit_covers_the_default_configuration() {
-        let encoder = crate::encoder::EncoderConfig {
-            preprocess: crate::encoder::preprocess::Preprocess {
-                center_crop: true,
-                ..crate::encoder::EncoderConfig::default_for(crate::weights::ModelKind::MobileNetV2).preprocess
-            },
-            ..crate::encoder::EncoderConfig::default_for(crate::weights::ModelKind::MobileNetV2)
-        };
+        let encoder = crate::encoder::EncoderConfig::product_default();
         let windows = crate::windows::WindowConfig {
             kind: crate::windows::WindowKind::Gnomonic { fov_deg: 60.0 },
             count: 16,

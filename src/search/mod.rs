@@ -55,7 +55,16 @@ pub struct Hit {
     pub window: Window,
     /// The query's estimated centre yaw: the best window's yaw, refined between its neighbours.
     pub yaw_deg: f64,
+    /// The score minus the best score of a candidate at another place (farther than
+    /// [`OTHER_PLACE_M`] from this panorama, or either without a position), over every candidate
+    /// the search scored, whatever `top_n` is; 0 when none is at another place. Confidence rests
+    /// on it: a look-alike elsewhere lowers it, a neighbour of the same street does not.
+    pub margin: f32,
 }
+
+/// How far apart two panoramas must be to count as different places for [`Hit::margin`]: the
+/// evaluation's positive radius.
+pub const OTHER_PLACE_M: f64 = 25.0;
 
 /// Where a search spent its time, in milliseconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
@@ -123,20 +132,34 @@ pub fn search(
         })
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.3.id.cmp(&b.3.id)));
-    scored.truncate(params.top_n);
+    let ranked: Vec<(f32, &PanoramaRecord)> = scored.iter().map(|s| (s.0, s.3.as_ref())).collect();
     let stride = 360.0 / f64::from(snapshot.config().windows.count);
     let hits = scored
-        .into_iter()
-        .map(|(score, position, offset, panorama)| {
+        .iter()
+        .take(params.top_n)
+        .map(|&(score, position, offset, panorama)| {
             let windows = snapshot.windows_of(panorama)?;
             let window =
                 *windows.get(position as usize).ok_or_else(|| anyhow::anyhow!("window {position} not planned"))?;
             let yaw_deg = (window.yaw_deg + offset * stride).rem_euclid(360.0);
-            Ok(Hit { panorama: Arc::clone(panorama), score, window, yaw_deg })
+            let margin = margin_over_other_places(score, panorama, &ranked);
+            Ok(Hit { panorama: Arc::clone(panorama), score, window, yaw_deg, margin })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     timing.rescore = start.elapsed().as_secs_f64() * 1e3;
     Ok((hits, timing))
+}
+
+/// `score` minus the best of `ranked` (score order) that stands at another place than `panorama`.
+fn margin_over_other_places(score: f32, panorama: &PanoramaRecord, ranked: &[(f32, &PanoramaRecord)]) -> f32 {
+    let elsewhere = |other: &PanoramaRecord| {
+        other.id != panorama.id
+            && match (panorama.position, other.position) {
+                (Some(a), Some(b)) => geo::haversine_m(a, b) > OTHER_PLACE_M,
+                _ => true,
+            }
+    };
+    ranked.iter().find(|(_, other)| elsewhere(other)).map_or(0.0, |&(best, _)| score - best)
 }
 
 /// Where the score peak sits between window `best` and its neighbours, in strides (-0.5..=0.5):

@@ -37,11 +37,9 @@ pub fn geovisio_panoramas() -> Vec<PathBuf> {
     (1..=5).map(|i| geovisio(&format!("{i}.jpg"))).collect()
 }
 
-/// The product's default encoder: MobileNetV2, GAP, 224x224 with a centre crop.
+/// The product's default encoder (`panoloc index` with no encoder flag).
 pub fn default_encoder_config() -> panoloc::encoder::EncoderConfig {
-    let mut config = panoloc::encoder::EncoderConfig::default_for(panoloc::weights::ModelKind::MobileNetV2);
-    config.preprocess.center_crop = true;
-    config
+    panoloc::encoder::EncoderConfig::product_default()
 }
 
 /// The product's default gallery configuration for `encoder`.
