@@ -4,14 +4,14 @@
 //! file beside its destination and is renamed into place only once its hash is right, so an
 //! interrupted or corrupted download never leaves a file that looks complete.
 
-use std::fs::{self, File};
-use std::io::{self, BufReader, Read};
+use std::fs;
+use std::io::{self, Read};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
-use sha2::{Digest, Sha256};
+use anyhow::Context;
 
 use crate::durable;
+use crate::sha256::{self, HashingReader};
 
 /// A file pinned by its content.
 #[derive(Debug, Clone, Copy)]
@@ -22,43 +22,11 @@ pub struct Pin {
     pub sha256: &'static str,
 }
 
-/// The sha256 of everything `reader` yields, as lowercase hex.
-pub fn sha256_hex(mut reader: impl Read) -> io::Result<String> {
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = reader.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(hex(&hasher.finalize()))
-}
-
-/// The sha256 of a file on disk.
-pub fn sha256_file(path: &Path) -> anyhow::Result<String> {
-    let file = File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    sha256_hex(BufReader::new(file)).with_context(|| format!("reading {}", path.display()))
-}
-
-fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// Checks that `actual` is the pinned hash, naming the file when it is not.
-pub fn check_sha256(what: &str, actual: &str, expected: &str) -> anyhow::Result<()> {
-    if actual != expected {
-        bail!("sha256 mismatch for {what}: expected {expected}, got {actual}");
-    }
-    Ok(())
-}
-
 /// Returns `dir/pin.file_name`, downloading it first unless a verified copy is already there.
 pub fn fetch_pinned(pin: &Pin, dir: &Path) -> anyhow::Result<PathBuf> {
     let dest = dir.join(pin.file_name);
     if dest.exists() {
-        let actual = sha256_file(&dest)?;
+        let actual = sha256::file(&dest)?;
         if actual == pin.sha256 {
             return Ok(dest);
         }
@@ -84,23 +52,10 @@ fn agent() -> ureq::Agent {
 /// content hashes to `expected_sha256`. On any failure the `.part` file is removed.
 pub fn write_verified(dest: &Path, reader: impl Read, expected_sha256: &str, what: &str) -> anyhow::Result<()> {
     durable::write_atomic(dest, |file| {
-        let mut hashing = HashingReader { inner: reader, hasher: Sha256::new() };
+        let mut hashing = HashingReader::new(reader);
         io::copy(&mut hashing, file).with_context(|| format!("writing {what}"))?;
-        check_sha256(what, &hex(&hashing.hasher.finalize()), expected_sha256)
+        sha256::check(what, &hashing.hex(), expected_sha256)
     })
-}
-
-struct HashingReader<R> {
-    inner: R,
-    hasher: Sha256,
-}
-
-impl<R: Read> Read for HashingReader<R> {
-    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        let n = self.inner.read(buf)?;
-        self.hasher.update(&buf[..n]);
-        Ok(n)
-    }
 }
 
 #[cfg(test)]
@@ -108,11 +63,6 @@ mod tests {
     use super::*;
 
     const HELLO_SHA256: &str = "2cf24dba5fb0a30e26e83b2ac5b9e29e1b161e5c1fa7425e73043362938b9824";
-
-    #[test]
-    fn sha256_of_known_string() {
-        assert_eq!(sha256_hex(&b"hello"[..]).unwrap(), HELLO_SHA256);
-    }
 
     #[test]
     fn verified_write_publishes_good_content() {

@@ -18,5 +18,6 @@ pub mod indexer;
 pub mod localize;
 pub mod rng;
 pub mod search;
+pub mod sha256;
 pub mod weights;
 pub mod windows;

@@ -216,7 +216,7 @@ fn synthetic_panorama(seed: u64, image: u8, external_id: Option<&str>) -> Synthe
         })
         .collect();
     let bytes = vec![image; 4];
-    let sha256 = panoloc::fetch::sha256_hex(&bytes[..]).unwrap();
+    let sha256 = panoloc::sha256::hex(&bytes[..]).unwrap();
     Synthetic { bytes, sha256, external_id: external_id.map(str::to_owned), descriptors }
 }
 

@@ -18,7 +18,6 @@ use super::error::{ApiError, ApiResult};
 use super::localize::{image_error, pool_error};
 use super::upload::read_upload;
 use crate::encoder::preprocess;
-use crate::fetch::sha256_hex;
 use crate::gallery::jobs::EnqueueError;
 use crate::gallery::{IngestJob, JobState, PanoramaMeta, Upload};
 
@@ -134,7 +133,7 @@ pub async fn ingest(
         .await
         .map_err(pool_error)??;
 
-    let sha256 = sha256_hex(&upload.bytes[..]).map_err(|e| ApiError::internal(&e.into()))?;
+    let sha256 = crate::sha256::hex(&upload.bytes[..]).map_err(|e| ApiError::internal(&e.into()))?;
     let (job, _new) = service
         .gallery
         .enqueue(Upload { meta, image_bytes: &upload.bytes, image_extension: upload.extension, image_sha256: sha256 })

@@ -144,7 +144,7 @@ pub async fn fill_gallery_timed(
                     height: PANORAMA_SIZE.1,
                     image_bytes: bytes,
                     image_extension: "bin",
-                    image_sha256: crate::fetch::sha256_hex(&bytes[..])?,
+                    image_sha256: crate::sha256::hex(&bytes[..])?,
                     windows: &plan,
                     descriptors,
                     reserved_id: None,

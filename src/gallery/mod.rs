@@ -636,7 +636,7 @@ impl Gallery {
                 problems.push(format!("panorama {}: {} windows, the plan has {planned}", p.id, p.windows.count()));
             }
             let path = self.image_path(p);
-            match crate::fetch::sha256_file(&path) {
+            match crate::sha256::file(&path) {
                 Ok(sha) if sha == p.image_sha256 => {}
                 Ok(sha) => problems.push(format!("panorama {}: image {} has sha256 {sha}", p.id, path.display())),
                 Err(err) => problems.push(format!("panorama {}: {err:#}", p.id)),

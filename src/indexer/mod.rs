@@ -22,7 +22,6 @@ use serde::Serialize;
 pub use sources::{SourcePanorama, discover};
 
 use crate::encoder::{Descriptor, Encoder, preprocess};
-use crate::fetch::sha256_hex;
 use crate::gallery::{AddOutcome, Gallery, IndexedPanorama};
 use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
 
@@ -182,7 +181,7 @@ fn read_and_render(
     options: &IndexOptions,
 ) -> Result<Option<Rendered>, IndexFailure> {
     let bytes = std::fs::read(&source.path).map_err(|e| fail(source, e.into()))?;
-    let sha256 = sha256_hex(bytes.as_slice()).map_err(|e| fail(source, e.into()))?;
+    let sha256 = crate::sha256::hex(bytes.as_slice()).map_err(|e| fail(source, e.into()))?;
     if known.contains(&sha256) {
         return Ok(None);
     }
