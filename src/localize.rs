@@ -9,7 +9,7 @@ use image::RgbImage;
 use serde::Serialize;
 
 use crate::encoder::Encoder;
-use crate::gallery::Snapshot;
+use crate::gallery::StoreView;
 use crate::search::confidence::{self, Calibration};
 use crate::search::{self, Hit, SearchParams};
 use crate::windows::PixelBox;
@@ -63,7 +63,7 @@ pub struct Timing {
 /// Encodes `photo` and searches `snapshot`. `decode_ms` is what decoding the photo took.
 pub fn localize(
     encoder: &Encoder,
-    snapshot: &Snapshot,
+    snapshot: &dyn StoreView,
     photo: &RgbImage,
     params: &SearchParams,
     calibration: Option<&Calibration>,

@@ -8,7 +8,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::geovisio_panoramas;
-use panoloc::gallery::{Access, Gallery};
+use panoloc::gallery::{Access, Gallery, StoreView};
 
 fn index_command(gallery: &Path) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_panoloc"));
@@ -32,7 +32,7 @@ async fn check_consistent(dir: &Path) -> usize {
     let snapshot = gallery.snapshot();
     for p in snapshot.panoramas() {
         assert_eq!(p.windows.count(), 16, "panorama {} is fully indexed", p.id);
-        assert_eq!(snapshot.window_scores(p, &vec![0.0; 1280]).len(), 16);
+        assert_eq!(snapshot.window_scores(&[p], &[0.0; 1280])[0].len(), 16);
     }
     let leftovers: Vec<_> = std::fs::read_dir(dir.join("segments"))
         .unwrap()

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use common::{Lcg, cpu, default_encoder_config, default_gallery_config, geovisio, geovisio_panoramas};
 use panoloc::encoder::{Descriptor, Encoder, preprocess};
-use panoloc::gallery::{Access, Gallery, Snapshot};
+use panoloc::gallery::{Access, Gallery, Snapshot, StoreView};
 use panoloc::indexer::{self, IndexOptions};
 use panoloc::localize;
 use panoloc::search::{self, SearchParams};
@@ -33,8 +33,8 @@ async fn build(dir: &Path, encoder: &Arc<Encoder>, seal_threshold: usize) -> Gal
 fn observe(snapshot: &Snapshot, queries: &[Descriptor]) -> Vec<String> {
     let mut seen = Vec::new();
     for p in snapshot.panoramas() {
+        let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(&[p], &q.values).remove(0)).collect();
         let mut p = (**p).clone();
-        let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(&p, &q.values)).collect();
         p.windows = panoloc::gallery::WindowSpan::Head { count: p.windows.count() };
         seen.push(format!("{p:?} {scores:?}"));
     }
@@ -240,7 +240,7 @@ fn observe_synthetic(snapshot: &Snapshot) -> Vec<String> {
     snapshot
         .panoramas()
         .map(|p| {
-            let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(p, q)).collect();
+            let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(&[p], q).remove(0)).collect();
             format!("{} {:?} {} {} {} {scores:?}", p.id, p.external_id, p.image_sha256, p.image_path, p.windows.count())
         })
         .collect()

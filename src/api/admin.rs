@@ -18,8 +18,7 @@ use super::error::{ApiError, ApiResult};
 use super::localize::{image_error, pool_error};
 use super::upload::read_upload;
 use crate::encoder::preprocess;
-use crate::gallery::jobs::EnqueueError;
-use crate::gallery::{IngestJob, JobState, PanoramaMeta, Upload};
+use crate::gallery::{EnqueueError, IngestJob, JobState, PanoramaMeta, Upload};
 
 /// Checks the bearer token without leaking, through timing, how much of it matched.
 fn authorize(state: &SharedState, headers: &HeaderMap) -> ApiResult<()> {

@@ -223,8 +223,8 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
     let encoder = tokio::task::spawn_blocking(move || Encoder::load(encoder_config, &Device::Cpu))
         .await
         .context("loading the encoder")??;
-    let calibration = gallery.calibration().await?;
-    let shared_map = gallery.catalog().meta("window_encoding").await?.as_deref() == Some("shared-map");
+    let calibration = crate::search::confidence::for_gallery(&gallery).await?;
+    let shared_map = gallery.window_encoding().await?.as_deref() == Some("shared-map");
     Ok(Service {
         gallery,
         encoder: Arc::new(encoder),

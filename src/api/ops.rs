@@ -41,7 +41,7 @@ pub async fn metrics(State(state): State<SharedState>) -> impl IntoResponse {
         gauges.ready = true;
         gauges.panoramas = snapshot.panorama_count();
         gauges.windows = snapshot.live_window_count();
-        gauges.segments = snapshot.segments().count();
+        gauges.segments = snapshot.segment_count();
         if !state.config.read_only {
             gauges.indexing_backlog = service.gallery.queued_job_count().await.unwrap_or(-1);
         }

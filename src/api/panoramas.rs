@@ -16,7 +16,7 @@ use super::SharedState;
 use super::error::{ApiError, ApiResult};
 use super::localize::{image_error, pool_error};
 use crate::encoder::preprocess;
-use crate::gallery::PanoramaRecord;
+use crate::gallery::{BBox, PanoramaRecord, StoreView};
 use crate::imageops::{self, ResizeFilter};
 
 #[derive(Debug, Serialize)]
@@ -75,16 +75,12 @@ pub async fn list(
             })?,
         };
     let bbox = query.get("bbox").map(|text| parse_bbox(text)).transpose()?;
+    let bbox = bbox.map(|[min_lon, min_lat, max_lon, max_lat]| BBox { min_lat, min_lon, max_lat, max_lon });
     let snapshot = service.gallery.snapshot();
-    let mut matched = snapshot.panoramas().filter(|p| match (bbox, p.position) {
-        (None, _) => true,
-        (Some(_), None) => false,
-        (Some([min_lon, min_lat, max_lon, max_lat]), Some((lat, lon))) => {
-            (min_lat..=max_lat).contains(&lat) && (min_lon..=max_lon).contains(&lon)
-        }
-    });
-    let panoramas: Vec<PanoramaView> = matched.by_ref().take(limit).map(|p| PanoramaView::from(&**p)).collect();
-    Ok(Json(PanoramaList { panoramas, truncated: matched.next().is_some() }))
+    // One more than the limit tells whether the list was cut.
+    let matched = snapshot.panoramas_in(bbox, limit + 1);
+    let panoramas: Vec<PanoramaView> = matched.iter().take(limit).map(|p| PanoramaView::from(&***p)).collect();
+    Ok(Json(PanoramaList { panoramas, truncated: matched.len() > limit }))
 }
 
 /// `minlon,minlat,maxlon,maxlat` in degrees.

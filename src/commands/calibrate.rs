@@ -64,7 +64,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             samples.push(Sample { score, margin, correct: positives.contains(&hit.panorama.id) });
         }
     }
-    let current = rt.block_on(gallery.calibration())?;
+    let current = rt.block_on(confidence::for_gallery(&gallery))?;
     let report = |c: &Calibration| {
         let predictions: Vec<(f64, bool)> =
             samples.iter().map(|s| (c.probability(s.score, s.margin), s.correct)).collect();
@@ -80,10 +80,10 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     });
     if !args.check {
         let source = format!("panoloc calibrate --queries {}", args.queries.display());
-        let fit = Calibration::fit(&samples, gallery.calibration_key(), source)?;
+        let fit = Calibration::fit(&samples, confidence::key(&gallery.config()), source)?;
         out["fit"] = report(&fit);
         if args.write {
-            rt.block_on(gallery.set_calibration(&fit))?;
+            rt.block_on(confidence::store(&gallery, &fit))?;
             out["written"] = json!(true);
         }
     }

@@ -24,7 +24,7 @@ use anyhow::{Context, bail};
 use serde::Serialize;
 
 use crate::encoder::{Encoder, preprocess};
-use crate::gallery::{PanoramaRecord, Snapshot};
+use crate::gallery::{PanoramaRecord, StoreView};
 use crate::geo::{self, UtmZone};
 use crate::indexer::sources;
 use crate::search::{self, SearchParams};
@@ -54,12 +54,12 @@ pub struct QueryTruth {
 
 impl QueryTruth {
     /// The gallery panoramas that count as right answers (place-level when a position is known).
-    pub fn positives(&self, snapshot: &Snapshot, positive_dist_m: f64) -> HashSet<i64> {
+    pub fn positives(&self, snapshot: &dyn StoreView, positive_dist_m: f64) -> HashSet<i64> {
         self.positives_among(snapshot.panoramas().map(|p| &**p), positive_dist_m)
     }
 
     /// The gallery panoramas the query names by id or external id (panorama-level).
-    pub fn own_panoramas(&self, snapshot: &Snapshot) -> HashSet<i64> {
+    pub fn own_panoramas(&self, snapshot: &dyn StoreView) -> HashSet<i64> {
         self.positives_among(snapshot.panoramas().map(|p| &**p), f64::NEG_INFINITY)
     }
 
@@ -91,7 +91,7 @@ impl QueryTruth {
     }
 
     /// The gallery panoramas the query takes out of its ranking.
-    pub fn excluded(&self, snapshot: &Snapshot) -> HashSet<i64> {
+    pub fn excluded(&self, snapshot: &dyn StoreView) -> HashSet<i64> {
         self.excluded_among(snapshot.panoramas().map(|p| &**p))
     }
 
@@ -318,7 +318,7 @@ impl Default for EvalOptions {
 
 /// Encodes and searches every query against `snapshot`, in order.
 pub fn evaluate(
-    snapshot: &Snapshot,
+    snapshot: &dyn StoreView,
     encoder: &Encoder,
     queries: &[QueryTruth],
     options: &EvalOptions,
@@ -356,7 +356,7 @@ pub fn evaluate(
 }
 
 fn outcome(
-    snapshot: &Snapshot,
+    snapshot: &dyn StoreView,
     q: &QueryTruth,
     hits: Vec<search::Hit>,
     excluded: &HashSet<i64>,

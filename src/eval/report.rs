@@ -17,7 +17,7 @@ use image::codecs::jpeg::JpegEncoder;
 use super::{EvalSummary, QueryOutcome, RECALL_AT};
 use crate::durable;
 use crate::encoder::preprocess;
-use crate::gallery::{PanoramaRecord, Snapshot};
+use crate::gallery::{PanoramaRecord, StoreView};
 use crate::imageops::{self, ResizeFilter};
 
 const PANO_THUMB_WIDTH: u32 = 360;
@@ -39,7 +39,7 @@ pub fn write_report(
     path: &Path,
     outcomes: &[QueryOutcome],
     summary: &EvalSummary,
-    snapshot: &Snapshot,
+    snapshot: &dyn StoreView,
     image_path: &dyn Fn(&PanoramaRecord) -> PathBuf,
     options: &ReportOptions,
 ) -> anyhow::Result<()> {
@@ -51,7 +51,7 @@ pub fn write_report(
 pub fn render(
     outcomes: &[QueryOutcome],
     summary: &EvalSummary,
-    snapshot: &Snapshot,
+    snapshot: &dyn StoreView,
     image_path: &dyn Fn(&PanoramaRecord) -> PathBuf,
     options: &ReportOptions,
 ) -> anyhow::Result<String> {

@@ -7,10 +7,9 @@
 //! panorama's commit and the job's) finds the panorama already there.
 
 use serde::Serialize;
-use sqlx::Row;
 
 use super::Gallery;
-use super::catalog::{Catalog, PanoramaMeta, allocate_panorama_id};
+use super::catalog::PanoramaMeta;
 
 /// Where a job stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -27,7 +26,7 @@ pub enum JobState {
 }
 
 impl JobState {
-    fn parse(s: &str) -> anyhow::Result<Self> {
+    pub(super) fn parse(s: &str) -> anyhow::Result<Self> {
         Ok(match s {
             "queued" => Self::Queued,
             "done" => Self::Done,
@@ -62,75 +61,6 @@ pub struct Upload<'a> {
     pub image_sha256: String,
 }
 
-const JOB_COLUMNS: &str = "id, panorama_id, state, external_id, lat, lon, heading_deg, captured_at, image_sha256, \
-     image_path, error, created_at, updated_at";
-
-fn job_from_row(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<IngestJob> {
-    let lat: Option<f64> = row.try_get("lat")?;
-    let lon: Option<f64> = row.try_get("lon")?;
-    Ok(IngestJob {
-        id: row.try_get("id")?,
-        panorama_id: row.try_get("panorama_id")?,
-        state: JobState::parse(row.try_get("state")?)?,
-        meta: PanoramaMeta {
-            external_id: row.try_get("external_id")?,
-            position: lat.zip(lon),
-            heading_deg: row.try_get("heading_deg")?,
-            captured_at: row.try_get("captured_at")?,
-            coverage: None,
-        },
-        image_sha256: row.try_get("image_sha256")?,
-        image_path: row.try_get("image_path")?,
-        error: row.try_get("error")?,
-        created_at: row.try_get("created_at")?,
-        updated_at: row.try_get("updated_at")?,
-    })
-}
-
-/// The stored images of queued jobs: not yet named by a panorama, but not garbage either.
-pub(super) async fn queued_images(catalog: &Catalog) -> anyhow::Result<Vec<String>> {
-    let rows =
-        sqlx::query("SELECT image_path FROM ingest_jobs WHERE state = 'queued'").fetch_all(catalog.pool()).await?;
-    Ok(rows.iter().map(|r| r.get(0)).collect())
-}
-
-async fn job_where(catalog: &Catalog, condition: &str, value: i64) -> anyhow::Result<Option<IngestJob>> {
-    let row = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM ingest_jobs WHERE {condition} = ?"))
-        .bind(value)
-        .fetch_optional(catalog.pool())
-        .await?;
-    row.as_ref().map(job_from_row).transpose()
-}
-
-/// Records a queued job for a stored upload, reserving its panorama id, in one transaction.
-async fn insert_queued_job(catalog: &Catalog, upload: &Upload<'_>, image_path: &str) -> anyhow::Result<IngestJob> {
-    let mut tx = catalog.begin_write().await?;
-    let body = async {
-        let conn = tx.conn();
-        let panorama_id = allocate_panorama_id(conn).await?;
-        let meta = &upload.meta;
-        let (lat, lon) = meta.position.unzip();
-        let row = sqlx::query(&format!(
-            "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
-             image_sha256, image_path) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
-        ))
-        .bind(panorama_id)
-        .bind(&meta.external_id)
-        .bind(lat)
-        .bind(lon)
-        .bind(meta.heading_deg)
-        .bind(&meta.captured_at)
-        .bind(&upload.image_sha256)
-        .bind(image_path)
-        .fetch_one(conn)
-        .await?;
-        anyhow::Ok(row)
-    }
-    .await;
-    let row = tx.finish(body).await?;
-    job_from_row(&row)
-}
-
 /// Why an upload was refused before anything was stored.
 #[derive(Debug, thiserror::Error)]
 pub enum EnqueueError {
@@ -151,49 +81,24 @@ impl Gallery {
             return Err(anyhow::anyhow!("lat/lon out of range").into());
         }
         let _guard = self.write_lock.lock().await;
-        let pool = self.catalog.pool();
         if let Some(id) = self.catalog.live_by_sha256(&upload.image_sha256).await? {
-            if let Some(job) = job_where(&self.catalog, "panorama_id", id).await? {
+            if let Some(job) = self.catalog.job_for_panorama(id).await? {
                 return Ok((job, false));
             }
             // Indexed by the CLI: record a finished job so the client still gets a job to poll.
-            let row = sqlx::query(&format!(
-                "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
-                 image_sha256, image_path) SELECT id, 'done', external_id, lat, lon, heading_deg, captured_at, \
-                 image_sha256, image_path FROM panoramas WHERE id = ? RETURNING {JOB_COLUMNS}"
-            ))
-            .bind(id)
-            .fetch_one(pool)
-            .await
-            .map_err(anyhow::Error::from)?;
-            return Ok((job_from_row(&row)?, false));
+            return Ok((self.catalog.record_done_job(id).await?, false));
         }
-        let queued =
-            sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM ingest_jobs WHERE image_sha256 = ? AND state = 'queued'"))
-                .bind(&upload.image_sha256)
-                .fetch_optional(pool)
-                .await
-                .map_err(anyhow::Error::from)?;
-        if let Some(row) = queued {
-            return Ok((job_from_row(&row)?, false));
+        if let Some(job) = self.catalog.queued_job_for_image(&upload.image_sha256).await? {
+            return Ok((job, false));
         }
-        if let Some(external_id) = &upload.meta.external_id {
-            let taken: Option<i64> = sqlx::query_scalar(
-                "SELECT id FROM panoramas WHERE external_id = ? AND state = 'ready' \
-                 UNION ALL SELECT panorama_id FROM ingest_jobs WHERE external_id = ? AND state = 'queued'",
-            )
-            .bind(external_id)
-            .bind(external_id)
-            .fetch_optional(pool)
-            .await
-            .map_err(anyhow::Error::from)?;
-            if let Some(id) = taken {
-                return Err(EnqueueError::ExternalIdTaken(external_id.clone(), id));
-            }
+        if let Some(external_id) = &upload.meta.external_id
+            && let Some(id) = self.catalog.external_id_holder(external_id).await?
+        {
+            return Err(EnqueueError::ExternalIdTaken(external_id.clone(), id));
         }
         // The image first: a crash after this leaves an unnamed file, which the next writer sweeps.
         let image = self.store_image(upload.image_bytes, &upload.image_sha256, upload.image_extension)?;
-        let committed = insert_queued_job(&self.catalog, &upload, &image.path).await;
+        let committed = self.catalog.insert_queued_job(&upload.meta, &upload.image_sha256, &image.path).await;
         if committed.is_err() {
             // Not acknowledged, so not kept: its bytes would only fill the disk further.
             self.discard_new_image(&image);
@@ -202,59 +107,34 @@ impl Gallery {
     }
 
     pub async fn job(&self, id: i64) -> anyhow::Result<Option<IngestJob>> {
-        job_where(&self.catalog, "id", id).await
+        self.catalog.job(id).await
     }
 
     /// The job that reserved this panorama id, if it came through the API.
     pub async fn job_for_panorama(&self, panorama_id: i64) -> anyhow::Result<Option<IngestJob>> {
-        job_where(&self.catalog, "panorama_id", panorama_id).await
+        self.catalog.job_for_panorama(panorama_id).await
     }
 
     /// Jobs still to index, oldest first.
     pub async fn queued_jobs(&self) -> anyhow::Result<Vec<IngestJob>> {
-        let rows = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM ingest_jobs WHERE state = 'queued' ORDER BY id"))
-            .fetch_all(self.catalog.pool())
-            .await?;
-        rows.iter().map(job_from_row).collect()
+        self.catalog.queued_jobs().await
     }
 
     /// Records how a queued job ended. A job no longer queued (cancelled meanwhile) keeps its state,
     /// and the answer is false.
     pub async fn finish_job(&self, id: i64, outcome: Result<(), String>) -> anyhow::Result<bool> {
-        let (state, error) = match outcome {
-            Ok(()) => ("done", None),
-            Err(e) => ("failed", Some(e)),
-        };
-        let done = sqlx::query(
-            "UPDATE ingest_jobs SET state = ?, error = ?, updated_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
-             WHERE id = ? AND state = 'queued'",
-        )
-        .bind(state)
-        .bind(error)
-        .bind(id)
-        .execute(self.catalog.pool())
-        .await?;
-        Ok(done.rows_affected() > 0)
+        self.catalog.finish_job(id, outcome).await
     }
 
     /// Cancels the queued job that reserved `panorama_id`; false when there is none.
     pub async fn cancel_queued(&self, panorama_id: i64) -> anyhow::Result<bool> {
         self.ensure_writable()?;
         let _guard = self.write_lock.lock().await;
-        let done = sqlx::query(
-            "UPDATE ingest_jobs SET state = 'cancelled', updated_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
-             WHERE panorama_id = ? AND state = 'queued'",
-        )
-        .bind(panorama_id)
-        .execute(self.catalog.pool())
-        .await?;
-        Ok(done.rows_affected() > 0)
+        self.catalog.cancel_queued(panorama_id).await
     }
 
     /// Queued jobs: the indexing backlog.
     pub async fn queued_job_count(&self) -> anyhow::Result<i64> {
-        Ok(sqlx::query_scalar("SELECT count(*) FROM ingest_jobs WHERE state = 'queued'")
-            .fetch_one(self.catalog.pool())
-            .await?)
+        self.catalog.queued_job_count().await
     }
 }

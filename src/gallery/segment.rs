@@ -24,7 +24,7 @@ use half::f16;
 use memmap2::Mmap;
 use serde::{Deserialize, Serialize};
 
-use crate::encoder::{Descriptor, EncoderId};
+use crate::encoder::EncoderId;
 
 const MAGIC: &[u8; 8] = b"PANOSEG\0";
 const VERSION: u32 = 1;
@@ -248,7 +248,8 @@ impl Segment {
     /// The `k` rows most similar to `query`, best first, by brute force over every row.
     ///
     /// Refuses a query made by another encoder: its numbers would mean something else.
-    pub fn exact_top_k(&self, query: &Descriptor, k: usize) -> anyhow::Result<Vec<(usize, f32)>> {
+    #[cfg(test)]
+    pub fn exact_top_k(&self, query: &crate::encoder::Descriptor, k: usize) -> anyhow::Result<Vec<(usize, f32)>> {
         self.encoder.ensure_same(&query.encoder)?;
         ensure!(query.values.len() == self.dim, "query has {} values, segment dim is {}", query.values.len(), self.dim);
         let mut scored: Vec<(usize, f32)> = (0..self.count).map(|row| (row, self.dot(row, &query.values))).collect();
@@ -263,6 +264,7 @@ mod tests {
     use std::fs;
 
     use super::*;
+    use crate::encoder::Descriptor;
 
     fn id() -> EncoderId {
         EncoderId("mobilenetv2/mean/224x224/bilinear".into())

@@ -3,12 +3,15 @@
 //! Writers build a new snapshot (persistent maps make that O(log n)) and swap it in atomically;
 //! a search keeps the `Arc` it started with, so segments it reads stay mapped until it is done.
 
+use std::collections::HashSet;
 use std::sync::Arc;
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::ann::AnnIndex;
 use super::segment::{Segment, dot};
+use super::store::{BBox, SegmentView, StoreView};
 use crate::windows::{Coverage, Window, WindowConfig};
 
 /// How a gallery was built; fixed at creation, and checked whenever it is opened.
@@ -60,13 +63,31 @@ impl WindowSpan {
 
 /// A sealed segment, its graph, and which window each row holds.
 pub struct SealedSegment {
-    pub id: i64,
-    pub data: Segment,
-    pub ann: Option<AnnIndex>,
+    pub(super) id: i64,
+    pub(super) data: Segment,
+    pub(super) ann: Option<AnnIndex>,
     /// (panorama id, window index) per row. Rows of tombstoned panoramas stay until compaction.
-    pub owners: Vec<(i64, u32)>,
+    pub(super) owners: Vec<(i64, u32)>,
     /// The segment file and graph directory, removed once compaction has retired the segment.
-    pub files: Vec<std::path::PathBuf>,
+    pub(super) files: Vec<std::path::PathBuf>,
+}
+
+impl SegmentView for SealedSegment {
+    fn candidates(&self, query: &[f32], k: usize, ef: usize, out: &mut Vec<i64>) {
+        match &self.ann {
+            Some(ann) => out.extend(ann.search(query, k, ef).into_iter().map(|(row, _)| self.owners[row as usize].0)),
+            None => out.extend(self.owners.iter().map(|o| o.0)),
+        }
+    }
+
+    fn window_scores(&self, panorama: &PanoramaRecord, query: &[f32]) -> Option<Vec<f32>> {
+        match panorama.windows {
+            WindowSpan::Segment { segment_id, first_row, count } if segment_id == self.id => {
+                Some((first_row..first_row + count).map(|row| self.data.dot(row as usize, query)).collect())
+            }
+            _ => None,
+        }
+    }
 }
 
 /// Descriptors of one panorama not yet sealed: `count` rows of `dim` values.
@@ -83,12 +104,33 @@ impl HeadEntry {
     }
 }
 
+/// The windows not sealed yet, per panorama; always scored exactly (it has no graph).
+#[derive(Clone, Default)]
+pub struct Head {
+    pub(super) entries: imbl::OrdMap<i64, Arc<HeadEntry>>,
+}
+
+impl SegmentView for Head {
+    fn candidates(&self, _query: &[f32], _k: usize, _ef: usize, out: &mut Vec<i64>) {
+        out.extend(self.entries.keys().copied());
+    }
+
+    fn window_scores(&self, panorama: &PanoramaRecord, query: &[f32]) -> Option<Vec<f32>> {
+        match panorama.windows {
+            WindowSpan::Head { .. } => {
+                self.entries.get(&panorama.id).map(|e| e.rows().map(|row| dot(row, query)).collect())
+            }
+            WindowSpan::Segment { .. } => None,
+        }
+    }
+}
+
 #[derive(Clone)]
 pub struct Snapshot {
     pub(super) config: Arc<GalleryConfig>,
     pub(super) panoramas: imbl::OrdMap<i64, Arc<PanoramaRecord>>,
     pub(super) segments: imbl::OrdMap<i64, Arc<SealedSegment>>,
-    pub(super) head: imbl::OrdMap<i64, Arc<HeadEntry>>,
+    pub(super) head: Head,
 }
 
 impl Snapshot {
@@ -113,38 +155,40 @@ impl Snapshot {
         self.panoramas.len()
     }
 
-    pub fn segments(&self) -> impl Iterator<Item = &Arc<SealedSegment>> {
+    /// Sealed segments by id.
+    pub(super) fn segments(&self) -> impl Iterator<Item = &Arc<SealedSegment>> {
         self.segments.values()
     }
 
-    pub fn head(&self) -> impl Iterator<Item = &Arc<HeadEntry>> {
-        self.head.values()
+    pub(super) fn head(&self) -> impl Iterator<Item = &Arc<HeadEntry>> {
+        self.head.entries.values()
+    }
+
+    pub fn segment_count(&self) -> usize {
+        self.segments.len()
+    }
+
+    /// Every segment a search asks: the sealed ones by id, then the head.
+    fn segment_views(&self) -> impl Iterator<Item = &dyn SegmentView> {
+        self.segments.values().map(|s| &**s as &dyn SegmentView).chain(std::iter::once(&self.head as &dyn SegmentView))
+    }
+
+    /// The segment that holds a panorama's windows.
+    fn segment_of(&self, panorama: &PanoramaRecord) -> Option<&dyn SegmentView> {
+        match panorama.windows {
+            WindowSpan::Segment { segment_id, .. } => self.segments.get(&segment_id).map(|s| &**s as &dyn SegmentView),
+            WindowSpan::Head { .. } => Some(&self.head),
+        }
     }
 
     /// The descriptor length, once anything is stored.
     pub fn dim(&self) -> Option<usize> {
-        self.segments.values().next().map(|s| s.data.dim()).or_else(|| self.head.values().next().map(|h| h.dim))
+        self.segments.values().next().map(|s| s.data.dim()).or_else(|| self.head().next().map(|h| h.dim))
     }
 
     /// Windows of live panoramas, sealed and in the head.
     pub fn live_window_count(&self) -> usize {
         self.panoramas.values().map(|p| p.windows.count() as usize).sum()
-    }
-
-    /// The similarity of every window of a live panorama to `query`, in window order.
-    pub fn window_scores(&self, panorama: &PanoramaRecord, query: &[f32]) -> Vec<f32> {
-        match panorama.windows {
-            WindowSpan::Segment { segment_id, first_row, count } => match self.segments.get(&segment_id) {
-                Some(segment) => {
-                    (first_row..first_row + count).map(|row| segment.data.dot(row as usize, query)).collect()
-                }
-                None => Vec::new(),
-            },
-            WindowSpan::Head { .. } => match self.head.get(&panorama.id) {
-                Some(entry) => entry.rows().map(|row| dot(row, query)).collect(),
-                None => Vec::new(),
-            },
-        }
     }
 
     /// The planned windows of a panorama (the gallery's window plan at its size), in row order.
@@ -155,5 +199,58 @@ impl Snapshot {
     /// Whether a panorama's windows go round in a circle: its last window neighbours its first.
     pub fn windows_wrap(&self, panorama: &PanoramaRecord) -> bool {
         self.config.windows.cyclic && panorama.coverage.is_none_or(|c| c.wraps())
+    }
+}
+
+impl StoreView for Snapshot {
+    fn config(&self) -> &GalleryConfig {
+        Snapshot::config(self)
+    }
+
+    fn dim(&self) -> Option<usize> {
+        Snapshot::dim(self)
+    }
+
+    fn panorama(&self, id: i64) -> Option<&Arc<PanoramaRecord>> {
+        Snapshot::panorama(self, id)
+    }
+
+    fn panoramas(&self) -> Box<dyn Iterator<Item = &Arc<PanoramaRecord>> + '_> {
+        Box::new(Snapshot::panoramas(self))
+    }
+
+    fn panorama_count(&self) -> usize {
+        Snapshot::panorama_count(self)
+    }
+
+    fn live_window_count(&self) -> usize {
+        Snapshot::live_window_count(self)
+    }
+
+    fn panoramas_in(&self, bbox: Option<BBox>, limit: usize) -> Vec<&Arc<PanoramaRecord>> {
+        let inside = |p: &&Arc<PanoramaRecord>| match (bbox, p.position) {
+            (None, _) => true,
+            (Some(_), None) => false,
+            (Some(bbox), Some(position)) => bbox.contains(position),
+        };
+        Snapshot::panoramas(self).filter(inside).take(limit).collect()
+    }
+
+    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> Vec<&Arc<PanoramaRecord>> {
+        let mut owners = Vec::new();
+        for segment in self.segment_views() {
+            segment.candidates(query, k, ef, &mut owners);
+        }
+        let ids: HashSet<i64> = owners.into_iter().collect();
+        let mut found: Vec<_> = ids.into_iter().filter_map(|id| Snapshot::panorama(self, id)).collect();
+        found.sort_by_key(|p| p.id);
+        found
+    }
+
+    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> Vec<Vec<f32>> {
+        panoramas
+            .par_iter()
+            .map(|p| self.segment_of(p).and_then(|s| s.window_scores(p, query)).unwrap_or_default())
+            .collect()
     }
 }

@@ -22,7 +22,7 @@ use serde::Serialize;
 pub use sources::{SourcePanorama, discover};
 
 use crate::encoder::{Descriptor, Encoder, preprocess};
-use crate::gallery::{AddOutcome, Gallery, IndexedPanorama};
+use crate::gallery::{AddOutcome, IndexedPanorama, Store, StoreView};
 use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -78,7 +78,7 @@ enum Work {
 
 /// Indexes `sources` into `gallery` with `encoder` (which must be the gallery's), then seals.
 pub async fn index(
-    gallery: &Gallery,
+    gallery: &impl Store,
     encoder: Arc<Encoder>,
     sources: Vec<SourcePanorama>,
     options: IndexOptions,
@@ -90,7 +90,7 @@ pub async fn index(
         bail!("a shared feature map needs band windows");
     }
     let encoding = if options.shared_map { "shared-map" } else { "per-window" };
-    gallery.catalog().set_meta_once("window_encoding", encoding).await.context("window encoding")?;
+    gallery.set_window_encoding(encoding).await?;
     let known: HashSet<String> = gallery.snapshot().panoramas().map(|p| p.image_sha256.clone()).collect();
     let total = sources.len();
     let start = Instant::now();

@@ -7,7 +7,10 @@
 //! the margin carries most of the signal. A gallery stores its own fit in its catalog; the
 //! built-in fit covers the default encoder and window plan.
 
+use anyhow::{Context, ensure};
 use serde::{Deserialize, Serialize};
+
+use crate::gallery::{GalleryConfig, Store};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {
@@ -54,6 +57,31 @@ pub fn builtin(fitted_for: &str) -> Option<Calibration> {
             samples,
         }
     })
+}
+
+/// What a calibration must have been fitted for to apply to a gallery built with `config`: its
+/// encoder id and window plan.
+pub fn key(config: &GalleryConfig) -> String {
+    format!("{} {}", config.encoder, serde_json::to_string(&config.windows).unwrap_or_default())
+}
+
+/// The gallery's own calibration, else the built-in one when it fits the gallery. The gallery keeps
+/// its calibration as data; one fitted for another configuration does not apply.
+pub async fn for_gallery(gallery: &impl Store) -> anyhow::Result<Option<Calibration>> {
+    let key = key(&gallery.config());
+    if let Some(json) = gallery.stored_calibration().await? {
+        let own: Calibration = serde_json::from_str(&json).context("reading the stored calibration")?;
+        if own.fitted_for == key {
+            return Ok(Some(own));
+        }
+    }
+    Ok(builtin(&key))
+}
+
+/// Stores a calibration fitted on held-out queries against the gallery's configuration.
+pub async fn store(gallery: &impl Store, calibration: &Calibration) -> anyhow::Result<()> {
+    ensure!(calibration.fitted_for == key(&gallery.config()), "the calibration was fitted for another configuration");
+    gallery.set_stored_calibration(&serde_json::to_string(calibration)?).await
 }
 
 impl Calibration {

@@ -8,7 +8,6 @@
 
 pub mod confidence;
 
-use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -17,7 +16,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::encoder::Descriptor;
-use crate::gallery::{PanoramaRecord, Snapshot};
+use crate::gallery::{PanoramaRecord, StoreView};
 use crate::geo;
 use crate::windows::Window;
 
@@ -67,7 +66,7 @@ pub struct SearchTiming {
 }
 
 pub fn search(
-    snapshot: &Snapshot,
+    snapshot: &dyn StoreView,
     query: &Descriptor,
     params: &SearchParams,
 ) -> anyhow::Result<(Vec<Hit>, SearchTiming)> {
@@ -94,32 +93,19 @@ pub fn search(
     } else if params.exact {
         snapshot.panoramas().collect()
     } else {
-        let mut ids: HashSet<i64> = HashSet::new();
-        for segment in snapshot.segments() {
-            match &segment.ann {
-                Some(ann) => {
-                    for (row, _) in ann.search(q, params.ann_k, params.ef) {
-                        ids.insert(segment.owners[row as usize].0);
-                    }
-                }
-                None => ids.extend(segment.owners.iter().map(|o| o.0)),
-            }
-        }
-        ids.extend(snapshot.head().map(|h| h.panorama_id));
-        let mut found: Vec<_> = ids.into_iter().filter_map(|id| snapshot.panorama(id)).collect();
-        found.sort_by_key(|p| p.id);
-        found
+        snapshot.candidates(q, params.ann_k, params.ef)
     };
     timing.ann = start.elapsed().as_secs_f64() * 1e3;
     timing.candidates = candidates.len();
 
     let start = Instant::now();
+    let all_scores = snapshot.window_scores(&candidates, q);
     let mut scored: Vec<(f32, u32, f64, &Arc<PanoramaRecord>)> = candidates
         .par_iter()
-        .filter_map(|p| {
-            let scores = snapshot.window_scores(p, q);
+        .zip(all_scores.par_iter())
+        .filter_map(|(p, scores)| {
             let (best, score) = scores.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))?;
-            Some((*score, best as u32, peak_offset(&scores, best, snapshot.windows_wrap(p)), *p))
+            Some((*score, best as u32, peak_offset(scores, best, snapshot.windows_wrap(p)), *p))
         })
         .collect();
     scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.3.id.cmp(&b.3.id)));

@@ -16,6 +16,8 @@ use sqlx::{Row, Sqlite};
 
 use crate::windows::Coverage;
 
+mod jobs;
+
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("migrations/sqlite");
 
 /// What is known about a panorama besides its pixels: from a manifest, EXIF/XMP or a file name.
@@ -113,11 +115,6 @@ pub struct Catalog {
 }
 
 impl Catalog {
-    /// For the other tables of this catalog (`gallery::jobs`).
-    pub(super) fn pool(&self) -> &SqlitePool {
-        &self.pool
-    }
-
     /// Starts a write transaction (see [`WriteTx`]).
     pub(super) async fn begin_write(&self) -> anyhow::Result<WriteTx> {
         WriteTx::begin(&self.pool).await
@@ -291,18 +288,6 @@ impl Catalog {
             .fetch_optional(&self.pool)
             .await?;
         Ok(row.map(|r| r.get(0)))
-    }
-
-    /// Stores a panorama and all its windows' head descriptors in one transaction.
-    pub async fn insert_panorama(
-        &self,
-        panorama: &NewPanorama,
-        windows: &[(u32, f64, f64, &[f32])],
-    ) -> anyhow::Result<PanoramaRow> {
-        match self.insert_panoramas(&[(panorama, windows)]).await?.pop().expect("one result per panorama")? {
-            Inserted::Added(row) => Ok(*row),
-            Inserted::Existing(id) => bail!("a live panorama ({id}) already has this image"),
-        }
     }
 
     /// Stores many panoramas, each with all its windows, in one transaction. Each panorama has its
@@ -549,7 +534,7 @@ async fn purge(conn: &mut SqliteConnection, panoramas: &[i64]) -> anyhow::Result
 
 /// A panorama id never used before: above every panorama, every job's reservation and every id
 /// handed out earlier (compaction purges tombstones, so the maximum alone could go back down).
-pub(super) async fn allocate_panorama_id(conn: &mut SqliteConnection) -> anyhow::Result<i64> {
+async fn allocate_panorama_id(conn: &mut SqliteConnection) -> anyhow::Result<i64> {
     let id: i64 = sqlx::query_scalar(
         "SELECT 1 + max(coalesce((SELECT max(id) FROM panoramas), 0), \
          coalesce((SELECT max(panorama_id) FROM ingest_jobs), 0), \

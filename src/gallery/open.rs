@@ -1,0 +1,240 @@
+//! Opening a gallery and recovering from a crash: the build settings, the snapshot loaded from the
+//! catalog, and the sweep of files no catalog row names.
+
+use std::collections::{BTreeMap, HashSet};
+use std::fs::{self, File};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, bail, ensure};
+use arc_swap::ArcSwap;
+use tokio::sync::Mutex;
+
+use super::ann::{AnnIndex, AnnParams};
+use super::catalog::{Catalog, PanoramaRow, WindowLocation};
+use super::segment::Segment;
+use super::snapshot::{GalleryConfig, Head, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
+use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGMENTS, remove_quietly};
+use crate::encoder::EncoderId;
+
+impl Gallery {
+    /// Opens the gallery in `dir`. With `create`, a missing gallery is created with that
+    /// configuration, and an existing one must have been built with the same.
+    pub async fn open(dir: &Path, access: Access, create: Option<&GalleryConfig>) -> anyhow::Result<Self> {
+        let catalog_path = dir.join(CATALOG);
+        if !catalog_path.exists() && (create.is_none() || access == Access::ReadOnly) {
+            bail!("{} is not a gallery (no {CATALOG}); build one with `panoloc index`", dir.display());
+        }
+        let lock_file = match access {
+            Access::Write => {
+                for sub in [SEGMENTS, IMAGES] {
+                    fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.display()))?;
+                }
+                let file = File::options().create(true).truncate(false).write(true).open(dir.join(LOCK))?;
+                if file.try_lock().is_err() {
+                    bail!("gallery {} is open for writing by another process", dir.display());
+                }
+                Some(file)
+            }
+            Access::ReadOnly => None,
+        };
+        let catalog = Catalog::open(&catalog_path, access == Access::Write).await?;
+        // A crash while a new gallery records its settings leaves some of them; finish recording then.
+        let built = catalog.meta("encoder").await?.is_some()
+            && catalog.meta("windows").await?.is_some()
+            && catalog.meta("dtype").await?.is_some();
+        let config = match create {
+            Some(config) if access == Access::Write && !built => {
+                config.windows.validate()?;
+                catalog.set_meta_once("encoder", &config.encoder.0).await?;
+                catalog.set_meta_once("windows", &serde_json::to_string(&config.windows)?).await?;
+                catalog.set_meta_once("dtype", &serde_json::to_string(&config.dtype)?).await?;
+                config.clone()
+            }
+            _ => read_config(&catalog).await?,
+        };
+        if let Some(asked) = create
+            && asked != &config
+        {
+            bail!(
+                "gallery {} was built with encoder {} and windows {}; asked for encoder {} and windows {}",
+                dir.display(),
+                config.encoder,
+                serde_json::to_string(&config.windows)?,
+                asked.encoder,
+                serde_json::to_string(&asked.windows)?
+            );
+        }
+        if access == Access::Write {
+            sweep_leftovers(dir, &catalog).await?;
+        }
+        let snapshot = load_snapshot(dir, &catalog, Arc::new(config)).await?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            catalog,
+            current: ArcSwap::from_pointee(snapshot),
+            access,
+            write_lock: Mutex::new(()),
+            seal_lock: Mutex::new(()),
+            ann_params: AnnParams::default(),
+            seal_threshold: DEFAULT_SEAL_THRESHOLD,
+            _lock_file: lock_file,
+        })
+    }
+}
+
+async fn read_config(catalog: &Catalog) -> anyhow::Result<GalleryConfig> {
+    let get = |key: &'static str| async move {
+        catalog.meta(key).await?.with_context(|| format!("the gallery catalog has no {key} setting"))
+    };
+    Ok(GalleryConfig {
+        encoder: EncoderId(get("encoder").await?),
+        windows: serde_json::from_str(&get("windows").await?).context("gallery window settings")?,
+        dtype: serde_json::from_str(&get("dtype").await?).context("gallery dtype")?,
+    })
+}
+
+pub(super) fn record_from_row(row: &PanoramaRow, windows: WindowSpan) -> anyhow::Result<PanoramaRecord> {
+    Ok(PanoramaRecord {
+        id: row.id,
+        external_id: row.external_id.clone(),
+        position: row.lat.zip(row.lon),
+        heading_deg: row.heading_deg,
+        captured_at: row.captured_at.clone(),
+        width: u32::try_from(row.width)?,
+        height: u32::try_from(row.height)?,
+        image_sha256: row.image_sha256.clone(),
+        image_path: row.image_path.clone(),
+        coverage: match (row.h_coverage_deg, row.v_coverage_deg) {
+            (Some(h), Some(v)) => Some(crate::windows::Coverage::new(h, v)?),
+            (None, None) => None,
+            _ => bail!("panorama {} has half a coverage", row.id),
+        },
+        created_at: row.created_at.clone(),
+        updated_at: row.updated_at.clone(),
+        windows,
+    })
+}
+
+/// Builds the in-memory view from the catalog: live panoramas, their rows, segments and graphs.
+async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>) -> anyhow::Result<Snapshot> {
+    let mut segments = BTreeMap::new();
+    for s in catalog.segments().await? {
+        let data = Segment::open(&dir.join(&s.file))?;
+        EncoderId(config.encoder.0.clone()).ensure_same(data.encoder())?;
+        ensure!(
+            data.len() as i64 == s.row_count,
+            "segment {} has {} rows, catalog says {}",
+            s.file,
+            data.len(),
+            s.row_count
+        );
+        let ann = match &s.ann_dir {
+            Some(ann_dir) => {
+                let ann = AnnIndex::load(&dir.join(ann_dir))?;
+                ensure!(ann.len() == data.len(), "graph {ann_dir} has {} nodes for {} rows", ann.len(), data.len());
+                Some(ann)
+            }
+            None => None,
+        };
+        let owners = vec![(-1, 0); data.len()];
+        let files = std::iter::once(dir.join(&s.file)).chain(s.ann_dir.as_ref().map(|a| dir.join(a))).collect();
+        segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files });
+    }
+    let mut spans: BTreeMap<i64, WindowSpan> = BTreeMap::new();
+    let mut head: BTreeMap<i64, HeadEntry> = BTreeMap::new();
+    for w in catalog.live_windows().await? {
+        match w.location {
+            WindowLocation::Segment { segment_id, row } => {
+                let segment = segments.get_mut(&segment_id).context("window in an unknown segment")?;
+                let slot = segment.owners.get_mut(row as usize).context("window row beyond its segment")?;
+                *slot = (w.panorama_id, w.window_index);
+                let span =
+                    spans.entry(w.panorama_id).or_insert(WindowSpan::Segment { segment_id, first_row: row, count: 0 });
+                match span {
+                    WindowSpan::Segment { segment_id: s, first_row, count }
+                        if *s == segment_id && *first_row + *count == row =>
+                    {
+                        *count += 1
+                    }
+                    _ => bail!("windows of panorama {} are not contiguous in one segment", w.panorama_id),
+                }
+            }
+            WindowLocation::Head { descriptor } => {
+                let span = spans.entry(w.panorama_id).or_insert(WindowSpan::Head { count: 0 });
+                match span {
+                    WindowSpan::Head { count } => *count += 1,
+                    _ => bail!("panorama {} has windows both sealed and in the head", w.panorama_id),
+                }
+                let entry = head.entry(w.panorama_id).or_insert(HeadEntry {
+                    panorama_id: w.panorama_id,
+                    dim: descriptor.len(),
+                    values: Vec::new(),
+                });
+                ensure!(
+                    entry.dim == descriptor.len(),
+                    "head descriptors of panorama {} differ in length",
+                    w.panorama_id
+                );
+                entry.values.extend_from_slice(&descriptor);
+            }
+        }
+    }
+    let mut panoramas = imbl::OrdMap::new();
+    for row in catalog.panoramas().await? {
+        if row.state != "ready" {
+            continue;
+        }
+        let span = spans.remove(&row.id).with_context(|| format!("panorama {} has no windows", row.id))?;
+        panoramas.insert(row.id, Arc::new(record_from_row(&row, span)?));
+    }
+    Ok(Snapshot {
+        config,
+        panoramas,
+        segments: segments.into_iter().map(|(id, s)| (id, Arc::new(s))).collect(),
+        head: Head { entries: head.into_iter().map(|(id, e)| (id, Arc::new(e))).collect() },
+    })
+}
+
+/// Removes files under `segments/` and `images/` that the catalog does not name: the leftovers of
+/// a crash between writing a file and committing the transaction that names it.
+async fn sweep_leftovers(dir: &Path, catalog: &Catalog) -> anyhow::Result<()> {
+    let mut known: HashSet<PathBuf> = HashSet::new();
+    for s in catalog.segments().await? {
+        known.insert(dir.join(&s.file));
+        if let Some(ann) = &s.ann_dir {
+            known.insert(dir.join(ann));
+        }
+    }
+    for p in catalog.panoramas().await? {
+        known.insert(dir.join(&p.image_path));
+    }
+    for image_path in catalog.queued_images().await? {
+        known.insert(dir.join(image_path));
+    }
+    let mut removed = 0;
+    for entry in fs::read_dir(dir.join(SEGMENTS))? {
+        let path = entry?.path();
+        if !known.contains(&path) {
+            remove_quietly(&path);
+            removed += 1;
+        }
+    }
+    for shard in fs::read_dir(dir.join(IMAGES))? {
+        let shard = shard?.path();
+        if !shard.is_dir() {
+            continue;
+        }
+        for entry in fs::read_dir(&shard)? {
+            let path = entry?.path();
+            if !known.contains(&path) {
+                remove_quietly(&path);
+                removed += 1;
+            }
+        }
+    }
+    if removed > 0 {
+        tracing::warn!(removed, gallery = %dir.display(), "removed files left by an interrupted write");
+    }
+    Ok(())
+}

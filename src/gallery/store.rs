@@ -1,0 +1,254 @@
+//! The store's interface: what search, localize and eval read, and what the indexer, the ingest
+//! worker and the API write, whichever store holds the gallery.
+//!
+//! The embedded store ([`super::Gallery`]: SQLite catalog, mmapped segments, HNSW graphs, a head)
+//! is the first implementation; a networked one (PostgreSQL + pgvector) is meant to be the second.
+//! So the read side is batched (one call for every segment's candidates, one for the window scores
+//! of every candidate panorama) and returns errors nowhere a local read cannot fail yet, and the
+//! write side is async. Readers hold an immutable view that writers replace atomically, so the read
+//! path takes no lock.
+
+use std::future::Future;
+use std::sync::Arc;
+
+use super::Gallery;
+use super::compact::CompactReport;
+use super::jobs::{EnqueueError, IngestJob, Upload};
+use super::snapshot::{GalleryConfig, PanoramaRecord, Snapshot};
+use super::verify::GalleryStats;
+use super::write::{AddOutcome, IndexedPanorama};
+use crate::windows::Window;
+
+/// One part of the gallery's window descriptors that a search asks: a sealed segment with its
+/// graph, or the head of windows not sealed yet. Search treats both alike.
+pub trait SegmentView: Send + Sync {
+    /// Adds to `out` the panoramas owning the `k` windows most similar to `query` (every window's
+    /// panorama when there is no graph to ask). Tombstoned panoramas may be among them.
+    fn candidates(&self, query: &[f32], k: usize, ef: usize, out: &mut Vec<i64>);
+
+    /// The similarity of each of the panorama's windows to `query`, in window order; None when its
+    /// windows are not in this segment.
+    fn window_scores(&self, panorama: &PanoramaRecord, query: &[f32]) -> Option<Vec<f32>>;
+}
+
+/// A bounding box in WGS84 degrees, edges included.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BBox {
+    pub min_lat: f64,
+    pub min_lon: f64,
+    pub max_lat: f64,
+    pub max_lon: f64,
+}
+
+impl BBox {
+    pub fn contains(&self, (lat, lon): (f64, f64)) -> bool {
+        (self.min_lat..=self.max_lat).contains(&lat) && (self.min_lon..=self.max_lon).contains(&lon)
+    }
+}
+
+/// The read side: one consistent view of the gallery, held for the whole of one search.
+pub trait StoreView: Send + Sync {
+    /// How the gallery was built.
+    fn config(&self) -> &GalleryConfig;
+
+    /// The descriptor length, once anything is stored.
+    fn dim(&self) -> Option<usize>;
+
+    /// A live panorama's metadata.
+    fn panorama(&self, id: i64) -> Option<&Arc<PanoramaRecord>>;
+
+    /// Live panoramas by id.
+    fn panoramas(&self) -> Box<dyn Iterator<Item = &Arc<PanoramaRecord>> + '_>;
+
+    fn panorama_count(&self) -> usize;
+
+    /// Windows of live panoramas, sealed and in the head.
+    fn live_window_count(&self) -> usize;
+
+    /// Live panoramas with a position inside `bbox` (all of them when None), by id, at most `limit`.
+    fn panoramas_in(&self, bbox: Option<BBox>, limit: usize) -> Vec<&Arc<PanoramaRecord>>;
+
+    /// The candidate panoramas for `query`: the live owners of each segment's `k` nearest windows
+    /// (HNSW breadth `ef`), and of every window in the head, by id.
+    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> Vec<&Arc<PanoramaRecord>>;
+
+    /// The similarity of every window of each panorama to `query` (in window order), in the order
+    /// given; empty for a panorama whose windows are gone.
+    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> Vec<Vec<f32>>;
+
+    /// The planned windows of a panorama (the gallery's window plan at its size), in row order.
+    fn windows_of(&self, panorama: &PanoramaRecord) -> anyhow::Result<Vec<Window>> {
+        self.config().windows.plan_covering(panorama.width, panorama.height, panorama.coverage)
+    }
+
+    /// Whether a panorama's windows go round in a circle: its last window neighbours its first.
+    fn windows_wrap(&self, panorama: &PanoramaRecord) -> bool {
+        self.config().windows.cyclic && panorama.coverage.is_none_or(|c| c.wraps())
+    }
+}
+
+impl<T: StoreView + ?Sized> StoreView for Arc<T> {
+    fn config(&self) -> &GalleryConfig {
+        (**self).config()
+    }
+    fn dim(&self) -> Option<usize> {
+        (**self).dim()
+    }
+    fn panorama(&self, id: i64) -> Option<&Arc<PanoramaRecord>> {
+        (**self).panorama(id)
+    }
+    fn panoramas(&self) -> Box<dyn Iterator<Item = &Arc<PanoramaRecord>> + '_> {
+        (**self).panoramas()
+    }
+    fn panorama_count(&self) -> usize {
+        (**self).panorama_count()
+    }
+    fn live_window_count(&self) -> usize {
+        (**self).live_window_count()
+    }
+    fn panoramas_in(&self, bbox: Option<BBox>, limit: usize) -> Vec<&Arc<PanoramaRecord>> {
+        (**self).panoramas_in(bbox, limit)
+    }
+    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> Vec<&Arc<PanoramaRecord>> {
+        (**self).candidates(query, k, ef)
+    }
+    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> Vec<Vec<f32>> {
+        (**self).window_scores(panoramas, query)
+    }
+}
+
+/// The write side, and where readers get their view. Every call may wait on I/O (a catalog commit
+/// here, a round trip to a database server elsewhere), so all but [`Store::snapshot`] are async; a
+/// write becomes visible in the next snapshot only once it is durable.
+pub trait Store: Send + Sync {
+    type View: StoreView + 'static;
+
+    /// The current view; hold it for the whole of one search. Never waits for a write.
+    fn snapshot(&self) -> Arc<Self::View>;
+
+    /// How the gallery was built.
+    fn config(&self) -> GalleryConfig;
+
+    /// Makes one panorama searchable (see [`Store::add_many`]).
+    fn add(&self, panorama: IndexedPanorama<'_>) -> impl Future<Output = anyhow::Result<AddOutcome>> + Send;
+
+    /// Makes a batch searchable in one transaction; one outcome per panorama, in input order.
+    fn add_many(
+        &self,
+        batch: Vec<IndexedPanorama<'_>>,
+    ) -> impl Future<Output = anyhow::Result<Vec<anyhow::Result<AddOutcome>>>> + Send;
+
+    /// Tombstones a live panorama; false when there is none with this id.
+    fn delete(&self, id: i64) -> impl Future<Output = anyhow::Result<bool>> + Send;
+
+    /// Stores an upload durably and queues it; false when the image was already indexed or queued.
+    fn enqueue(&self, upload: Upload<'_>) -> impl Future<Output = Result<(IngestJob, bool), EnqueueError>> + Send;
+
+    fn job(&self, id: i64) -> impl Future<Output = anyhow::Result<Option<IngestJob>>> + Send;
+
+    /// The job that reserved this panorama id, if it came through the ingest queue.
+    fn job_for_panorama(&self, panorama_id: i64) -> impl Future<Output = anyhow::Result<Option<IngestJob>>> + Send;
+
+    /// Jobs still to index, oldest first.
+    fn queued_jobs(&self) -> impl Future<Output = anyhow::Result<Vec<IngestJob>>> + Send;
+
+    /// Records how a queued job ended; false when it was no longer queued.
+    fn finish_job(&self, id: i64, outcome: Result<(), String>) -> impl Future<Output = anyhow::Result<bool>> + Send;
+
+    /// Cancels the queued job that reserved `panorama_id`; false when there is none.
+    fn cancel_queued(&self, panorama_id: i64) -> impl Future<Output = anyhow::Result<bool>> + Send;
+
+    fn queued_job_count(&self) -> impl Future<Output = anyhow::Result<i64>> + Send;
+
+    /// Moves the unsealed windows into an indexed segment; the new segment's id, None when empty.
+    fn seal(&self) -> impl Future<Output = anyhow::Result<Option<i64>>> + Send;
+
+    /// Reclaims the rows of tombstoned panoramas.
+    fn compact(&self) -> impl Future<Output = anyhow::Result<CompactReport>> + Send;
+
+    /// Checks what the store promises against what it holds; the problems found.
+    fn verify(&self) -> impl Future<Output = anyhow::Result<Vec<String>>> + Send;
+
+    fn stats(&self) -> impl Future<Output = anyhow::Result<GalleryStats>> + Send;
+
+    /// The confidence calibration kept for this gallery, as data (JSON) that `search::confidence`
+    /// interprets.
+    fn stored_calibration(&self) -> impl Future<Output = anyhow::Result<Option<String>>> + Send;
+
+    fn set_stored_calibration(&self, json: &str) -> impl Future<Output = anyhow::Result<()>> + Send;
+
+    /// How the windows were encoded (`per-window` or `shared-map`), once the indexer has said.
+    fn window_encoding(&self) -> impl Future<Output = anyhow::Result<Option<String>>> + Send;
+
+    /// Records how the windows are encoded; one encoding for good.
+    fn set_window_encoding(&self, encoding: &str) -> impl Future<Output = anyhow::Result<()>> + Send;
+}
+
+/// The embedded store: each call is the `Gallery` method of the same name.
+impl Store for Gallery {
+    type View = Snapshot;
+
+    fn snapshot(&self) -> Arc<Snapshot> {
+        Gallery::snapshot(self)
+    }
+    fn config(&self) -> GalleryConfig {
+        Gallery::config(self)
+    }
+    fn add(&self, panorama: IndexedPanorama<'_>) -> impl Future<Output = anyhow::Result<AddOutcome>> + Send {
+        Gallery::add(self, panorama)
+    }
+    fn add_many(
+        &self,
+        batch: Vec<IndexedPanorama<'_>>,
+    ) -> impl Future<Output = anyhow::Result<Vec<anyhow::Result<AddOutcome>>>> + Send {
+        Gallery::add_many(self, batch)
+    }
+    fn delete(&self, id: i64) -> impl Future<Output = anyhow::Result<bool>> + Send {
+        Gallery::delete(self, id)
+    }
+    fn enqueue(&self, upload: Upload<'_>) -> impl Future<Output = Result<(IngestJob, bool), EnqueueError>> + Send {
+        Gallery::enqueue(self, upload)
+    }
+    fn job(&self, id: i64) -> impl Future<Output = anyhow::Result<Option<IngestJob>>> + Send {
+        Gallery::job(self, id)
+    }
+    fn job_for_panorama(&self, panorama_id: i64) -> impl Future<Output = anyhow::Result<Option<IngestJob>>> + Send {
+        Gallery::job_for_panorama(self, panorama_id)
+    }
+    fn queued_jobs(&self) -> impl Future<Output = anyhow::Result<Vec<IngestJob>>> + Send {
+        Gallery::queued_jobs(self)
+    }
+    fn finish_job(&self, id: i64, outcome: Result<(), String>) -> impl Future<Output = anyhow::Result<bool>> + Send {
+        Gallery::finish_job(self, id, outcome)
+    }
+    fn cancel_queued(&self, panorama_id: i64) -> impl Future<Output = anyhow::Result<bool>> + Send {
+        Gallery::cancel_queued(self, panorama_id)
+    }
+    fn queued_job_count(&self) -> impl Future<Output = anyhow::Result<i64>> + Send {
+        Gallery::queued_job_count(self)
+    }
+    fn seal(&self) -> impl Future<Output = anyhow::Result<Option<i64>>> + Send {
+        Gallery::seal(self)
+    }
+    fn compact(&self) -> impl Future<Output = anyhow::Result<CompactReport>> + Send {
+        Gallery::compact(self)
+    }
+    fn verify(&self) -> impl Future<Output = anyhow::Result<Vec<String>>> + Send {
+        Gallery::verify(self)
+    }
+    fn stats(&self) -> impl Future<Output = anyhow::Result<GalleryStats>> + Send {
+        Gallery::stats(self)
+    }
+    fn stored_calibration(&self) -> impl Future<Output = anyhow::Result<Option<String>>> + Send {
+        Gallery::stored_calibration(self)
+    }
+    fn set_stored_calibration(&self, json: &str) -> impl Future<Output = anyhow::Result<()>> + Send {
+        Gallery::set_stored_calibration(self, json)
+    }
+    fn window_encoding(&self) -> impl Future<Output = anyhow::Result<Option<String>>> + Send {
+        Gallery::window_encoding(self)
+    }
+    fn set_window_encoding(&self, encoding: &str) -> impl Future<Output = anyhow::Result<()>> + Send {
+        Gallery::set_window_encoding(self, encoding)
+    }
+}

@@ -1,0 +1,236 @@
+//! Writes that change what is searchable: adding panoramas (one at a time or a batch in one
+//! transaction) and deleting them (a tombstone).
+
+use std::collections::HashSet;
+use std::fs;
+use std::io::Write;
+use std::sync::Arc;
+
+use anyhow::ensure;
+use serde::Serialize;
+
+use super::catalog::{Inserted, NewPanorama, PanoramaMeta, PanoramaRow};
+use super::open::record_from_row;
+use super::snapshot::{GalleryConfig, HeadEntry, WindowSpan};
+use super::{Gallery, IMAGES, remove_quietly};
+use crate::durable;
+use crate::windows::Window;
+
+/// What adding a panorama did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(tag = "outcome", content = "panorama_id", rename_all = "snake_case")]
+pub enum AddOutcome {
+    Added(i64),
+    /// A live panorama already has this image (same sha256); nothing changed.
+    Duplicate(i64),
+}
+
+impl AddOutcome {
+    pub fn panorama_id(self) -> i64 {
+        match self {
+            Self::Added(id) | Self::Duplicate(id) => id,
+        }
+    }
+}
+
+/// An image file in the gallery, and whether this call wrote it (rather than finding it there).
+pub(super) struct StoredImage {
+    /// Relative to the gallery directory.
+    pub(super) path: String,
+    pub(super) created: bool,
+}
+
+/// A panorama ready to store: its metadata, encoded image bytes, windows and their descriptors.
+pub struct IndexedPanorama<'a> {
+    pub meta: PanoramaMeta,
+    pub width: u32,
+    pub height: u32,
+    pub image_bytes: &'a [u8],
+    /// File extension of the stored image, e.g. `jpg`.
+    pub image_extension: &'a str,
+    pub image_sha256: String,
+    pub windows: &'a [Window],
+    /// One unit-length descriptor per window, from the gallery's encoder.
+    pub descriptors: &'a [Vec<f32>],
+    /// The id its ingest job reserved (see [`Gallery::enqueue`]); None for a fresh id.
+    pub reserved_id: Option<i64>,
+}
+
+impl Gallery {
+    /// Stores the image, then makes the panorama searchable in one transaction. Seals the head
+    /// when it has grown past the threshold.
+    pub async fn add(&self, panorama: IndexedPanorama<'_>) -> anyhow::Result<AddOutcome> {
+        self.add_many(vec![panorama]).await?.pop().expect("one outcome per panorama")
+    }
+
+    /// Adds a batch of panoramas: checks each and stores its image as [`Gallery::add`] does, then
+    /// makes them all searchable in one catalog transaction and one snapshot swap, and seals once
+    /// if the head reached the threshold (so a segment may pass it by up to one batch). Outcomes
+    /// are in input order; a panorama that fails is left out without failing the others. An image
+    /// that a live panorama or an earlier panorama of the batch already has is a duplicate.
+    pub async fn add_many(&self, batch: Vec<IndexedPanorama<'_>>) -> anyhow::Result<Vec<anyhow::Result<AddOutcome>>> {
+        self.ensure_writable()?;
+        let config = self.config();
+        let mut dim = self.snapshot().dim();
+        let mut outcomes: Vec<Option<anyhow::Result<AddOutcome>>> = Vec::with_capacity(batch.len());
+        for panorama in &batch {
+            let checked = check_panorama(panorama, &config, dim);
+            if checked.is_ok() {
+                dim = dim.or_else(|| panorama.descriptors.first().map(Vec::len));
+            }
+            outcomes.push(checked.err().map(Err));
+        }
+
+        let _guard = self.write_lock.lock().await;
+        let mut news = Vec::new();
+        let mut stored = Vec::new();
+        let mut windows = Vec::new();
+        let mut positions = Vec::new();
+        for (i, panorama) in batch.iter().enumerate() {
+            if outcomes[i].is_some() {
+                continue;
+            }
+            let image = match self.store_image(panorama.image_bytes, &panorama.image_sha256, panorama.image_extension) {
+                Ok(image) => image,
+                Err(err) => {
+                    outcomes[i] = Some(Err(err));
+                    continue;
+                }
+            };
+            news.push(NewPanorama {
+                meta: panorama.meta.clone(),
+                width: panorama.width,
+                height: panorama.height,
+                image_sha256: panorama.image_sha256.clone(),
+                image_path: image.path.clone(),
+                reserved_id: panorama.reserved_id,
+            });
+            stored.push(image);
+            windows.push(
+                panorama
+                    .windows
+                    .iter()
+                    .zip(panorama.descriptors)
+                    .map(|(w, d)| (w.index, w.yaw_deg, w.fov_deg, d.as_slice()))
+                    .collect::<Vec<_>>(),
+            );
+            positions.push(i);
+        }
+        let inserts: Vec<_> = news.iter().zip(&windows).map(|(n, w)| (n, w.as_slice())).collect();
+        // The snapshot changes only after the commit, so a failed one leaves memory equal to disk.
+        let inserted = match self.catalog.insert_panoramas(&inserts).await {
+            Ok(inserted) => inserted,
+            Err(err) => {
+                stored.iter().for_each(|image| self.discard_new_image(image));
+                return Err(err);
+            }
+        };
+        for (image, result) in stored.iter().zip(&inserted) {
+            if result.is_err() {
+                self.discard_new_image(image);
+            }
+        }
+        let mut next = (*self.snapshot()).clone();
+        for (i, result) in positions.into_iter().zip(inserted) {
+            outcomes[i] = Some(match result {
+                Ok(Inserted::Existing(id)) => Ok(AddOutcome::Duplicate(id)),
+                Ok(Inserted::Added(row)) => {
+                    let panorama = &batch[i];
+                    let count = panorama.windows.len() as u32;
+                    let values = panorama.descriptors.concat();
+                    let dim = values.len() / count as usize;
+                    next.panoramas.insert(row.id, Arc::new(record_from_row(&row, WindowSpan::Head { count })?));
+                    next.head.entries.insert(row.id, Arc::new(HeadEntry { panorama_id: row.id, dim, values }));
+                    Ok(AddOutcome::Added(row.id))
+                }
+                Err(err) => Err(err),
+            });
+        }
+        let head_windows: usize = next.head.entries.values().map(|e| e.values.len() / e.dim).sum();
+        self.current.store(Arc::new(next));
+        drop(_guard);
+        // The batch has committed: a failed seal (a full disk) leaves it in the head, searchable, and
+        // must not be reported as a failed add. The next add tries again.
+        if head_windows >= self.seal_threshold
+            && let Err(err) = self.seal().await
+        {
+            tracing::warn!(error = %format!("{err:#}"), "sealing the head failed; it stays in the catalog");
+        }
+        Ok(outcomes.into_iter().map(|o| o.expect("every panorama has an outcome")).collect())
+    }
+
+    pub(super) fn store_image(&self, bytes: &[u8], sha256: &str, extension: &str) -> anyhow::Result<StoredImage> {
+        ensure!(sha256.len() == 64 && sha256.bytes().all(|b| b.is_ascii_hexdigit()), "bad sha256 {sha256:?}");
+        ensure!(
+            !extension.is_empty() && extension.bytes().all(|b| b.is_ascii_alphanumeric()),
+            "bad extension {extension:?}"
+        );
+        let relative = format!("{IMAGES}/{}/{sha256}.{}", &sha256[..2], extension.to_ascii_lowercase());
+        let path = self.dir.join(&relative);
+        let created = !path.exists();
+        if created {
+            fs::create_dir_all(path.parent().expect("has a parent"))?;
+            durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))?;
+        }
+        Ok(StoredImage { path: relative, created })
+    }
+
+    /// Removes an image this process just stored when the transaction that would have named it
+    /// failed. Under the write lock, so nothing else can have started to use the file.
+    pub(super) fn discard_new_image(&self, image: &StoredImage) {
+        if image.created {
+            remove_quietly(&self.dir.join(&image.path));
+        }
+    }
+
+    /// Tombstones a panorama: it leaves search at once; compaction reclaims its rows later.
+    pub async fn delete(&self, id: i64) -> anyhow::Result<bool> {
+        self.ensure_writable()?;
+        let _guard = self.write_lock.lock().await;
+        if !self.catalog.tombstone(id).await? {
+            return Ok(false);
+        }
+        let mut next = (*self.snapshot()).clone();
+        next.panoramas.remove(&id);
+        next.head.entries.remove(&id);
+        self.current.store(Arc::new(next));
+        Ok(true)
+    }
+
+    /// Removes the stored images of purged panoramas, unless a remaining panorama (the same image
+    /// ingested again) still uses the file. Under the write lock, so no add can race it.
+    pub(super) async fn remove_unreferenced_images(&self, purged: &[PanoramaRow]) -> anyhow::Result<()> {
+        if purged.is_empty() {
+            return Ok(());
+        }
+        let _guard = self.write_lock.lock().await;
+        let mut used: HashSet<String> = self.catalog.panoramas().await?.into_iter().map(|p| p.image_path).collect();
+        used.extend(self.catalog.queued_images().await?);
+        for p in purged.iter().filter(|p| !used.contains(&p.image_path)) {
+            remove_quietly(&self.dir.join(&p.image_path));
+        }
+        Ok(())
+    }
+}
+
+/// What `add` checks before it stores anything: windows and descriptors that match the gallery.
+fn check_panorama(panorama: &IndexedPanorama<'_>, config: &GalleryConfig, dim: Option<usize>) -> anyhow::Result<()> {
+    let dim = dim.or_else(|| panorama.descriptors.first().map(Vec::len)).unwrap_or(0);
+    ensure!(
+        panorama.windows.len() == panorama.descriptors.len(),
+        "{} windows but {} descriptors",
+        panorama.windows.len(),
+        panorama.descriptors.len()
+    );
+    ensure!(!panorama.windows.is_empty(), "a panorama needs at least one window");
+    let planned = config.windows.plan_covering(panorama.width, panorama.height, panorama.meta.coverage)?;
+    ensure!(planned.as_slice() == panorama.windows, "windows do not follow the gallery's window plan");
+    if let Some((lat, lon)) = panorama.meta.position {
+        ensure!((-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon), "lat/lon out of range");
+    }
+    for d in panorama.descriptors {
+        ensure!(d.len() == dim, "descriptor of {} values; the gallery's are {dim}", d.len());
+        ensure!(d.iter().all(|v| v.is_finite()), "descriptor has non-finite values");
+    }
+    Ok(())
+}
