@@ -38,7 +38,7 @@ async fn the_margin_is_over_another_place_whatever_top_n_is() {
             height: 1024,
             image_bytes: bytes,
             image_extension: "bin",
-            image_sha256: panoloc::fetch::sha256_hex(&bytes[..]).unwrap(),
+            image_sha256: panoloc::sha256::hex(&bytes[..]).unwrap(),
             windows: &plan,
             descriptors,
             reserved_id: None,
