@@ -6,7 +6,13 @@ info:
     Visual place recognition against geotagged 360° panoramas (PanoVPR). POST a photo to /v1/localize and
     get the panoramas that show the same place, each with its best-matching window, the yaw of the photo in
     the panorama and, where the panorama's heading is known, the compass heading the photo looks along.
-    Every error is a JSON `Error` object with a stable `code`. `tests/api.rs` checks that the routes below
+    Every error is a JSON `Error` object with a stable `code`, including those the HTTP layer makes itself
+    on any route: 400 `bad_request` (a malformed request line or header, a path id that is not UTF-8),
+    414 `uri_too_long`, 431 `headers_too_large` (over 128 KiB of request head), 408 `body_timeout` (a body
+    that did not arrive within the body read timeout; the connection is closed) and 503
+    `too_many_connections` with Retry-After (past the connection limit; the connection is closed).
+    A connection whose request head is not complete within the header read timeout, or that stays
+    idle past the idle timeout, is closed without an answer. `tests/api.rs` checks that the routes below
     are exactly the routes the server answers and that every example validates against its schema.
   license:
     name: MIT OR Apache-2.0
@@ -140,6 +146,7 @@ paths:
                 timing_ms: {decode: 3.1, encode: 9.8, search: 1.2, total: 14.1}
                 encoder: mobilenetv2/mean/224x224+crop/bilinear
         "400": {$ref: "#/components/responses/BadRequest"}
+        "408": {$ref: "#/components/responses/BodyTimeout"}
         "413": {$ref: "#/components/responses/TooLarge"}
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
         "500": {$ref: "#/components/responses/Internal"}
@@ -248,6 +255,7 @@ paths:
         "400": {$ref: "#/components/responses/BadRequest"}
         "401": {$ref: "#/components/responses/Unauthorized"}
         "403": {$ref: "#/components/responses/Forbidden"}
+        "408": {$ref: "#/components/responses/BodyTimeout"}
         "409": {$ref: "#/components/responses/Conflict"}
         "413": {$ref: "#/components/responses/TooLarge"}
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
@@ -312,13 +320,15 @@ components:
       schema: {type: integer}
   responses:
     BadRequest:
-      description: "Malformed input: invalid_image, invalid_field, missing_field, missing_image, invalid_multipart, invalid_body, invalid_id, invalid_panorama."
+      description: "Malformed input: invalid_image, image_too_small (a photo under 32x32, a panorama under 512x256), invalid_field, missing_field, missing_image, invalid_multipart, invalid_body, invalid_id, invalid_panorama, bad_request."
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: invalid_image, message: "decoding image: unexpected end of file"}}
     Unauthorized:
       description: Missing or wrong bearer token.
+      headers:
+        WWW-Authenticate: {schema: {type: string, const: 'Bearer realm="panoloc"'}}
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -342,7 +352,7 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: conflict, message: "external id \"pano_1\" already belongs to panorama 3"}}
     TooLarge:
-      description: "The body is over the byte limit (payload_too_large), or the image declares more pixels than allowed (image_too_large)."
+      description: "The body is over the byte limit (payload_too_large; a declared Content-Length over it is refused before the body is read), or the image declares more pixels than allowed (image_too_large)."
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -368,13 +378,19 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: not_ready, message: the gallery is still loading}}
     Unavailable:
-      description: "Overloaded (the encode queue is full: overloaded), still loading (not_ready), or too slow (timeout). Retry after the Retry-After seconds."
+      description: "Overloaded (the encode queue is full: overloaded, answered before the body is read), still loading (not_ready), too slow (timeout), or past the connection limit (too_many_connections). Retry after the Retry-After seconds."
       headers:
         Retry-After: {schema: {type: integer}}
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: overloaded, message: the server is busy encoding other photos; retry shortly}}
+    BodyTimeout:
+      description: "The body did not arrive within the body read timeout (body_timeout); the connection is closed."
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+          example: {error: {code: body_timeout, message: the request body did not arrive within 20 s}}
     InsufficientStorage:
       description: "The server's disk is full (insufficient_storage). Nothing was stored; retry after the Retry-After seconds."
       headers:

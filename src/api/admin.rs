@@ -15,12 +15,16 @@ use serde::Serialize;
 
 use super::SharedState;
 use super::error::{ApiError, ApiResult};
-use super::localize::{image_error, pool_error};
+use super::localize::{check_min_size, image_error, pool_error};
 use super::upload::read_upload;
 use crate::encoder::preprocess;
 use crate::fetch::sha256_hex;
 use crate::gallery::jobs::EnqueueError;
 use crate::gallery::{IngestJob, JobState, PanoramaMeta, Upload};
+
+/// The narrowest panorama accepted (and half that high): at 16 windows of 60°, a narrower one gives
+/// windows of under 85 source pixels for the encoder's 224.
+pub const MIN_PANORAMA_WIDTH: u32 = 512;
 
 /// Checks the bearer token without leaking, through timing, how much of it matched.
 fn authorize(state: &SharedState, headers: &HeaderMap) -> ApiResult<()> {
@@ -99,6 +103,8 @@ pub async fn ingest(
     authorize(&state, request.headers())?;
     let service = state.service()?;
     let wait = matches!(query.get("wait").map(String::as_str), Some("true" | "1"));
+    // A place in the encode pool (which checks the upload) before a byte of the body is read.
+    let admission = state.pool.admit().map_err(pool_error)?;
     let upload = read_upload(request, state.config.max_upload_bytes, query).await?;
     let lat: f64 = upload.field("lat")?.ok_or_else(|| ApiError::bad_request("missing_field", "lat is required"))?;
     let lon: f64 = upload.field("lon")?.ok_or_else(|| ApiError::bad_request("missing_field", "lon is required"))?;
@@ -124,8 +130,15 @@ pub async fn ingest(
     let bytes = upload.bytes.clone();
     state
         .pool
-        .run(move || -> ApiResult<()> {
+        .run_admitted(admission, move || -> ApiResult<()> {
             let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
+            check_min_size(
+                panorama.width(),
+                panorama.height(),
+                MIN_PANORAMA_WIDTH,
+                MIN_PANORAMA_WIDTH / 2,
+                "panorama",
+            )?;
             windows
                 .plan(panorama.width(), panorama.height())
                 .map_err(|e| ApiError::bad_request("invalid_panorama", format!("{e:#}")))?;

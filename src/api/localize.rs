@@ -17,6 +17,19 @@ use crate::localize::{self, LocalizeResponse};
 use crate::search::{GpsPrior, SearchParams};
 
 pub const MAX_TOP_N: usize = 50;
+/// The smallest photo side that can be localized (the encoder sees 224 x 224).
+pub const MIN_PHOTO_SIDE: u32 = 32;
+
+/// 400 `image_too_small` below `min_w` x `min_h`.
+pub fn check_min_size(width: u32, height: u32, min_w: u32, min_h: u32, what: &str) -> ApiResult<()> {
+    if width < min_w || height < min_h {
+        return Err(ApiError::bad_request(
+            "image_too_small",
+            format!("the {what} is {width}x{height}; it must be at least {min_w}x{min_h} pixels"),
+        ));
+    }
+    Ok(())
+}
 
 pub async fn localize(
     State(state): State<SharedState>,
@@ -24,15 +37,18 @@ pub async fn localize(
     request: Request,
 ) -> ApiResult<Json<LocalizeResponse>> {
     let service = state.service()?;
+    // A place in the encode pool before a byte of the body is read: a full pool is a 503 at once.
+    let admission = state.pool.admit().map_err(pool_error)?;
     let upload = read_upload(request, state.config.max_query_bytes, query).await?;
     let params = search_params(&upload, &state)?;
     let max_pixels = state.config.max_query_pixels;
     let snapshot = service.gallery.snapshot();
     let answer = state
         .pool
-        .run(move || {
+        .run_admitted(admission, move || {
             let start = Instant::now();
             let photo = preprocess::decode_image(&upload.bytes, max_pixels).map_err(image_error)?;
+            check_min_size(photo.width(), photo.height(), MIN_PHOTO_SIDE, MIN_PHOTO_SIDE, "photo")?;
             let decode_ms = start.elapsed().as_secs_f64() * 1e3;
             localize::localize(&service.encoder, &snapshot, &photo, &params, service.calibration.as_ref(), decode_ms)
                 .map_err(ApiError::from)

@@ -7,6 +7,7 @@
 //! `/readyz` turns ready when the gallery and the encoder are loaded.
 
 pub mod admin;
+pub mod conn;
 mod drain;
 pub mod error;
 pub mod ingest;
@@ -26,12 +27,14 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use axum::Router;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
-use axum::http::{Method, StatusCode};
+use axum::http::{HeaderValue, Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, delete, get, post};
 use candle_core::Device;
 use tokio::sync::Notify;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::limit::RequestBodyLimitLayer;
 
 pub use error::{ApiError, ApiResult};
 
@@ -58,6 +61,16 @@ pub struct ServeConfig {
     pub max_query_pixels: u64,
     pub max_panorama_pixels: u64,
     pub request_timeout: Duration,
+    /// A request head must be complete within this (hyper's header read timeout).
+    pub header_read_timeout: Duration,
+    /// A request body must arrive within this of its head (else 408 `body_timeout`).
+    pub body_read_timeout: Duration,
+    /// A connection with no request in flight that moves no byte for this long is closed.
+    pub idle_timeout: Duration,
+    /// Open connections; past it a new one is answered 503 `too_many_connections`.
+    pub max_connections: usize,
+    /// On SIGTERM, how long in-flight requests get before their connections are dropped.
+    pub shutdown_timeout: Duration,
     pub ef: usize,
     pub ann_k: usize,
     pub seal_threshold: usize,
@@ -77,6 +90,11 @@ impl ServeConfig {
             max_query_pixels: 50_000_000,
             max_panorama_pixels: preprocess::DEFAULT_MAX_PIXELS,
             request_timeout: Duration::from_secs(30),
+            header_read_timeout: Duration::from_secs(10),
+            body_read_timeout: Duration::from_secs(20),
+            idle_timeout: Duration::from_secs(5),
+            max_connections: 1024,
+            shutdown_timeout: Duration::from_secs(20),
             ef: crate::search::SearchParams::default().ef,
             ann_k: crate::search::SearchParams::default().ann_k,
             seal_threshold: crate::gallery::DEFAULT_SEAL_THRESHOLD,
@@ -129,8 +147,12 @@ pub type SharedState = Arc<AppState>;
 /// Every route: method, path, handler. The router is built from this table and `routes()` lists
 /// it, so the test that compares `openapi.yaml` with the served routes compares the real thing.
 fn route_table(config: &ServeConfig) -> Vec<(&'static str, &'static str, MethodRouter<SharedState>)> {
-    let query_limit = DefaultBodyLimit::max(config.max_query_bytes);
-    let upload_limit = DefaultBodyLimit::max(config.max_upload_bytes);
+    // RequestBodyLimit refuses a declared Content-Length past the limit before a byte of the body
+    // is read; DefaultBodyLimit is the limit axum's body readers (multipart) apply as they read.
+    let query_limit =
+        (RequestBodyLimitLayer::new(config.max_query_bytes), DefaultBodyLimit::max(config.max_query_bytes));
+    let upload_limit =
+        (RequestBodyLimitLayer::new(config.max_upload_bytes), DefaultBodyLimit::max(config.max_upload_bytes));
     vec![
         ("GET", "/", get(web::index)),
         ("GET", "/app.js", get(web::script)),
@@ -163,6 +185,8 @@ pub fn router(state: SharedState) -> Router {
     router
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
+        .layer(CatchPanicLayer::custom(panic_response))
+        .layer(middleware::map_response(json_errors))
         .layer(middleware::from_fn_with_state(Arc::clone(&state), guard))
         .with_state(state)
 }
@@ -179,38 +203,92 @@ async fn method_not_allowed(method: Method, uri: axum::http::Uri) -> ApiError {
     )
 }
 
-/// Runs each request in its own task, so a panic becomes a JSON 500 rather than a dropped
-/// connection; bounds its time; records its latency; logs it; drains what the handler left of the
-/// body, so an early answer is read rather than reset.
+/// A panicking handler is a JSON 500 (tower-http's CatchPanic), not a dropped connection.
+fn panic_response(payload: Box<dyn std::any::Any + Send + 'static>) -> Response {
+    let what = payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_default();
+    tracing::error!(panic = %what, "request handler panicked");
+    ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error; see the server log").into_response()
+}
+
+/// Every error answer is the JSON error: the ones axum and tower-http make themselves (extractor
+/// rejections such as a path id that is not UTF-8, a declared body past the limit) come as text,
+/// and are rewritten here with a code for their status, keeping their headers.
+async fn json_errors(response: Response) -> Response {
+    let status = response.status();
+    if !(status.is_client_error() || status.is_server_error()) {
+        return response;
+    }
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if is_json {
+        return response;
+    }
+    let (parts, body) = response.into_parts();
+    let text = axum::body::to_bytes(body, 4096).await.map(|b| String::from_utf8_lossy(&b).trim().to_string());
+    let message = match text {
+        Ok(text) if !text.is_empty() => text,
+        _ => status.canonical_reason().unwrap_or("error").to_string(),
+    };
+    let mut out = ApiError::new(status, error::code_for_status(status), message).into_response();
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH && !out.headers().contains_key(name) {
+            out.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    out
+}
+
+/// Bounds each request's time; records its latency; logs it; drains what the handler left of the
+/// body, so an early answer is read rather than reset; answers a body that did not arrive within
+/// the body read timeout with 408 and closes its connection.
 async fn guard(State(state): State<SharedState>, request: Request, next: Next) -> Response {
     let route = request.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str()).to_string();
     let method = request.method().clone();
+    let body_timed_out = request.extensions().get::<conn::BodyTimedOut>().cloned().unwrap_or_default();
     let start = Instant::now();
     let (request, leftover) = drain::tap(request);
-    let task = tokio::spawn(next.run(request));
-    let abort = task.abort_handle();
-    let response = match tokio::time::timeout(state.config.request_timeout, task).await {
-        Ok(Ok(response)) => response,
-        Ok(Err(join)) => {
-            tracing::error!(%route, error = %join, "request handler panicked");
-            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", "internal error; see the server log")
-                .into_response()
-        }
+    let mut response = match tokio::time::timeout(state.config.request_timeout, next.run(request)).await {
+        Ok(response) => response,
         Err(_) => {
-            abort.abort();
             let mut e = ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", "the request took too long");
             e.retry_after = Some(1);
             e.into_response()
         }
     };
+    if body_timed_out.get() {
+        response = body_timeout_response(state.config.body_read_timeout);
+    } else {
+        let drained = leftover.drain().await;
+        if drained > 0 {
+            tracing::debug!(%route, drained, "read the unread rest of the body before answering");
+        }
+        if body_timed_out.get() {
+            // The rest of the body trickled past the deadline: the answer stands, the connection goes.
+            response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+        }
+    }
     let elapsed = start.elapsed();
     let status = response.status().as_u16();
     state.metrics.observe(&route, status, elapsed);
     tracing::info!(%method, %route, status, ms = elapsed.as_secs_f64() * 1e3, "request");
-    let drained = leftover.drain().await;
-    if drained > 0 {
-        tracing::debug!(%route, status, drained, "read the unread rest of the body before answering");
-    }
+    response
+}
+
+fn body_timeout_response(timeout: Duration) -> Response {
+    let mut response = ApiError::new(
+        StatusCode::REQUEST_TIMEOUT,
+        "body_timeout",
+        format!("the request body did not arrive within {} s", timeout.as_secs_f64()),
+    )
+    .into_response();
+    response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
     response
 }
 
@@ -273,11 +351,18 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
             anyhow::Ok(())
         })
     };
-    let server = axum::serve(listener, app).with_graceful_shutdown(shutdown_signal());
+    let limits = conn::ConnLimits {
+        header_read_timeout: state.config.header_read_timeout,
+        body_read_timeout: state.config.body_read_timeout,
+        idle_timeout: state.config.idle_timeout,
+        max_connections: conn::fit_descriptor_limit(state.config.max_connections.max(1)),
+        shutdown_timeout: state.config.shutdown_timeout,
+    };
+    let server = conn::serve(listener, app, limits, shutdown_signal());
     tokio::pin!(loader);
     let mut loader_done = false;
     tokio::select! {
-        served = server => served.context("serving")?,
+        () = server => {},
         loaded = &mut loader => {
             loader_done = true;
             // Before a stop, the loader only returns when loading failed.

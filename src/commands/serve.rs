@@ -44,6 +44,21 @@ pub struct ServeArgs {
     /// Seconds before a request is answered 503 (timeout).
     #[arg(long, default_value_t = 30, env = "PANOLOC_REQUEST_TIMEOUT_S")]
     pub request_timeout_s: u64,
+    /// Seconds a client has to send a whole request head (from when the server starts waiting for it).
+    #[arg(long, default_value_t = 10, env = "PANOLOC_HEADER_READ_TIMEOUT_S")]
+    pub header_read_timeout_s: u64,
+    /// Seconds a client has to send a request body once its head has arrived (else 408).
+    #[arg(long, default_value_t = 20, env = "PANOLOC_BODY_READ_TIMEOUT_S")]
+    pub body_read_timeout_s: u64,
+    /// Seconds a connection with no request in flight may stay silent before it is closed.
+    #[arg(long, default_value_t = 5, env = "PANOLOC_IDLE_TIMEOUT_S")]
+    pub idle_timeout_s: u64,
+    /// Open connections; beyond it a new connection is answered 503 and closed.
+    #[arg(long, default_value_t = 1024, env = "PANOLOC_MAX_CONNECTIONS")]
+    pub max_connections: usize,
+    /// Seconds in-flight requests get after SIGTERM before their connections are dropped.
+    #[arg(long, default_value_t = 20, env = "PANOLOC_SHUTDOWN_TIMEOUT_S")]
+    pub shutdown_timeout_s: u64,
     /// HNSW search breadth.
     #[arg(long, default_value_t = panoloc::search::SearchParams::default().ef, env = "PANOLOC_EF")]
     pub ef: usize,
@@ -67,6 +82,11 @@ impl ServeArgs {
             max_query_pixels: self.max_query_pixels,
             max_panorama_pixels: self.max_panorama_pixels,
             request_timeout: Duration::from_secs(self.request_timeout_s.max(1)),
+            header_read_timeout: Duration::from_secs(self.header_read_timeout_s.max(1)),
+            body_read_timeout: Duration::from_secs(self.body_read_timeout_s.max(1)),
+            idle_timeout: Duration::from_secs(self.idle_timeout_s.max(1)),
+            max_connections: self.max_connections.max(1),
+            shutdown_timeout: Duration::from_secs(self.shutdown_timeout_s),
             ef: self.ef,
             ann_k: self.ann_k,
             seal_threshold: self.seal_threshold.max(1),

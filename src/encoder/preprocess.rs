@@ -101,8 +101,45 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> anyhow::Result<RgbImage> {
         // The JPEG decoder fills missing scan data with grey instead of failing.
         bail!("truncated JPEG: no end-of-image marker after the last scan");
     }
-    let reader = ImageReader::new(Cursor::new(bytes)).with_guessed_format().context("reading image")?;
+    let bytes = without_png_ancillary_blobs(bytes);
+    let reader = ImageReader::new(Cursor::new(&bytes[..])).with_guessed_format().context("reading image")?;
     decode_with(reader, max_pixels)
+}
+
+/// PNG chunks that are dropped before decoding: the ICC profile and the text chunks. They are never
+/// used (pixels are read as sRGB), and a compressed one can inflate to hundreds of MiB (the `png`
+/// crate bounds it only by the 512 MiB allocation limit), holding a decode thread for a second or more.
+const PNG_DROPPED_CHUNKS: [&[u8; 4]; 4] = [b"iCCP", b"zTXt", b"iTXt", b"tEXt"];
+
+/// `bytes` without [`PNG_DROPPED_CHUNKS`] when it is a PNG that has any (borrowed otherwise). A PNG
+/// whose chunk lengths run past its end is left as it is, for the decoder to refuse.
+pub fn without_png_ancillary_blobs(bytes: &[u8]) -> std::borrow::Cow<'_, [u8]> {
+    const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+    if !bytes.starts_with(SIGNATURE) {
+        return bytes.into();
+    }
+    // (start, end) of every chunk, length + type + data + CRC.
+    let mut chunks = Vec::new();
+    let mut at = SIGNATURE.len();
+    while at + 12 <= bytes.len() {
+        let len = u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
+        let Some(end) = (at + 12).checked_add(len).filter(|&end| end <= bytes.len()) else {
+            return bytes.into();
+        };
+        chunks.push((at, end));
+        at = end;
+    }
+    let dropped = |&(start, _): &(usize, usize)| PNG_DROPPED_CHUNKS.iter().any(|t| &bytes[start + 4..start + 8] == *t);
+    if !chunks.iter().any(dropped) {
+        return bytes.into();
+    }
+    let mut out = Vec::with_capacity(bytes.len());
+    out.extend_from_slice(SIGNATURE);
+    for chunk in chunks.iter().filter(|c| !dropped(c)) {
+        out.extend_from_slice(&bytes[chunk.0..chunk.1]);
+    }
+    out.extend_from_slice(&bytes[at..]);
+    out.into()
 }
 
 /// Whether an end-of-image marker follows the last start-of-scan. Entropy-coded data stuffs every
@@ -148,6 +185,46 @@ mod tests {
         let mut out = Vec::new();
         image.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
         out
+    }
+
+    /// `png` with a chunk of `kind` holding `data` inserted after IHDR.
+    fn with_chunk(png: &[u8], kind: &[u8; 4], data: &[u8]) -> Vec<u8> {
+        let ihdr_end = 8 + 12 + 13;
+        let mut crc = flate2::Crc::new();
+        crc.update(kind);
+        crc.update(data);
+        let mut out = png[..ihdr_end].to_vec();
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        out.extend_from_slice(&crc.sum().to_be_bytes());
+        out.extend_from_slice(&png[ihdr_end..]);
+        out
+    }
+
+    #[test]
+    fn a_png_whose_icc_profile_inflates_to_512_mib_decodes_at_once() {
+        use std::io::Write;
+        let image = RgbImage::from_fn(64, 32, |x, y| image::Rgb([x as u8 * 4, y as u8 * 8, 100]));
+        let png = png_bytes(&image);
+        // An iCCP chunk: name, NUL, compression 0, then zlib of 512 MiB of zeros (about 512 KiB).
+        let mut zlib = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::best());
+        let zeros = vec![0u8; 1 << 20];
+        for _ in 0..512 {
+            zlib.write_all(&zeros).unwrap();
+        }
+        let mut iccp = b"bomb\0\0".to_vec();
+        iccp.extend_from_slice(&zlib.finish().unwrap());
+        let bomb = with_chunk(&png, b"iCCP", &iccp);
+        let bomb = with_chunk(&bomb, b"zTXt", &iccp);
+        assert!(bomb.len() < 2 << 20, "{} bytes", bomb.len());
+        let start = std::time::Instant::now();
+        let decoded = decode_image(&bomb, DEFAULT_MAX_PIXELS).unwrap();
+        let took = start.elapsed();
+        assert_eq!(decoded, image);
+        // Inflating the profile took 1.2 s on the code before the cap; the pixels take microseconds.
+        assert!(took < std::time::Duration::from_millis(300), "decoding took {took:?}");
+        assert!(matches!(without_png_ancillary_blobs(&png), std::borrow::Cow::Borrowed(_)), "nothing to drop");
     }
 
     #[test]
