@@ -8,7 +8,7 @@ info:
     the panorama and, where the panorama's heading is known, the compass heading the photo looks along.
     Every error is a JSON `Error` object with a stable `code`, including those the HTTP layer makes itself
     on any route: 400 `bad_request` (a malformed request line or header, a path id that is not UTF-8),
-    414 `uri_too_long`, 431 `headers_too_large` (over 128 KiB of request head), 408 `body_timeout` (a body
+    414 `uri_too_long`, 431 `headers_too_large` (over 100 headers, or a request head over about 128 KiB), 408 `body_timeout` (a body
     that did not arrive within the body read timeout; the connection is closed) and 503
     `too_many_connections` with Retry-After (past the connection limit; the connection is closed).
     A connection whose request head is not complete within the header read timeout, or that stays

@@ -263,7 +263,12 @@ fn the_http_layers_own_errors_are_json() {
     let (_dir, gallery) = base_gallery_copy();
     let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
     let long_uri = format!("GET /v1/panoramas?bbox={} HTTP/1.1\r\nhost: x\r\n\r\n", "1".repeat(70_000));
-    let big_header = format!("GET /healthz HTTP/1.1\r\nhost: x\r\nx-big: {}\r\n\r\n", "a".repeat(200_000));
+    // More headers than hyper takes (100). One over 128 KiB is a 431 too, but a single read can take more
+    // than the limit and parse it whole, and a client still sending when the server closes may be reset.
+    let many_headers = format!(
+        "GET /healthz HTTP/1.1\r\nhost: x\r\n{}\r\n",
+        (0..150).map(|i| format!("x-h{i}: v\r\n")).collect::<String>()
+    );
     let cases: Vec<(&str, Vec<u8>, u16, &str)> = vec![
         (
             "a path id that is not UTF-8",
@@ -274,7 +279,7 @@ fn the_http_layers_own_errors_are_json() {
         ("a bad request line", b"BLAH\r\n\r\n".to_vec(), 400, "bad_request"),
         ("a malformed header", b"GET /healthz HTTP/1.1\r\nhost x\r\n\r\n".to_vec(), 400, "bad_request"),
         ("a 70 kB URI", long_uri.into_bytes(), 414, "uri_too_long"),
-        ("a 200 kB header", big_header.into_bytes(), 431, "headers_too_large"),
+        ("150 headers", many_headers.into_bytes(), 431, "headers_too_large"),
         (
             "a wrong method",
             b"PUT /healthz HTTP/1.1\r\nhost: x\r\ncontent-length: 0\r\n\r\n".to_vec(),
