@@ -66,7 +66,11 @@ fn embed_reports_a_bad_image_clearly() {
 
 #[test]
 fn embed_refuses_a_cls_aggregator_on_a_cnn() {
-    let out = panoloc().args(["embed", "--model", "mobilenetv2", "--aggregator", "cls"]).arg(geovisio("e1.jpg")).output().unwrap();
+    let out = panoloc()
+        .args(["embed", "--model", "mobilenetv2", "--aggregator", "cls"])
+        .arg(geovisio("e1.jpg"))
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("class token"));
 }

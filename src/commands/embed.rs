@@ -180,9 +180,15 @@ mod tests {
 
     #[test]
     fn other_aggregators_keep_their_own_block_and_facet() {
-        assert_eq!(config(&["--model", "dinov2-s14", "--aggregator", "cls+gem"]).id().0, "dinov2-s14.b8/cls+gem/224x224+crop/bilinear");
+        assert_eq!(
+            config(&["--model", "dinov2-s14", "--aggregator", "cls+gem"]).id().0,
+            "dinov2-s14.b8/cls+gem/224x224+crop/bilinear"
+        );
         assert_eq!(config(&["--model", "mobilenetv2"]).id().0, "mobilenetv2/mean/224x224+crop/bilinear");
         // VLAD reads the value facet unless told otherwise, at the block asked for.
-        assert_eq!(config(&["--block", "8", "--aggregator", "vlad"]).id().0, "dinov2-s14.b8v/vlad32-4a1a9a15/224x224+crop/bilinear");
+        assert_eq!(
+            config(&["--block", "8", "--aggregator", "vlad"]).id().0,
+            "dinov2-s14.b8v/vlad32-4a1a9a15/224x224+crop/bilinear"
+        );
     }
 }

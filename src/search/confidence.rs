@@ -34,15 +34,27 @@ pub struct Sample {
 }
 
 /// Built-in fits (fitted for, intercept, score weight, margin weight, samples); see [`builtin`].
-const BUILTIN: &[(&str, f64, f64, f64, usize)] = &[(
-    // The default encoder and window plan (`panoloc index` with no flags).
-    "mobilenetv2/mean/224x224+crop/bilinear \
-     {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"count\":16,\"cyclic\":true,\"width\":224,\"height\":224}",
-    -34.3328165548696,
-    38.67676394178839,
-    52.326770109586256,
-    2250,
-)];
+/// Both were fitted with the margin over another place (`Hit::margin`) on synthetic and hard queries.
+const BUILTIN: &[(&str, f64, f64, f64, usize)] = &[
+    (
+        // The default encoder and window plan (`panoloc index` with no flags).
+        "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear \
+         {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"count\":16,\"cyclic\":true,\"width\":224,\"height\":224}",
+        -13.039984904834586,
+        21.619330422141797,
+        49.40077370739986,
+        4500,
+    ),
+    (
+        // The default before issue 13 (`--model mobilenetv2`), so its galleries keep a confidence.
+        "mobilenetv2/mean/224x224+crop/bilinear \
+         {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"count\":16,\"cyclic\":true,\"width\":224,\"height\":224}",
+        -15.046886906433183,
+        16.592187575074693,
+        54.54347793990102,
+        4500,
+    ),
+];
 
 /// The built-in fit for a configuration, if there is one. Each was made by `scripts/calibrate.sh`
 /// on the odd (training) split of ../shared/data, never the evaluation split; docs/RESULTS.md
@@ -238,9 +250,11 @@ mod tests {
         };
         let key = format!("{} {}", encoder.id(), serde_json::to_string(&windows).unwrap());
         let fit = builtin(&key).expect("a built-in fit for the default configuration");
-        // A clear best match is confident; a tie between two panoramas is not.
+        // A clear best match is confident; a middling score tied with another place is not; a
+        // margin over another place raises the confidence of the same score.
         assert!(fit.probability(0.9, 0.1) > 0.9);
-        assert!(fit.probability(0.7, 0.0) < 0.5);
+        assert!(fit.probability(0.5, 0.0) < 0.5);
+        assert!(fit.probability(0.6, 0.1) > fit.probability(0.6, 0.0));
     }
 
     #[test]
