@@ -16,6 +16,7 @@ pub mod home;
 pub mod imageops;
 pub mod indexer;
 pub mod localize;
+pub mod rerank;
 pub mod rng;
 pub mod search;
 pub mod weights;

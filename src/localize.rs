@@ -10,8 +10,9 @@ use serde::Serialize;
 
 use crate::encoder::Encoder;
 use crate::gallery::Snapshot;
+use crate::rerank::{self, Reranked, Reranker};
 use crate::search::confidence::{self, Calibration};
-use crate::search::{self, Hit, SearchParams};
+use crate::search::{self, SearchParams};
 use crate::windows::PixelBox;
 
 #[derive(Debug, Clone, Serialize)]
@@ -30,6 +31,12 @@ pub struct LocalizeResult {
     pub lon: Option<f64>,
     /// Cosine similarity of the query and the best window, in [-1, 1].
     pub score: f32,
+    /// Matches of the query's and the best window's patches that one homography explains, when
+    /// the answer was re-ranked by local matches (`--rerank K`); null otherwise.
+    pub inliers: Option<usize>,
+    /// What the order follows: `score`, plus the weighted share of verified patches when
+    /// re-ranked.
+    pub rank_score: f32,
     /// Calibrated probability that this panorama is a true match (see `search::confidence`); null
     /// when no calibration fits the gallery's encoder and window plan.
     pub confidence: Option<f64>,
@@ -57,25 +64,38 @@ pub struct Timing {
     pub decode: f64,
     pub encode: f64,
     pub search: f64,
+    /// Re-ranking by local matches (0 when off).
+    pub rerank: f64,
     pub total: f64,
 }
 
-/// Encodes `photo` and searches `snapshot`. `decode_ms` is what decoding the photo took.
+/// Encodes `photo`, searches `snapshot` and, with a `reranker`, re-ranks the top K by local
+/// matches. `decode_ms` is what decoding the photo took.
 pub fn localize(
     encoder: &Encoder,
     snapshot: &Snapshot,
     photo: &RgbImage,
     params: &SearchParams,
+    reranker: Option<&Reranker>,
     calibration: Option<&Calibration>,
     decode_ms: f64,
 ) -> anyhow::Result<LocalizeResponse> {
     let start = Instant::now();
-    let query = encoder.encode_images(std::slice::from_ref(photo))?.pop().expect("one image, one descriptor");
+    let (query, local) = rerank::encode_query(encoder, photo, reranker)?;
     let encode = start.elapsed().as_secs_f64() * 1e3;
     let start = Instant::now();
-    let (hits, _) = search::search(snapshot, &query, params)?;
+    let wide = SearchParams { top_n: reranker.map_or(params.top_n, |r| r.candidates(params.top_n)), ..*params };
+    let (hits, _) = search::search(snapshot, &query, &wide)?;
     let search = start.elapsed().as_secs_f64() * 1e3;
-    let scores: Vec<f32> = hits.iter().map(|h| h.score).collect();
+    let start = Instant::now();
+    let mut hits = match (reranker, &local) {
+        (Some(reranker), Some(local)) => reranker.rerank(hits, local),
+        _ => rerank::unranked(hits),
+    };
+    hits.truncate(params.top_n);
+    let rerank = start.elapsed().as_secs_f64() * 1e3;
+    // The calibration reads the order's scores (refit it for a re-ranked gallery).
+    let scores: Vec<f32> = hits.iter().map(|h| h.rank_score).collect();
     let features = confidence::features(&scores);
     Ok(LocalizeResponse {
         results: hits
@@ -84,12 +104,13 @@ pub fn localize(
             .enumerate()
             .map(|(i, (hit, (score, margin)))| answer(i + 1, hit, calibration.map(|c| c.probability(score, margin))))
             .collect(),
-        timing_ms: Timing { decode: decode_ms, encode, search, total: decode_ms + encode + search },
+        timing_ms: Timing { decode: decode_ms, encode, search, rerank, total: decode_ms + encode + search + rerank },
         encoder: encoder.id().0.clone(),
     })
 }
 
-fn answer(rank: usize, hit: &Hit, confidence: Option<f64>) -> LocalizeResult {
+fn answer(rank: usize, reranked: &Reranked, confidence: Option<f64>) -> LocalizeResult {
+    let hit = &reranked.hit;
     let p = &hit.panorama;
     LocalizeResult {
         rank,
@@ -98,6 +119,8 @@ fn answer(rank: usize, hit: &Hit, confidence: Option<f64>) -> LocalizeResult {
         lat: p.position.map(|x| x.0),
         lon: p.position.map(|x| x.1),
         score: hit.score,
+        inliers: reranked.verification.map(|v| v.inliers),
+        rank_score: reranked.rank_score,
         confidence,
         yaw_deg: hit.yaw_deg,
         window: WindowAnswer {

@@ -34,7 +34,9 @@ pub async fn localize(
             let start = Instant::now();
             let photo = preprocess::decode_image(&upload.bytes, max_pixels).map_err(image_error)?;
             let decode_ms = start.elapsed().as_secs_f64() * 1e3;
-            localize::localize(&service.encoder, &snapshot, &photo, &params, service.calibration.as_ref(), decode_ms)
+            let reranker = service.reranker.as_ref();
+            let calibration = service.calibration.as_ref();
+            localize::localize(&service.encoder, &snapshot, &photo, &params, reranker, calibration, decode_ms)
                 .map_err(ApiError::from)
         })
         .await

@@ -60,6 +60,8 @@ pub struct ServeConfig {
     pub request_timeout: Duration,
     pub ef: usize,
     pub ann_k: usize,
+    /// Hits re-ranked by local matches (0: off; also off for a gallery without local features).
+    pub rerank: usize,
     pub seal_threshold: usize,
 }
 
@@ -79,6 +81,7 @@ impl ServeConfig {
             request_timeout: Duration::from_secs(30),
             ef: crate::search::SearchParams::default().ef,
             ann_k: crate::search::SearchParams::default().ann_k,
+            rerank: crate::rerank::RerankParams::DEFAULT_K,
             seal_threshold: crate::gallery::DEFAULT_SEAL_THRESHOLD,
         }
     }
@@ -89,6 +92,8 @@ pub struct Service {
     pub gallery: Gallery,
     pub encoder: Arc<Encoder>,
     pub calibration: Option<Calibration>,
+    /// Re-ranking by local matches, when on and the gallery stores them.
+    pub reranker: Option<crate::rerank::Reranker>,
     /// The gallery encodes band windows from one shared feature map.
     pub shared_map: bool,
     /// Wakes the ingest worker.
@@ -224,11 +229,17 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
         .await
         .context("loading the encoder")??;
     let calibration = gallery.calibration().await?;
+    let reranker = crate::rerank::Reranker::open(
+        gallery.dir(),
+        &gallery.config().encoder,
+        crate::rerank::RerankParams::with_k(config.rerank),
+    )?;
     let shared_map = gallery.catalog().meta("window_encoding").await?.as_deref() == Some("shared-map");
     Ok(Service {
         gallery,
         encoder: Arc::new(encoder),
         calibration,
+        reranker,
         shared_map,
         ingest_wakeup: Notify::new(),
         job_finished: tokio::sync::broadcast::channel(64).0,

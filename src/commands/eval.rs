@@ -57,7 +57,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let top_n = *RECALL_AT.iter().max().expect("non-empty");
     let options = EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n) };
-    let outcomes = eval::evaluate(&snapshot, &encoder, &queries, &options)?;
+    let reranker = args.search.reranker(&gallery)?;
+    let outcomes = eval::evaluate(&snapshot, &encoder, &queries, &options, reranker.as_ref())?;
     let s = eval::summarize(&outcomes);
     if let Some(path) = &args.predictions {
         predictions::write_predictions(path, &outcomes)?;

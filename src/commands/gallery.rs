@@ -2,7 +2,10 @@
 
 use anyhow::bail;
 use clap::Subcommand;
+use candle_core::Device;
+use panoloc::encoder::{Encoder, EncoderConfig};
 use panoloc::gallery::{Access, Gallery};
+use panoloc::indexer;
 
 use super::gallery_args::{GalleryDir, runtime};
 
@@ -20,6 +23,12 @@ pub enum GalleryCommand {
     },
     /// Rewrite segments without tombstoned rows and purge deleted panoramas.
     Compact {
+        #[command(flatten)]
+        dir: GalleryDir,
+    },
+    /// Store the windows' local features (for `--rerank`) of every panorama that has none, from
+    /// the stored images; prints a JSON report.
+    LocalFeatures {
         #[command(flatten)]
         dir: GalleryDir,
     },
@@ -46,6 +55,14 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
             GalleryCommand::Compact { dir } => {
                 let gallery = Gallery::open(&dir.gallery, Access::Write, None).await?;
                 println!("{}", serde_json::to_string(&gallery.compact().await?)?);
+            }
+            GalleryCommand::LocalFeatures { dir } => {
+                // The writer's lock, so no panorama is added meanwhile without its features.
+                let gallery = Gallery::open(&dir.gallery, Access::Write, None).await?;
+                let config = EncoderConfig::from_id(&gallery.config().encoder)?;
+                let encoder = Encoder::load(config, &Device::Cpu)?;
+                let report = indexer::local_features(&gallery, &encoder, true)?;
+                println!("{}", serde_json::to_string(&report)?);
             }
         }
         Ok(())

@@ -6,6 +6,7 @@ use anyhow::{Context, bail};
 use clap::{Args, ValueEnum};
 use panoloc::encoder::EncoderConfig;
 use panoloc::gallery::{self, Dtype, GalleryConfig};
+use panoloc::rerank::{RerankParams, Reranker};
 use panoloc::search::SearchParams;
 use panoloc::windows::{WindowConfig, WindowKind};
 
@@ -98,11 +99,24 @@ pub struct SearchArgs {
     /// Windows asked of each segment's graph before exact re-scoring.
     #[arg(long, default_value_t = SearchParams::default().ann_k)]
     pub ann_k: usize,
+    /// Re-rank the top K panoramas by verified local matches (0: off; a gallery without stored
+    /// local features, `panoloc gallery local-features`, is searched without).
+    #[arg(long, default_value_t = RerankParams::DEFAULT_K)]
+    pub rerank: usize,
+    /// Weight of the verified share of the query's patches added to the cosine when re-ranking.
+    #[arg(long, default_value_t = RerankParams::DEFAULT_WEIGHT)]
+    pub rerank_weight: f32,
 }
 
 impl SearchArgs {
     pub fn params(&self, top_n: usize) -> SearchParams {
         SearchParams { top_n, ann_k: self.ann_k, ef: self.ef, exact: self.exact, prior: None }
+    }
+
+    /// The gallery's re-ranker for these flags; None when off or the gallery has no local features.
+    pub fn reranker(&self, gallery: &panoloc::gallery::Gallery) -> anyhow::Result<Option<Reranker>> {
+        let params = RerankParams { weight: self.rerank_weight, ..RerankParams::with_k(self.rerank) };
+        Reranker::open(gallery.dir(), &gallery.config().encoder, params)
     }
 }
 

@@ -38,6 +38,9 @@ pub struct IndexArgs {
     /// in large segments (fewer graphs to search); each costs about 5 KB of RAM per window while open.
     #[arg(long, default_value_t = BULK_SEAL_THRESHOLD)]
     seal_threshold: usize,
+    /// Also store each window's local features for re-ranking (`--rerank`; DINOv2 encoders).
+    #[arg(long)]
+    local_features: bool,
     /// Print the report as JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -55,7 +58,11 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let mut gallery = Gallery::open(&args.dir.gallery, Access::Write, Some(&config)).await?;
         gallery.set_seal_threshold(args.seal_threshold);
-        let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
+        let options = IndexOptions {
+            shared_map: args.shared_map,
+            local_features: args.local_features,
+            ..Default::default()
+        };
         let report = indexer::index(&gallery, encoder, sources, options).await?;
         if args.json {
             println!("{}", serde_json::to_string(&report)?);

@@ -48,13 +48,14 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let gallery = rt.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
     let snapshot = gallery.snapshot();
     let calibration = rt.block_on(gallery.calibration())?;
+    let reranker = args.search.reranker(&gallery)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
     for path in &args.images {
         let start = Instant::now();
         let photo = preprocess::open_image(path, preprocess::DEFAULT_MAX_PIXELS)?;
         let decode_ms = start.elapsed().as_secs_f64() * 1e3;
-        let answer = localize::localize(&encoder, &snapshot, &photo, &params, calibration.as_ref(), decode_ms)?;
+        let answer = localize::localize(&encoder, &snapshot, &photo, &params, reranker.as_ref(), calibration.as_ref(), decode_ms)?;
         if !args.json {
             print_answer(path, &answer);
         }

@@ -50,6 +50,10 @@ pub struct ServeArgs {
     /// Windows asked of each segment's graph.
     #[arg(long, default_value_t = panoloc::search::SearchParams::default().ann_k, env = "PANOLOC_ANN_K")]
     pub ann_k: usize,
+    /// Re-rank the top K panoramas by verified local matches (0: off; a gallery without stored
+    /// local features is served without).
+    #[arg(long, default_value_t = panoloc::rerank::RerankParams::DEFAULT_K, env = "PANOLOC_RERANK")]
+    pub rerank: usize,
     /// Seal the head into a segment once it holds this many windows.
     #[arg(long, default_value_t = panoloc::gallery::DEFAULT_SEAL_THRESHOLD, env = "PANOLOC_SEAL_THRESHOLD")]
     pub seal_threshold: usize,
@@ -69,6 +73,7 @@ impl ServeArgs {
             request_timeout: Duration::from_secs(self.request_timeout_s.max(1)),
             ef: self.ef,
             ann_k: self.ann_k,
+            rerank: self.rerank,
             seal_threshold: self.seal_threshold.max(1),
             ..ServeConfig::new(self.dir.gallery.clone(), self.addr)
         }

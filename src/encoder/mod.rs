@@ -332,10 +332,42 @@ impl Encoder {
         Ok(rows.into_iter().map(|values| Descriptor { encoder: self.id.clone(), values }).collect())
     }
 
+    /// Encodes images as [`Encoder::encode_images`] does, and also returns each image's patch
+    /// features (what the aggregator read), for re-ranking by local matches; None for a CNN.
+    pub fn encode_images_with_patches(
+        &self,
+        images: &[RgbImage],
+    ) -> anyhow::Result<(Vec<Descriptor>, Option<PatchFeatures>)> {
+        if images.is_empty() {
+            return Ok((Vec::new(), None));
+        }
+        let batch = self.config.preprocess.batch(images, &self.device)?;
+        let features = self.backbone.forward_features(&batch).context("backbone forward pass")?;
+        let patches = match &features {
+            Features::Tokens { patches, grid, .. } => {
+                let (n, tokens, dim) = patches.dims3()?;
+                let flat = dense::flat(patches)?;
+                Some(PatchFeatures {
+                    grid: *grid,
+                    dim,
+                    images: flat.chunks(tokens * dim).take(n).map(<[f32]>::to_vec).collect(),
+                })
+            }
+            Features::Map(_) => None,
+        };
+        let rows = self.aggregate(&features, &batch)?.to_vec2::<f32>()?;
+        let descriptors = rows.into_iter().map(|values| Descriptor { encoder: self.id.clone(), values }).collect();
+        Ok((descriptors, patches))
+    }
+
     /// Encodes an already preprocessed [B, 3, H, W] batch into [B, dim] L2-normalised rows.
     pub fn encode_tensor(&self, batch: &Tensor) -> anyhow::Result<Tensor> {
         let features = self.backbone.forward_features(batch).context("backbone forward pass")?;
-        let descriptors = match (&self.vocabulary, &features) {
+        self.aggregate(&features, batch)
+    }
+
+    fn aggregate(&self, features: &Features, batch: &Tensor) -> anyhow::Result<Tensor> {
+        let descriptors = match (&self.vocabulary, features) {
             (Some(vocabulary), Features::Tokens { patches, .. }) => {
                 let (images, _, channels) = patches.dims3()?;
                 if channels != vocabulary.dim {
@@ -344,7 +376,7 @@ impl Encoder {
                 let rows = vlad::vlad_batch(&dense::flat(patches)?, images, vocabulary);
                 Tensor::from_vec(rows, (images, vocabulary.k * vocabulary.dim), batch.device())?
             }
-            _ => self.config.aggregator.apply(&features)?,
+            _ => self.config.aggregator.apply(features)?,
         };
         match &self.whitening {
             Some(whitening) => {
@@ -363,6 +395,15 @@ impl Encoder {
     pub fn features(&self, batch: &Tensor) -> anyhow::Result<Features> {
         Ok(self.backbone.forward_features(batch)?)
     }
+}
+
+/// Each image's patch features, row-major over the patch grid: `images[i]` is [rows*cols, dim].
+#[derive(Debug, Clone)]
+pub struct PatchFeatures {
+    /// (rows, cols) of patches.
+    pub grid: (usize, usize),
+    pub dim: usize,
+    pub images: Vec<Vec<f32>>,
 }
 
 /// An L2-normalised global descriptor and the encoder that made it.

@@ -27,6 +27,7 @@ use crate::encoder::{Encoder, preprocess};
 use crate::gallery::{PanoramaRecord, Snapshot};
 use crate::geo::{self, UtmZone};
 use crate::indexer::sources;
+use crate::rerank::{self, Reranked, Reranker};
 use crate::search::{self, SearchParams};
 use crate::windows::Window;
 
@@ -256,6 +257,10 @@ pub struct Answer {
     pub panorama_id: i64,
     pub external_id: Option<String>,
     pub score: f32,
+    /// Verified local matches, when the answer was re-ranked (see `rerank`).
+    pub inliers: Option<usize>,
+    /// What the order follows: `score`, plus the weighted verified share when re-ranked.
+    pub rank_score: f32,
     /// The best window of the panorama, which scored it.
     pub window: Window,
     /// The refined yaw estimate in the panorama.
@@ -275,6 +280,8 @@ pub struct QueryTiming {
     pub exact_search: f64,
     pub ann: f64,
     pub rescore: f64,
+    /// Re-ranking by local matches (0 when off).
+    pub rerank: f64,
 }
 
 /// Everything measured for one query.
@@ -316,25 +323,29 @@ impl Default for EvalOptions {
     }
 }
 
-/// Encodes and searches every query against `snapshot`, in order.
+/// Encodes and searches every query against `snapshot`, in order, and with a `reranker` re-ranks
+/// the top K as `localize` does (all K answers are then kept, so K and the weight can be
+/// studied from the predictions).
 pub fn evaluate(
     snapshot: &Snapshot,
     encoder: &Encoder,
     queries: &[QueryTruth],
     options: &EvalOptions,
+    reranker: Option<&Reranker>,
 ) -> anyhow::Result<Vec<QueryOutcome>> {
+    let top_n = reranker.map_or(options.search.top_n, |r| r.candidates(options.search.top_n));
     queries
         .iter()
         .map(|q| {
             let excluded = q.excluded(snapshot);
             // Ask for enough answers that removing the excluded ones still leaves top_n.
-            let params = SearchParams { top_n: options.search.top_n + excluded.len(), ..options.search };
+            let params = SearchParams { top_n: top_n + excluded.len(), ..options.search };
             let exact_params = SearchParams { exact: true, prior: None, ..params };
-            let keep = |hits| without_excluded(hits, |h: &search::Hit| h.panorama.id, &excluded, options.search.top_n);
+            let keep = |hits| without_excluded(hits, |h: &search::Hit| h.panorama.id, &excluded, top_n);
             let mut timing = QueryTiming::default();
             let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
             let start = Instant::now();
-            let descriptor = encoder.encode_images(std::slice::from_ref(&photo))?.remove(0);
+            let (descriptor, local) = rerank::encode_query(encoder, &photo, reranker)?;
             timing.encode = start.elapsed().as_secs_f64() * 1e3;
             let start = Instant::now();
             let (exact, _) = search::search(snapshot, &descriptor, &exact_params)?;
@@ -350,6 +361,12 @@ pub fn evaluate(
                 let agree = ids(&ann) == ids(&exact);
                 (ann, Some(agree))
             };
+            let start = Instant::now();
+            let ranked = match (reranker, &local) {
+                (Some(reranker), Some(local)) => reranker.rerank(ranked, local),
+                _ => rerank::unranked(ranked),
+            };
+            timing.rerank = start.elapsed().as_secs_f64() * 1e3;
             Ok(outcome(snapshot, q, ranked, &excluded, options.positive_dist_m, ann_equals_exact, timing))
         })
         .collect()
@@ -358,7 +375,7 @@ pub fn evaluate(
 fn outcome(
     snapshot: &Snapshot,
     q: &QueryTruth,
-    hits: Vec<search::Hit>,
+    hits: Vec<Reranked>,
     excluded: &HashSet<i64>,
     positive_dist_m: f64,
     ann_equals_exact: Option<bool>,
@@ -366,15 +383,18 @@ fn outcome(
 ) -> QueryOutcome {
     let positives = q.positives(snapshot, positive_dist_m);
     let own = q.own_panoramas(snapshot);
-    let hits = rank_unique(hits, |h| h.panorama.id, |h| h.score);
+    let hits = rank_unique(hits, |r| r.hit.panorama.id, |r| r.rank_score);
     let answers: Vec<Answer> = hits
         .iter()
         .enumerate()
-        .map(|(i, h)| Answer {
+        .map(|(i, r)| (i, &r.hit, r))
+        .map(|(i, h, r)| Answer {
             rank: i + 1,
             panorama_id: h.panorama.id,
             external_id: h.panorama.external_id.clone(),
             score: h.score,
+            inliers: r.verification.map(|v| v.inliers),
+            rank_score: r.rank_score,
             window: h.window,
             yaw_deg: h.yaw_deg,
             positive: positives.contains(&h.panorama.id),
@@ -462,6 +482,7 @@ pub fn summarize(outcomes: &[QueryOutcome]) -> EvalSummary {
             exact_search: mean(|t| t.exact_search),
             ann: mean(|t| t.ann),
             rescore: mean(|t| t.rescore),
+            rerank: mean(|t| t.rerank),
         },
         ann_top10_equals_exact: (!agreements.is_empty())
             .then(|| agreements.iter().filter(|&&a| a).count() as f64 / agreements.len() as f64),

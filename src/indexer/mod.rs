@@ -24,6 +24,7 @@ pub use sources::{SourcePanorama, discover};
 use crate::encoder::{Descriptor, Encoder, preprocess};
 use crate::fetch::sha256_hex;
 use crate::gallery::{AddOutcome, Gallery, IndexedPanorama};
+use crate::rerank::store::{LocalMeta, LocalStore};
 use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -36,11 +37,20 @@ pub struct IndexOptions {
     /// Panoramas decoded at once.
     pub parallel_decode: usize,
     pub max_pixels: u64,
+    /// Also store each window's local features (`rerank::store`) for re-ranking, before the
+    /// panorama's commit. Transformer encoders only.
+    pub local_features: bool,
 }
 
 impl Default for IndexOptions {
     fn default() -> Self {
-        Self { shared_map: false, progress: true, parallel_decode: 2, max_pixels: preprocess::DEFAULT_MAX_PIXELS }
+        Self {
+            shared_map: false,
+            progress: true,
+            parallel_decode: 2,
+            max_pixels: preprocess::DEFAULT_MAX_PIXELS,
+            local_features: false,
+        }
     }
 }
 
@@ -90,6 +100,11 @@ pub async fn index(
         // Gnomonic views are separate renders; strip windows live on a squashed copy, not the band.
         bail!("a shared feature map needs band windows");
     }
+    let local = match options.local_features {
+        true if options.shared_map => bail!("local features need per-window encoding, not a shared map"),
+        true => Some(local_store(gallery, &encoder)?),
+        false => None,
+    };
     let encoding = if options.shared_map { "shared-map" } else { "per-window" };
     gallery.catalog().set_meta_once("window_encoding", encoding).await.context("window encoding")?;
     let known: HashSet<String> = gallery.snapshot().panoramas().map(|p| p.image_sha256.clone()).collect();
@@ -102,7 +117,7 @@ pub async fn index(
             let decoded: Vec<_> = chunk.par_iter().map(|s| read_and_render(s, &windows, &known, &options)).collect();
             for item in decoded {
                 let work = match item {
-                    Ok(Some(rendered)) => match encode(&encoder, rendered, &options) {
+                    Ok(Some(rendered)) => match encode(&encoder, rendered, &options, local.as_ref()) {
                         Ok(prepared) => Work::Ready(Box::new(prepared)),
                         Err(failure) => Work::Failed(failure),
                     },
@@ -201,9 +216,16 @@ fn read_and_render(
     Ok(Some(Rendered { source: source.clone(), bytes, sha256, width, height, panorama, windows, crops }))
 }
 
-fn encode(encoder: &Encoder, r: Rendered, options: &IndexOptions) -> Result<Prepared, IndexFailure> {
+fn encode(
+    encoder: &Encoder,
+    r: Rendered,
+    options: &IndexOptions,
+    local: Option<&LocalStore>,
+) -> Result<Prepared, IndexFailure> {
     let descriptors = if options.shared_map {
         encode_band(encoder, &r.panorama, &r.windows)
+    } else if let Some(store) = local {
+        encode_with_local(encoder, store, &r.sha256, &r.crops)
     } else {
         encoder.encode_images(&r.crops)
     }
@@ -217,6 +239,77 @@ fn encode(encoder: &Encoder, r: Rendered, options: &IndexOptions) -> Result<Prep
         windows: r.windows,
         descriptors: descriptors.into_iter().map(|d| d.values).collect(),
     })
+}
+
+/// The sidecar of local features of `gallery`, created for `encoder`'s patch features.
+fn local_store(gallery: &Gallery, encoder: &Encoder) -> anyhow::Result<LocalStore> {
+    let config = encoder.config();
+    let (w, h) = (config.preprocess.width, config.preprocess.height);
+    if config.model != crate::weights::ModelKind::Dinov2S14 {
+        bail!("local features are a transformer's patch features; {} has none", config.model);
+    }
+    let meta = LocalMeta::pinned(encoder.id().clone(), 384, ((h / 14) as usize, (w / 14) as usize));
+    LocalStore::create(gallery.dir(), meta)
+}
+
+/// Encodes one panorama's windows and stores their local features (before the caller commits).
+fn encode_with_local(
+    encoder: &Encoder,
+    store: &LocalStore,
+    sha256: &str,
+    crops: &[image::RgbImage],
+) -> anyhow::Result<Vec<Descriptor>> {
+    let (descriptors, patches) = encoder.encode_images_with_patches(crops)?;
+    let patches = patches.context("the encoder gave no patch features")?;
+    if patches.grid != store.meta().grid {
+        bail!("windows give a {:?} patch grid; the local features are {:?}", patches.grid, store.meta().grid);
+    }
+    store.write_panorama(sha256, &patches.images)?;
+    Ok(descriptors)
+}
+
+/// What [`local_features`] did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LocalFeaturesReport {
+    pub written: usize,
+    pub already_there: usize,
+    pub windows: usize,
+    pub bytes_per_window: usize,
+    pub seconds: f64,
+}
+
+/// Stores the local features of every live panorama of `gallery` that has none yet, from its
+/// stored image (rendered as at indexing): what turns re-ranking on for a gallery indexed without.
+pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> anyhow::Result<LocalFeaturesReport> {
+    let config = gallery.config();
+    config.encoder.ensure_same(encoder.id())?;
+    let store = local_store(gallery, encoder)?;
+    let snapshot = gallery.snapshot();
+    let todo: Vec<_> = snapshot.panoramas().filter(|p| !store.contains(&p.image_sha256)).cloned().collect();
+    let mut report = LocalFeaturesReport {
+        already_there: snapshot.panorama_count() - todo.len(),
+        bytes_per_window: store.meta().window_bytes(),
+        ..Default::default()
+    };
+    let start = Instant::now();
+    let mut shown = Progress::new(todo.len(), progress);
+    for p in &todo {
+        let path = gallery.image_path(p);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let panorama = preprocess::decode_image(&bytes, preprocess::DEFAULT_MAX_PIXELS)?;
+        let (windows, crops) = config.windows.render_covering(&panorama, p.coverage)?;
+        let stored = snapshot.windows_of(p)?;
+        if windows.len() != stored.len() {
+            bail!("panorama {} renders {} windows, the gallery holds {}", p.id, windows.len(), stored.len());
+        }
+        encode_with_local(encoder, &store, &p.image_sha256, &crops)?;
+        report.written += 1;
+        report.windows += windows.len();
+        shown.tick(&IndexReport { added: report.written, ..Default::default() });
+    }
+    shown.finish();
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
 }
 
 /// A one-line progress display on stderr, redrawn in place when stderr is a terminal.
