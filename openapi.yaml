@@ -125,6 +125,8 @@ paths:
                     lat: 48.8583
                     lon: 2.2945
                     score: 0.83
+                    inliers: null
+                    rank_score: 0.83
                     confidence: 0.97
                     yaw_deg: 131.2
                     window: {index: 5, yaw_deg: 127.5, fov_deg: 60.0, heading_deg: 311.2, bbox: {x: 1109, y: 341, width: 422, height: 342}}
@@ -134,10 +136,12 @@ paths:
                     lat: null
                     lon: null
                     score: 0.61
+                    inliers: null
+                    rank_score: 0.61
                     confidence: null
                     yaw_deg: 350.0
                     window: {index: 15, yaw_deg: 352.5, fov_deg: 60.0, heading_deg: null, bbox: {x: 1900, y: 341, width: 422, height: 342}}
-                timing_ms: {decode: 3.1, encode: 9.8, search: 1.2, total: 14.1}
+                timing_ms: {decode: 3.1, encode: 9.8, search: 1.2, rerank: 0.0, total: 14.1}
                 encoder: mobilenetv2/mean/224x224+crop/bilinear
         "400": {$ref: "#/components/responses/BadRequest"}
         "413": {$ref: "#/components/responses/TooLarge"}
@@ -432,7 +436,7 @@ components:
         bbox: {$ref: "#/components/schemas/PixelBox"}
     LocalizeResult:
       type: object
-      required: [rank, panorama_id, external_id, lat, lon, score, confidence, yaw_deg, window]
+      required: [rank, panorama_id, external_id, lat, lon, score, inliers, rank_score, confidence, yaw_deg, window]
       additionalProperties: false
       properties:
         rank: {type: integer, minimum: 1}
@@ -441,17 +445,20 @@ components:
         lat: {type: [number, "null"]}
         lon: {type: [number, "null"]}
         score: {type: number, minimum: -1, maximum: 1, description: Cosine similarity of the photo and the best window.}
+        inliers: {type: [integer, "null"], minimum: 0, description: "Patch matches of the photo and the best window that one homography explains, when the server re-ranks by local matches (serve --rerank K) and the gallery stores local features; null otherwise."}
+        rank_score: {type: number, description: "What the order follows: score, plus the weighted share of the photo's patches verified when re-ranked."}
         confidence: {type: [number, "null"], minimum: 0, maximum: 1, description: "Calibrated probability that this panorama is within 25 m of the photo's place (Platt scaling fitted on held-out queries; see docs/RESULTS.md). Null when no calibration fits the gallery's encoder and window plan."}
         yaw_deg: {type: number, minimum: 0, maximum: 360, description: "The photo's centre yaw in the panorama, refined between the best window's neighbours."}
         window: {$ref: "#/components/schemas/Window"}
     Timing:
       type: object
-      required: [decode, encode, search, total]
+      required: [decode, encode, search, rerank, total]
       additionalProperties: false
       properties:
         decode: {type: number, minimum: 0}
         encode: {type: number, minimum: 0}
         search: {type: number, minimum: 0}
+        rerank: {type: number, minimum: 0, description: Re-ranking by local matches; 0 when off.}
         total: {type: number, minimum: 0}
     LocalizeResponse:
       type: object

@@ -165,9 +165,13 @@ async fn encode_job(service: &Service, job: &IngestJob, max_pixels: u64) -> anyh
     let encoder = Arc::clone(&service.encoder);
     let windows = service.gallery.config().windows;
     let shared_map = service.shared_map;
+    // A gallery that stores local features (for re-ranking) gets them for uploads too.
+    let local = crate::rerank::store::LocalStore::open(service.gallery.dir(), encoder.id())?;
+    let sha256 = job.image_sha256.clone();
     let (bytes, width, height, plan, descriptors) = tokio::task::spawn_blocking(move || {
         let panorama = preprocess::decode_image(&bytes, max_pixels)?;
-        let (plan, descriptors) = indexer::encode_panorama(&encoder, &windows, &panorama, shared_map)?;
+        let local = local.as_ref().map(|store| (store, sha256.as_str()));
+        let (plan, descriptors) = indexer::encode_panorama(&encoder, &windows, &panorama, shared_map, local)?;
         anyhow::Ok((bytes, panorama.width(), panorama.height(), plan, descriptors))
     })
     .await

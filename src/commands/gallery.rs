@@ -1,8 +1,8 @@
 //! `panoloc gallery stats|verify|compact --gallery DIR`.
 
 use anyhow::bail;
-use clap::Subcommand;
 use candle_core::Device;
+use clap::Subcommand;
 use panoloc::encoder::{Encoder, EncoderConfig};
 use panoloc::gallery::{Access, Gallery};
 use panoloc::indexer;

@@ -38,8 +38,9 @@ pub struct IndexArgs {
     /// in large segments (fewer graphs to search); each costs about 5 KB of RAM per window while open.
     #[arg(long, default_value_t = BULK_SEAL_THRESHOLD)]
     seal_threshold: usize,
-    /// Also store each window's local features for re-ranking (`--rerank`; DINOv2 encoders).
-    #[arg(long)]
+    /// Also store each window's local features (64-d int8 patch features, 16 KB a window) for
+    /// re-ranking (`--rerank`). DINOv2 encoders only: ignored for the CNNs.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_parser = super::env_bool::parse)]
     local_features: bool,
     /// Print the report as JSON on stdout.
     #[arg(long)]
@@ -60,7 +61,7 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
         gallery.set_seal_threshold(args.seal_threshold);
         let options = IndexOptions {
             shared_map: args.shared_map,
-            local_features: args.local_features,
+            local_features: args.local_features && indexer::has_local_features(&encoder),
             ..Default::default()
         };
         let report = indexer::index(&gallery, encoder, sources, options).await?;

@@ -55,7 +55,15 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
         let start = Instant::now();
         let photo = preprocess::open_image(path, preprocess::DEFAULT_MAX_PIXELS)?;
         let decode_ms = start.elapsed().as_secs_f64() * 1e3;
-        let answer = localize::localize(&encoder, &snapshot, &photo, &params, reranker.as_ref(), calibration.as_ref(), decode_ms)?;
+        let answer = localize::localize(
+            &encoder,
+            &snapshot,
+            &photo,
+            &params,
+            reranker.as_ref(),
+            calibration.as_ref(),
+            decode_ms,
+        )?;
         if !args.json {
             print_answer(path, &answer);
         }

@@ -105,6 +105,15 @@ pub async fn index(
         true => Some(local_store(gallery, &encoder)?),
         false => None,
     };
+    if let Some(store) = &local {
+        let missing = gallery.snapshot().panoramas().filter(|p| !store.contains(&p.image_sha256)).count();
+        if missing > 0 {
+            tracing::warn!(
+                missing,
+                "panoramas without local features are not re-ranked; `panoloc gallery local-features` adds them"
+            );
+        }
+    }
     let encoding = if options.shared_map { "shared-map" } else { "per-window" };
     gallery.catalog().set_meta_once("window_encoding", encoding).await.context("window encoding")?;
     let known: HashSet<String> = gallery.snapshot().panoramas().map(|p| p.image_sha256.clone()).collect();
@@ -241,11 +250,16 @@ fn encode(
     })
 }
 
+/// Whether `encoder` gives the patch features that local features are made of (DINOv2).
+pub fn has_local_features(encoder: &Encoder) -> bool {
+    encoder.config().model == crate::weights::ModelKind::Dinov2S14
+}
+
 /// The sidecar of local features of `gallery`, created for `encoder`'s patch features.
 fn local_store(gallery: &Gallery, encoder: &Encoder) -> anyhow::Result<LocalStore> {
     let config = encoder.config();
     let (w, h) = (config.preprocess.width, config.preprocess.height);
-    if config.model != crate::weights::ModelKind::Dinov2S14 {
+    if !has_local_features(encoder) {
         bail!("local features are a transformer's patch features; {} has none", config.model);
     }
     let meta = LocalMeta::pinned(encoder.id().clone(), 384, ((h / 14) as usize, (w / 14) as usize));
@@ -356,12 +370,14 @@ impl Progress {
 }
 
 /// Renders and encodes the windows of one decoded panorama: what the service's ingest worker runs
-/// for each upload. `shared_map` as in [`IndexOptions`].
+/// for each upload. `shared_map` as in [`IndexOptions`]. With `local` (the gallery's sidecar and
+/// the image's sha256), the windows' local features are stored too, before the caller commits.
 pub fn encode_panorama(
     encoder: &Encoder,
     config: &WindowConfig,
     panorama: &image::RgbImage,
     shared_map: bool,
+    local: Option<(&LocalStore, &str)>,
 ) -> anyhow::Result<(Vec<Window>, Vec<Vec<f32>>)> {
     let (width, height) = panorama.dimensions();
     let (windows, descriptors) = if shared_map {
@@ -370,7 +386,10 @@ pub fn encode_panorama(
         (windows, descriptors)
     } else {
         let (windows, crops) = config.render(panorama)?;
-        let descriptors = encoder.encode_images(&crops)?;
+        let descriptors = match local {
+            Some((store, sha256)) => encode_with_local(encoder, store, sha256, &crops)?,
+            None => encoder.encode_images(&crops)?,
+        };
         (windows, descriptors)
     };
     Ok((windows, descriptors.into_iter().map(|d| d.values).collect()))

@@ -332,8 +332,8 @@ pub struct RerankParams {
 
 impl RerankParams {
     /// The default of `--rerank` (see docs/RESULTS.md, "Re-ranking by local matches").
-    pub const DEFAULT_K: usize = 0;
-    pub const DEFAULT_WEIGHT: f32 = 1.0;
+    pub const DEFAULT_K: usize = 20;
+    pub const DEFAULT_WEIGHT: f32 = 1.5;
 
     pub fn off() -> Self {
         Self::with_k(0)
@@ -354,8 +354,8 @@ impl Default for RerankParams {
 pub fn verify(query: &LocalFeatures, window: &LocalFeatures, params: &RerankParams) -> Verification {
     let matches = mutual_nn(query, window, params.min_similarity);
     let pairs: Vec<_> = matches.iter().map(|m| (query.centre(m.a), window.centre(m.b))).collect();
-    let inliers = ransac_homography(&pairs, &params.ransac)
-        .map_or(0, |(_, inliers)| inliers.iter().filter(|&&b| b).count());
+    let inliers =
+        ransac_homography(&pairs, &params.ransac).map_or(0, |(_, inliers)| inliers.iter().filter(|&&b| b).count());
     Verification { matches: matches.len(), inliers }
 }
 
@@ -412,7 +412,7 @@ impl Reranker {
         }
         let store = store::LocalStore::open(gallery_dir, encoder)?;
         if store.is_none() {
-            tracing::warn!(gallery = %gallery_dir.display(), "no local features stored: re-ranking is off");
+            tracing::info!(gallery = %gallery_dir.display(), "no local features stored: re-ranking is off");
         }
         Ok(store.map(|store| Self { store, params }))
     }
@@ -584,8 +584,10 @@ mod tests {
             coverage: None,
             created_at: String::new(),
             updated_at: String::new(),
+            windows: crate::gallery::WindowSpan::Head { count: 1 },
         };
-        let window = Window { index: 0, yaw_deg: 180.0, fov_deg: 60.0, bbox: PixelBox { x: 0, y: 0, width: 1, height: 1 } };
+        let window =
+            Window { index: 0, yaw_deg: 180.0, fov_deg: 60.0, bbox: PixelBox { x: 0, y: 0, width: 1, height: 1 } };
         Hit { panorama: Arc::new(panorama), score, window, yaw_deg: 180.0 }
     }
 
@@ -604,7 +606,7 @@ mod tests {
         let look_alike = remap(&query, |r, c| Some((order[r * 16 + c] / 16, order[r * 16 + c] % 16)), 0.3, 40);
         let features = |h: &Hit| Some(if h.panorama.id == 1 { look_alike.clone() } else { truth.clone() });
         let hits = vec![hit(1, 0.50), hit(3, 0.45), hit(2, 0.40)];
-        let params = RerankParams::with_k(3);
+        let params = RerankParams { weight: 1.0, ..RerankParams::with_k(3) };
         let out = rerank(hits.clone(), &query, |h| if h.panorama.id == 3 { None } else { features(h) }, &params);
         let order: Vec<i64> = out.iter().map(|r| r.hit.panorama.id).collect();
         assert_eq!(order, [2, 1, 3], "the geometric match comes first");
@@ -613,7 +615,7 @@ mod tests {
         assert!(l.matches > 100, "the look-alike's patches do match: {l:?}");
         assert!(out[2].verification.is_none(), "no stored features, no verification");
         // K = 1 only re-scores the first: the order stays.
-        let out = rerank(hits, &query, features, &RerankParams::with_k(1));
+        let out = rerank(hits, &query, features, &RerankParams { weight: 1.0, ..RerankParams::with_k(1) });
         assert_eq!(out.iter().map(|r| r.hit.panorama.id).collect::<Vec<_>>(), [1, 3, 2]);
     }
 }

@@ -69,7 +69,8 @@ impl LocalStore {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(e) => return Err(e).with_context(|| format!("reading {}", meta_path.display())),
         };
-        let meta: LocalMeta = serde_json::from_str(&text).with_context(|| format!("parsing {}", meta_path.display()))?;
+        let meta: LocalMeta =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", meta_path.display()))?;
         encoder.ensure_same(&meta.encoder).context("the gallery's local features")?;
         let expected = LocalMeta::pinned(meta.encoder.clone(), meta.in_dim, meta.grid);
         ensure!(meta == expected, "local features {meta:?} are not the pinned projection {expected:?}");
