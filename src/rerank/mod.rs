@@ -46,7 +46,7 @@ impl LocalFeatures {
     }
 
     /// The centre of patch `i` in patch units: (x, y) = (column + 0.5, row + 0.5).
-    pub fn centre(&self, i: usize) -> (f64, f64) {
+    pub fn centre(&self, i: usize) -> Point {
         let cols = self.grid.1;
         ((i % cols) as f64 + 0.5, (i / cols) as f64 + 0.5)
     }
@@ -196,12 +196,17 @@ fn similarities(a: &LocalFeatures, b: &LocalFeatures) -> Vec<f32> {
     out
 }
 
+/// A position in patch units, (x, y).
+pub type Point = (f64, f64);
+/// A point of the first image and where it lies in the second.
+pub type Correspondence = (Point, Point);
+
 /// A 3x3 homography, row-major, mapping (x, y, 1) of the first image to the second.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Homography(pub [f64; 9]);
 
 impl Homography {
-    pub fn apply(&self, (x, y): (f64, f64)) -> Option<(f64, f64)> {
+    pub fn apply(&self, (x, y): Point) -> Option<Point> {
         let h = &self.0;
         let w = h[6] * x + h[7] * y + h[8];
         if w.abs() < 1e-9 {
@@ -211,7 +216,7 @@ impl Homography {
     }
 
     /// The homography through four correspondences (h33 = 1), None when they are degenerate.
-    pub fn from_four(pairs: &[((f64, f64), (f64, f64)); 4]) -> Option<Self> {
+    pub fn from_four(pairs: &[Correspondence; 4]) -> Option<Self> {
         let mut a = [[0f64; 9]; 8];
         for (k, &((x, y), (u, v))) in pairs.iter().enumerate() {
             a[2 * k] = [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, u];
@@ -237,14 +242,11 @@ fn solve8(mut a: [[f64; 9]; 8]) -> Option<[f64; 8]> {
             return None;
         }
         a.swap(col, pivot);
-        for row in 0..8 {
-            if row != col {
-                let f = a[row][col] / a[col][col];
-                if f != 0.0 {
-                    for c in col..9 {
-                        a[row][c] -= f * a[col][c];
-                    }
-                }
+        let pivot_row = a[col];
+        for (row, r) in a.iter_mut().enumerate() {
+            let f = r[col] / pivot_row[col];
+            if row != col && f != 0.0 {
+                r.iter_mut().zip(pivot_row).skip(col).for_each(|(x, p)| *x -= f * p);
             }
         }
     }
@@ -272,7 +274,7 @@ impl Default for RansacParams {
 /// The homography with the most inliers among `iterations` random minimal samples of `pairs`,
 /// and which pairs are its inliers. None when no sample gives a proper homography (fewer than
 /// four pairs, or all degenerate).
-pub fn ransac_homography(pairs: &[((f64, f64), (f64, f64))], params: &RansacParams) -> Option<(Homography, Vec<bool>)> {
+pub fn ransac_homography(pairs: &[Correspondence], params: &RansacParams) -> Option<(Homography, Vec<bool>)> {
     let n = pairs.len();
     if n < 4 {
         return None;
@@ -596,7 +598,7 @@ mod tests {
         let query = random_features((16, 16), LOCAL_DIM, 21);
         // The true match: the query's scene shifted by (2, 1) patches (a homography), a third of
         // it new, with noise.
-        let truth = remap(&query, |r, c| (r >= 1 && c >= 2 && c < 12).then(|| (r - 1, c - 2)), 0.3, 30);
+        let truth = remap(&query, |r, c| (r >= 1 && (2..12).contains(&c)).then(|| (r - 1, c - 2)), 0.3, 30);
         // The look-alike: the same patches, so as many look alike, but scattered at random.
         let mut order: Vec<usize> = (0..256).collect();
         let mut rng = Rng::new(9);
