@@ -23,7 +23,7 @@ async fn build(dir: &Path, encoder: &Arc<Encoder>, seal_threshold: usize) -> Gal
     gallery.set_seal_threshold(seal_threshold);
     let sources = indexer::discover(&geovisio_panoramas(), None).unwrap();
     let options = IndexOptions { progress: false, ..Default::default() };
-    let report = indexer::index(&gallery, Arc::clone(encoder), sources, options).await.unwrap();
+    let report = indexer::index(&gallery, Arc::clone(encoder), sources, options, None).await.unwrap();
     assert_eq!(report.added, 5, "{report:?}");
     assert!(report.failed.is_empty());
     gallery
@@ -119,7 +119,8 @@ async fn rendered_views_localize_to_their_own_panorama_and_yaw() {
             // evaluation protocol's business (`panoloc eval`).
             let yaw = rng.range(0.0, 360.0);
             let photo = View::level(yaw, 60.0, 300, 300).render(&pano);
-            let answer = localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), None, 0.0).unwrap();
+            let answer =
+                localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), None, None, 0.0).unwrap();
             let best = &answer.results[0];
             total += 1;
             assert!(best.window.heading_deg.is_some(), "geovisio panoramas carry a GPano heading");
@@ -183,11 +184,11 @@ async fn an_image_deleted_and_ingested_again_survives_compaction() {
     let first = geovisio_panoramas()[..1].to_vec();
     let options = IndexOptions { progress: false, ..Default::default() };
     let sources = || indexer::discover(&first, None).unwrap();
-    let report = indexer::index(&gallery, Arc::clone(&encoder), sources(), options).await.unwrap();
+    let report = indexer::index(&gallery, Arc::clone(&encoder), sources(), options, None).await.unwrap();
     assert_eq!(report.added, 1);
     let old = gallery.snapshot().panoramas().next().unwrap().clone();
     assert!(gallery.delete(old.id).await.unwrap());
-    let again = indexer::index(&gallery, Arc::clone(&encoder), sources(), options).await.unwrap();
+    let again = indexer::index(&gallery, Arc::clone(&encoder), sources(), options, None).await.unwrap();
     assert_eq!((again.added, again.skipped_duplicates), (1, 0), "a tombstoned image can be ingested again");
     let new = gallery.snapshot().panoramas().next().unwrap().clone();
     assert_ne!(new.id, old.id);
@@ -322,13 +323,13 @@ async fn a_partial_panorama_with_declared_coverage_is_indexed_and_localized() {
     let gallery = Gallery::open(&dir.path().join("g"), Access::Write, Some(&config)).await.unwrap();
     let options = IndexOptions { progress: false, ..Default::default() };
     let sources = indexer::discover(std::slice::from_ref(&bare), None).unwrap();
-    let report = indexer::index(&gallery, Arc::clone(&encoder), sources, options).await.unwrap();
+    let report = indexer::index(&gallery, Arc::clone(&encoder), sources, options, None).await.unwrap();
     assert_eq!(report.added, 0);
     let error = &report.failed[0].error;
     assert!(error.contains("2:1") && error.contains("h_coverage_deg"), "{error}");
 
     let sources = indexer::discover(&[declared], None).unwrap();
-    let report = indexer::index(&gallery, Arc::clone(&encoder), sources, options).await.unwrap();
+    let report = indexer::index(&gallery, Arc::clone(&encoder), sources, options, None).await.unwrap();
     assert_eq!((report.added, report.windows), (1, 6), "60° windows at 22.5° strides fit six times: {report:?}");
     drop(gallery);
     let gallery = Gallery::open(&dir.path().join("g"), Access::ReadOnly, None).await.unwrap();
@@ -341,7 +342,8 @@ async fn a_partial_panorama_with_declared_coverage_is_indexed_and_localized() {
     for yaw in [40.0, 75.0, 101.0, 138.0] {
         // A level 60° x 60° view of the full panorama at this yaw, inside the crop.
         let photo = View::level(yaw, 60.0, 300, 300).render(&full);
-        let answer = localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), None, 0.0).unwrap();
+        let answer =
+            localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), None, None, 0.0).unwrap();
         let best = &answer.results[0];
         let error = (best.yaw_deg - yaw).abs();
         assert!(error < stride / 2.0, "view at yaw {yaw}: estimated {:.1}", best.yaw_deg);

@@ -38,6 +38,10 @@ pub struct IndexArgs {
     /// in large segments (fewer graphs to search); each costs about 5 KB of RAM per window while open.
     #[arg(long, default_value_t = BULK_SEAL_THRESHOLD)]
     seal_threshold: usize,
+    /// Also store each window's local features (64-d int8 patch features, 16 KB a window) for
+    /// re-ranking (`--rerank`). DINOv2 encoders only: ignored for the CNNs.
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_parser = super::env_bool::parse)]
+    local_features: bool,
     /// Print the report as JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -56,7 +60,11 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
         let mut gallery = Gallery::open(&args.dir.gallery, Access::Write, Some(&config)).await?;
         gallery.set_seal_threshold(args.seal_threshold);
         let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
-        let report = indexer::index(&gallery, encoder, sources, options).await?;
+        let local = match args.local_features && indexer::has_local_features(&encoder) {
+            true => Some(indexer::local_store(&args.dir.gallery, &encoder)?),
+            false => None,
+        };
+        let report = indexer::index(&gallery, encoder, sources, options, local).await?;
         if args.json {
             println!("{}", serde_json::to_string(&report)?);
         }

@@ -11,7 +11,7 @@ pub mod sources;
 
 use std::collections::HashSet;
 use std::io::{IsTerminal, Write};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -22,7 +22,8 @@ use serde::Serialize;
 pub use sources::{SourcePanorama, discover};
 
 use crate::encoder::{Descriptor, Encoder, preprocess};
-use crate::gallery::{AddOutcome, IndexedPanorama, Store, StoreView};
+use crate::gallery::{AddOutcome, Gallery, IndexedPanorama, Store, StoreView};
+use crate::rerank::store::{LocalMeta, LocalStore};
 use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,18 +77,33 @@ enum Work {
     Failed(IndexFailure),
 }
 
-/// Indexes `sources` into `gallery` with `encoder` (which must be the gallery's), then seals.
+/// Indexes `sources` into `gallery` with `encoder` (which must be the gallery's), then seals. With
+/// `local` (see [`local_store`]), each window's local features are stored there for re-ranking
+/// before the panorama's commit.
 pub async fn index(
     gallery: &impl Store,
     encoder: Arc<Encoder>,
     sources: Vec<SourcePanorama>,
     options: IndexOptions,
+    local: Option<LocalStore>,
 ) -> anyhow::Result<IndexReport> {
     let config = gallery.config();
     config.encoder.ensure_same(encoder.id())?;
     if options.shared_map && config.windows.kind != WindowKind::Band {
         // Gnomonic views are separate renders; strip windows live on a squashed copy, not the band.
         bail!("a shared feature map needs band windows");
+    }
+    if local.is_some() && options.shared_map {
+        bail!("local features need per-window encoding, not a shared map");
+    }
+    if let Some(store) = &local {
+        let missing = gallery.snapshot().panoramas().filter(|p| !store.contains(&p.image_sha256)).count();
+        if missing > 0 {
+            tracing::warn!(
+                missing,
+                "panoramas without local features are not re-ranked; `panoloc gallery local-features` adds them"
+            );
+        }
     }
     let encoding = if options.shared_map { "shared-map" } else { "per-window" };
     gallery.set_window_encoding(encoding).await?;
@@ -101,7 +117,7 @@ pub async fn index(
             let decoded: Vec<_> = chunk.par_iter().map(|s| read_and_render(s, &windows, &known, &options)).collect();
             for item in decoded {
                 let work = match item {
-                    Ok(Some(rendered)) => match encode(&encoder, rendered, &options) {
+                    Ok(Some(rendered)) => match encode(&encoder, rendered, &options, local.as_ref()) {
                         Ok(prepared) => Work::Ready(Box::new(prepared)),
                         Err(failure) => Work::Failed(failure),
                     },
@@ -200,9 +216,16 @@ fn read_and_render(
     Ok(Some(Rendered { source: source.clone(), bytes, sha256, width, height, panorama, windows, crops }))
 }
 
-fn encode(encoder: &Encoder, r: Rendered, options: &IndexOptions) -> Result<Prepared, IndexFailure> {
+fn encode(
+    encoder: &Encoder,
+    r: Rendered,
+    options: &IndexOptions,
+    local: Option<&LocalStore>,
+) -> Result<Prepared, IndexFailure> {
     let descriptors = if options.shared_map {
         encode_band(encoder, &r.panorama, &r.windows)
+    } else if let Some(store) = local {
+        encode_with_local(encoder, store, &r.sha256, &r.crops)
     } else {
         encoder.encode_images(&r.crops)
     }
@@ -216,6 +239,82 @@ fn encode(encoder: &Encoder, r: Rendered, options: &IndexOptions) -> Result<Prep
         windows: r.windows,
         descriptors: descriptors.into_iter().map(|d| d.values).collect(),
     })
+}
+
+/// Whether `encoder` gives the patch features that local features are made of (DINOv2).
+pub fn has_local_features(encoder: &Encoder) -> bool {
+    encoder.config().model == crate::weights::ModelKind::Dinov2S14
+}
+
+/// The sidecar of local features of the gallery in `dir`, created for `encoder`'s patch features.
+pub fn local_store(dir: &Path, encoder: &Encoder) -> anyhow::Result<LocalStore> {
+    let config = encoder.config();
+    let (w, h) = (config.preprocess.width, config.preprocess.height);
+    if !has_local_features(encoder) {
+        bail!("local features are a transformer's patch features; {} has none", config.model);
+    }
+    let meta = LocalMeta::pinned(encoder.id().clone(), 384, ((h / 14) as usize, (w / 14) as usize));
+    LocalStore::create(dir, meta)
+}
+
+/// Encodes one panorama's windows and stores their local features (before the caller commits).
+fn encode_with_local(
+    encoder: &Encoder,
+    store: &LocalStore,
+    sha256: &str,
+    crops: &[image::RgbImage],
+) -> anyhow::Result<Vec<Descriptor>> {
+    let (descriptors, patches) = encoder.encode_images_with_patches(crops)?;
+    let patches = patches.context("the encoder gave no patch features")?;
+    if patches.grid != store.meta().grid {
+        bail!("windows give a {:?} patch grid; the local features are {:?}", patches.grid, store.meta().grid);
+    }
+    store.write_panorama(sha256, &patches.images)?;
+    Ok(descriptors)
+}
+
+/// What [`local_features`] did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LocalFeaturesReport {
+    pub written: usize,
+    pub already_there: usize,
+    pub windows: usize,
+    pub bytes_per_window: usize,
+    pub seconds: f64,
+}
+
+/// Stores the local features of every live panorama of `gallery` that has none yet, from its
+/// stored image (rendered as at indexing): what turns re-ranking on for a gallery indexed without.
+pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> anyhow::Result<LocalFeaturesReport> {
+    let config = gallery.config();
+    config.encoder.ensure_same(encoder.id())?;
+    let store = local_store(gallery.dir(), encoder)?;
+    let snapshot = gallery.snapshot();
+    let todo: Vec<_> = snapshot.panoramas().filter(|p| !store.contains(&p.image_sha256)).cloned().collect();
+    let mut report = LocalFeaturesReport {
+        already_there: snapshot.panorama_count() - todo.len(),
+        bytes_per_window: store.meta().window_bytes(),
+        ..Default::default()
+    };
+    let start = Instant::now();
+    let mut shown = Progress::new(todo.len(), progress);
+    for p in &todo {
+        let path = gallery.image_path(p);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let panorama = preprocess::decode_image(&bytes, preprocess::DEFAULT_MAX_PIXELS)?;
+        let (windows, crops) = config.windows.render_covering(&panorama, p.coverage)?;
+        let stored = snapshot.windows_of(p)?;
+        if windows.len() != stored.len() {
+            bail!("panorama {} renders {} windows, the gallery holds {}", p.id, windows.len(), stored.len());
+        }
+        encode_with_local(encoder, &store, &p.image_sha256, &crops)?;
+        report.written += 1;
+        report.windows += windows.len();
+        shown.tick(&IndexReport { added: report.written, ..Default::default() });
+    }
+    shown.finish();
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
 }
 
 /// A one-line progress display on stderr, redrawn in place when stderr is a terminal.
@@ -262,12 +361,14 @@ impl Progress {
 }
 
 /// Renders and encodes the windows of one decoded panorama: what the service's ingest worker runs
-/// for each upload. `shared_map` as in [`IndexOptions`].
+/// for each upload. `shared_map` as in [`IndexOptions`]. With `local` (the gallery's sidecar and
+/// the image's sha256), the windows' local features are stored too, before the caller commits.
 pub fn encode_panorama(
     encoder: &Encoder,
     config: &WindowConfig,
     panorama: &image::RgbImage,
     shared_map: bool,
+    local: Option<(&LocalStore, &str)>,
 ) -> anyhow::Result<(Vec<Window>, Vec<Vec<f32>>)> {
     let (width, height) = panorama.dimensions();
     let (windows, descriptors) = if shared_map {
@@ -276,7 +377,10 @@ pub fn encode_panorama(
         (windows, descriptors)
     } else {
         let (windows, crops) = config.render(panorama)?;
-        let descriptors = encoder.encode_images(&crops)?;
+        let descriptors = match local {
+            Some((store, sha256)) => encode_with_local(encoder, store, sha256, &crops)?,
+            None => encoder.encode_images(&crops)?,
+        };
         (windows, descriptors)
     };
     Ok((windows, descriptors.into_iter().map(|d| d.values).collect()))

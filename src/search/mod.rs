@@ -137,7 +137,7 @@ pub fn search(
 }
 
 /// `score` minus the best of `ranked` (score order) that stands at another place than `panorama`.
-fn margin_over_other_places(score: f32, panorama: &PanoramaRecord, ranked: &[(f32, &PanoramaRecord)]) -> f32 {
+pub fn margin_over_other_places(score: f32, panorama: &PanoramaRecord, ranked: &[(f32, &PanoramaRecord)]) -> f32 {
     let elsewhere = |other: &PanoramaRecord| {
         other.id != panorama.id
             && match (panorama.position, other.position) {
