@@ -214,6 +214,14 @@ fn full_disk_scenario() {
     fs.leave_free(0);
     assert_eq!(status, 202, "{body}");
     let job = body["job_id"].as_i64().unwrap();
+    // The worker encodes the panorama once (seconds of CPU with the default DINOv2), then meets
+    // the full disk; measure once the encoding is over (a second with under 0.3 CPU s), so what is
+    // measured is the waiting. A worker that re-encodes or spins never gets there.
+    wait_until("the worker's encoding ends", Duration::from_secs(120), || {
+        let before = cpu_seconds(server.child.id());
+        std::thread::sleep(Duration::from_secs(1));
+        cpu_seconds(server.child.id()) - before < 0.3
+    });
     let cpu_before = cpu_seconds(server.child.id());
     std::thread::sleep(Duration::from_secs(4));
     let cpu_used = cpu_seconds(server.child.id()) - cpu_before;
@@ -224,9 +232,11 @@ fn full_disk_scenario() {
     assert!(part_files(&gallery).is_empty(), "{:?}", part_files(&gallery));
     println!("while full: {cpu_used:.2} CPU s in 4 s");
 
-    // 3. Room for the commit, not for sealing 80 windows and their graph: the panorama is added and
-    // its job done, the head stays unsealed, and no segment leftovers hold the space.
-    fs.leave_free(300 << 10);
+    // 3. Room for the commit (the panorama's local features, 16 x 16 KiB, and its 16 head rows
+    // inline in the catalog, written twice through the WAL), not for a seal on top: the panorama
+    // is added and its job done, and no segment leftovers hold the space.
+    let head_bytes = 16 * common::default_encoder_config().dim() as u64 * 4;
+    fs.leave_free(16 * (16 << 10) + 3 * head_bytes);
     wait_until("the queued job is indexed once space is back", Duration::from_secs(60), || {
         job_state(&server, job) != "queued"
     });

@@ -115,6 +115,8 @@ struct EncodedJob {
     height: u32,
     plan: Vec<crate::windows::Window>,
     descriptors: Vec<Vec<f32>>,
+    /// The sidecar's local-features file, written before the add (see `rerank::store`).
+    local_features: Option<Vec<u8>>,
 }
 
 /// Encodes the job (or takes what an attempt that met a full disk kept) and adds the panorama. On a
@@ -129,20 +131,35 @@ async fn add_job(
         Some(encoded) if encoded.job_id == job.id => encoded,
         _ => encode_job(service, job, max_pixels).await?,
     };
-    let outcome = service
-        .gallery
-        .add(IndexedPanorama {
-            meta: job.meta.clone(),
-            width: encoded.width,
-            height: encoded.height,
-            image_bytes: &encoded.bytes,
-            image_extension: &encoded.extension,
-            image_sha256: job.image_sha256.clone(),
-            windows: &encoded.plan,
-            descriptors: &encoded.descriptors,
-            reserved_id: Some(job.panorama_id),
-        })
-        .await;
+    let outcome = match (&encoded.local_features, &service.local_features) {
+        // A retry after a full disk may find the file stored already (it is named by the image).
+        (Some(bytes), Some(store)) if !store.contains(&job.image_sha256) => {
+            let (store, bytes, sha256) = (store.clone(), bytes.clone(), job.image_sha256.clone());
+            tokio::task::spawn_blocking(move || store.write_file(&sha256, &bytes))
+                .await
+                .context("the local-features writer panicked")?
+        }
+        _ => Ok(()),
+    };
+    let outcome = match outcome {
+        Ok(()) => {
+            service
+                .gallery
+                .add(IndexedPanorama {
+                    meta: job.meta.clone(),
+                    width: encoded.width,
+                    height: encoded.height,
+                    image_bytes: &encoded.bytes,
+                    image_extension: &encoded.extension,
+                    image_sha256: job.image_sha256.clone(),
+                    windows: &encoded.plan,
+                    descriptors: &encoded.descriptors,
+                    reserved_id: Some(job.panorama_id),
+                })
+                .await
+        }
+        Err(err) => Err(err),
+    };
     let outcome = match outcome {
         Err(err) if is_disk_full(&err) => {
             *retained = Some(encoded);
@@ -166,16 +183,23 @@ async fn encode_job(service: &Service, job: &IngestJob, max_pixels: u64) -> anyh
     let windows = service.gallery.config().windows;
     let shared_map = service.shared_map;
     // A gallery that stores local features (for re-ranking) gets them for uploads too.
-    let local = crate::rerank::store::LocalStore::open(service.gallery.dir(), encoder.id())?;
-    let sha256 = job.image_sha256.clone();
-    let (bytes, width, height, plan, descriptors) = tokio::task::spawn_blocking(move || {
+    let local = service.local_features.clone();
+    let (bytes, width, height, encoded) = tokio::task::spawn_blocking(move || {
         let panorama = preprocess::decode_image(&bytes, max_pixels)?;
-        let local = local.as_ref().map(|store| (store, sha256.as_str()));
-        let (plan, descriptors) = indexer::encode_panorama(&encoder, &windows, &panorama, shared_map, local)?;
-        anyhow::Ok((bytes, panorama.width(), panorama.height(), plan, descriptors))
+        let encoded = indexer::encode_panorama(&encoder, &windows, &panorama, shared_map, local.as_ref())?;
+        anyhow::Ok((bytes, panorama.width(), panorama.height(), encoded))
     })
     .await
     .context("the indexing thread panicked")??;
     let extension = path.extension().and_then(|e| e.to_str()).unwrap_or("jpg").to_string();
-    Ok(EncodedJob { job_id: job.id, bytes, extension, width, height, plan, descriptors })
+    Ok(EncodedJob {
+        job_id: job.id,
+        bytes,
+        extension,
+        width,
+        height,
+        plan: encoded.windows,
+        descriptors: encoded.descriptors,
+        local_features: encoded.local_features,
+    })
 }

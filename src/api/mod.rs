@@ -112,6 +112,8 @@ pub struct Service {
     pub calibration: Option<Calibration>,
     /// Re-ranking by local matches, when on and the gallery stores them.
     pub reranker: Option<crate::rerank::Reranker>,
+    /// The gallery's local-features sidecar, when it has one at start: uploads get theirs too.
+    pub local_features: Option<crate::rerank::store::LocalStore>,
     /// The gallery encodes band windows from one shared feature map.
     pub shared_map: bool,
     /// Wakes the ingest worker.
@@ -313,11 +315,13 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
         crate::rerank::RerankParams::with_k(config.rerank),
     )?;
     let shared_map = gallery.window_encoding().await?.as_deref() == Some("shared-map");
+    let local_features = crate::rerank::store::LocalStore::open(gallery.dir(), encoder.id())?;
     Ok(Service {
         gallery,
         encoder: Arc::new(encoder),
         calibration,
         reranker,
+        local_features,
         shared_map,
         ingest_wakeup: Notify::new(),
         job_finished: tokio::sync::broadcast::channel(64).0,

@@ -360,30 +360,43 @@ impl Progress {
     }
 }
 
+/// One panorama's windows and descriptors, as [`encode_panorama`] gives them.
+pub struct EncodedPanorama {
+    pub windows: Vec<Window>,
+    pub descriptors: Vec<Vec<f32>>,
+    /// The local-features file for the gallery's sidecar (when one was asked for), not yet stored:
+    /// the caller writes it with [`LocalStore::write_file`] before it commits the panorama.
+    pub local_features: Option<Vec<u8>>,
+}
+
 /// Renders and encodes the windows of one decoded panorama: what the service's ingest worker runs
-/// for each upload. `shared_map` as in [`IndexOptions`]. With `local` (the gallery's sidecar and
-/// the image's sha256), the windows' local features are stored too, before the caller commits.
+/// for each upload. `shared_map` as in [`IndexOptions`]. With `local` (the gallery's sidecar), the
+/// windows' local features are encoded too.
 pub fn encode_panorama(
     encoder: &Encoder,
     config: &WindowConfig,
     panorama: &image::RgbImage,
     shared_map: bool,
-    local: Option<(&LocalStore, &str)>,
-) -> anyhow::Result<(Vec<Window>, Vec<Vec<f32>>)> {
+    local: Option<&LocalStore>,
+) -> anyhow::Result<EncodedPanorama> {
     let (width, height) = panorama.dimensions();
-    let (windows, descriptors) = if shared_map {
+    if shared_map {
         let windows = config.plan(width, height)?;
-        let descriptors = encode_band(encoder, panorama, &windows)?;
-        (windows, descriptors)
-    } else {
-        let (windows, crops) = config.render(panorama)?;
-        let descriptors = match local {
-            Some((store, sha256)) => encode_with_local(encoder, store, sha256, &crops)?,
-            None => encoder.encode_images(&crops)?,
-        };
-        (windows, descriptors)
+        let descriptors = encode_band(encoder, panorama, &windows)?.into_iter().map(|d| d.values).collect();
+        return Ok(EncodedPanorama { windows, descriptors, local_features: None });
+    }
+    let (windows, crops) = config.render(panorama)?;
+    let Some(store) = local else {
+        let descriptors = encoder.encode_images(&crops)?.into_iter().map(|d| d.values).collect();
+        return Ok(EncodedPanorama { windows, descriptors, local_features: None });
     };
-    Ok((windows, descriptors.into_iter().map(|d| d.values).collect()))
+    let (descriptors, patches) = encoder.encode_images_with_patches(&crops)?;
+    let patches = patches.context("the encoder gave no patch features")?;
+    if patches.grid != store.meta().grid {
+        bail!("windows give a {:?} patch grid; the local features are {:?}", patches.grid, store.meta().grid);
+    }
+    let local_features = Some(store.encode_panorama(&patches.images)?);
+    Ok(EncodedPanorama { windows, descriptors: descriptors.into_iter().map(|d| d.values).collect(), local_features })
 }
 
 /// Encodes band windows from one shared CNN feature map over the panorama's horizon band.

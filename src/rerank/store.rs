@@ -115,6 +115,12 @@ impl LocalStore {
     /// Projects, quantises and stores one panorama's windows' patch features (`windows[i]` is
     /// window i's [rows*cols, in_dim] patches), replacing any earlier file.
     pub fn write_panorama(&self, sha256: &str, windows: &[Vec<f32>]) -> anyhow::Result<()> {
+        self.write_file(sha256, &self.encode_panorama(windows)?)
+    }
+
+    /// The file [`LocalStore::write_panorama`] stores for these windows, in memory: what a writer
+    /// that must retry after a full disk keeps instead of the patch features.
+    pub fn encode_panorama(&self, windows: &[Vec<f32>]) -> anyhow::Result<Vec<u8>> {
         let (rows, cols) = self.meta.grid;
         let mut bytes = Vec::with_capacity(HEADER + windows.len() * self.meta.window_bytes());
         bytes.extend_from_slice(MAGIC);
@@ -126,10 +132,15 @@ impl LocalStore {
             let q = quantize(&self.projection.apply(patches, self.meta.grid));
             bytes.extend(q.iter().map(|&b| b as u8));
         }
+        Ok(bytes)
+    }
+
+    /// Stores what [`LocalStore::encode_panorama`] made for the image `sha256` (crash-safe).
+    pub fn write_file(&self, sha256: &str, bytes: &[u8]) -> anyhow::Result<()> {
         let path = self.path(sha256);
         let shard = path.parent().context("a shard directory")?;
         fs::create_dir_all(shard).with_context(|| format!("creating {}", shard.display()))?;
-        durable::write_atomic(&path, |f| Ok(f.write_all(&bytes)?))
+        durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))
     }
 
     /// Window `index`'s features of the panorama with image `sha256`; None when none is stored.
