@@ -5,6 +5,7 @@
 //! `indexer` fills the `gallery`, `search` ranks its panoramas, and `localize` answers a photo.
 
 pub mod api;
+pub mod capture_time;
 pub mod demo_data;
 pub mod durable;
 pub mod encoder;
@@ -13,9 +14,11 @@ pub mod fetch;
 pub mod gallery;
 pub mod geo;
 pub mod home;
+pub mod image_kind;
 pub mod imageops;
 pub mod indexer;
 pub mod localize;
+pub mod photo_exif;
 pub mod rerank;
 pub mod rng;
 pub mod search;

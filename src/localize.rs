@@ -10,6 +10,7 @@ use serde::Serialize;
 
 use crate::encoder::Encoder;
 use crate::gallery::{PanoramaRecord, StoreView};
+use crate::photo_exif::{PhotoExif, PhotoInfo};
 use crate::rerank::{self, Reranked, Reranker};
 use crate::search::confidence::Calibration;
 use crate::search::{self, SearchParams};
@@ -18,6 +19,8 @@ use crate::windows::PixelBox;
 #[derive(Debug, Clone, Serialize)]
 pub struct LocalizeResponse {
     pub results: Vec<LocalizeResult>,
+    /// The photo's upright size and what its EXIF says of its lens (its FoV beside the window's).
+    pub photo: PhotoInfo,
     pub timing_ms: Timing,
     pub encoder: String,
 }
@@ -69,12 +72,15 @@ pub struct Timing {
     pub total: f64,
 }
 
-/// Encodes `photo`, searches `snapshot` and, with a `reranker`, re-ranks the top K by local
-/// matches. `decode_ms` is what decoding the photo took.
+/// Encodes `photo` (decoded upright), searches `snapshot` and, with a `reranker`, re-ranks the top
+/// K by local matches. `exif` is what the photo's EXIF says (`PhotoExif::read` of its bytes);
+/// `decode_ms` is what decoding the photo took.
+#[allow(clippy::too_many_arguments)]
 pub fn localize(
     encoder: &Encoder,
     snapshot: &dyn StoreView,
     photo: &RgbImage,
+    exif: &PhotoExif,
     params: &SearchParams,
     reranker: Option<&Reranker>,
     calibration: Option<&Calibration>,
@@ -106,6 +112,7 @@ pub fn localize(
                 answer(i + 1, hit, confidence)
             })
             .collect(),
+        photo: exif.describe(photo.width(), photo.height()),
         timing_ms: Timing { decode: decode_ms, encode, search, rerank, total: decode_ms + encode + search + rerank },
         encoder: encoder.id().0.clone(),
     })

@@ -119,8 +119,17 @@ async fn rendered_views_localize_to_their_own_panorama_and_yaw() {
             // evaluation protocol's business (`panoloc eval`).
             let yaw = rng.range(0.0, 360.0);
             let photo = View::level(yaw, 60.0, 300, 300).render(&pano);
-            let answer =
-                localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), None, None, 0.0).unwrap();
+            let answer = localize::localize(
+                &encoder,
+                &snapshot,
+                &photo,
+                &Default::default(),
+                &SearchParams::default(),
+                None,
+                None,
+                0.0,
+            )
+            .unwrap();
             let best = &answer.results[0];
             total += 1;
             assert!(best.window.heading_deg.is_some(), "geovisio panoramas carry a GPano heading");
@@ -342,8 +351,17 @@ async fn a_partial_panorama_with_declared_coverage_is_indexed_and_localized() {
     for yaw in [40.0, 75.0, 101.0, 138.0] {
         // A level 60° x 60° view of the full panorama at this yaw, inside the crop.
         let photo = View::level(yaw, 60.0, 300, 300).render(&full);
-        let answer =
-            localize::localize(&encoder, &snapshot, &photo, &SearchParams::default(), None, None, 0.0).unwrap();
+        let answer = localize::localize(
+            &encoder,
+            &snapshot,
+            &photo,
+            &Default::default(),
+            &SearchParams::default(),
+            None,
+            None,
+            0.0,
+        )
+        .unwrap();
         let best = &answer.results[0];
         let error = (best.yaw_deg - yaw).abs();
         assert!(error < stride / 2.0, "view at yaw {yaw}: estimated {:.1}", best.yaw_deg);

@@ -14,6 +14,7 @@ use super::pool::PoolError;
 use super::upload::{UploadedImage, read_upload};
 use crate::encoder::preprocess::{self, TooManyPixels};
 use crate::localize::{self, LocalizeResponse};
+use crate::photo_exif::PhotoExif;
 use crate::search::{GpsPrior, SearchParams};
 
 pub const MAX_TOP_N: usize = 50;
@@ -52,7 +53,8 @@ pub async fn localize(
             let decode_ms = start.elapsed().as_secs_f64() * 1e3;
             let reranker = service.reranker.as_ref();
             let calibration = service.calibration.as_ref();
-            localize::localize(&service.encoder, &snapshot, &photo, &params, reranker, calibration, decode_ms)
+            let exif = PhotoExif::read(&upload.bytes);
+            localize::localize(&service.encoder, &snapshot, &photo, &exif, &params, reranker, calibration, decode_ms)
                 .map_err(ApiError::from)
         })
         .await

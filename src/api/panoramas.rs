@@ -154,7 +154,11 @@ pub async fn image(
         .await
         .map_err(|e| ApiError::internal(&anyhow::anyhow!("reading {}: {e}", path.display())))?;
     if window.is_none() && max_width.is_none_or(|w| w >= record.width) {
-        let content_type = if bytes.starts_with(b"\x89PNG") { "image/png" } else { "image/jpeg" };
+        let content_type = match crate::image_kind::ImageKind::sniff(&bytes) {
+            Some(crate::image_kind::ImageKind::Png) => "image/png",
+            Some(crate::image_kind::ImageKind::Webp) => "image/webp",
+            _ => "image/jpeg",
+        };
         return Ok(cached((content_type, bytes)));
     }
     let windows = service.gallery.config().windows;

@@ -1,10 +1,11 @@
 //! Reading an uploaded image: `multipart/form-data` with an `image` part (plus text fields), or a
-//! raw `image/jpeg` / `image/png` body (fields then come from the query string).
+//! raw `image/jpeg` / `image/png` / `image/webp` body (fields then come from the query string).
 //!
-//! Every rejection is an [`ApiError`]: 413 past the byte limit, 415 for other content types, 400
-//! for a malformed form. A file part under another name than `image` (one with a filename, an
-//! image content type or an image's magic bytes) is never read as a text field: without an `image`
-//! part the answer is `missing_image`, naming the part that was sent. Decoding happens later, on the encode pool.
+//! Every rejection is an [`ApiError`]: 413 past the byte limit, 415 for other content types and
+//! for HEIC/HEIF (declared or sniffed: the answer says how to convert it), 400 for a malformed form.
+//! A file part under another name than `image` (one with a filename, an image content type or an
+//! image's magic bytes) is never read as a text field: without an `image` part the answer is
+//! `missing_image`, naming the part that was sent. Decoding happens later, on the encode pool.
 
 use std::collections::HashMap;
 
@@ -13,10 +14,11 @@ use axum::extract::{FromRequest, Multipart, Request};
 use axum::http::{StatusCode, header};
 
 use super::error::{ApiError, ApiResult};
+use crate::image_kind::{HEIF_UNSUPPORTED, ImageKind};
 
 pub struct UploadedImage {
     pub bytes: Bytes,
-    /// `jpg` or `png`, from the declared type or the magic bytes.
+    /// `jpg`, `png` or `webp`, from the magic bytes or else the declared type.
     pub extension: &'static str,
     /// Text fields of the form, or the query string's parameters.
     pub fields: HashMap<String, String>,
@@ -41,21 +43,43 @@ pub async fn read_upload(request: Request, limit: usize, query: HashMap<String, 
     let media_type = content_type.split(';').next().unwrap_or("").trim().to_string();
     match media_type.as_str() {
         "multipart/form-data" => read_multipart(request, limit, query).await,
-        "image/jpeg" | "image/png" => {
-            let bytes = axum::body::to_bytes(request.into_body(), limit).await.map_err(|e| body_error(&e, limit))?;
-            let extension = sniff(&bytes).unwrap_or(if media_type == "image/png" { "png" } else { "jpg" });
-            Ok(UploadedImage { bytes, extension, fields: query })
-        }
-        "" => Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            "send multipart/form-data with an `image` part, or an image/jpeg or image/png body",
-        )),
-        other => Err(ApiError::new(
-            StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            "unsupported_media_type",
-            format!("content type {other} is not accepted; use multipart/form-data, image/jpeg or image/png"),
-        )),
+        declared => match ImageKind::from_media_type(declared) {
+            Some(kind) if !kind.decodable() => Err(undecodable()),
+            Some(kind) => {
+                let bytes =
+                    axum::body::to_bytes(request.into_body(), limit).await.map_err(|e| body_error(&e, limit))?;
+                let extension = stored_extension(&bytes, Some(kind))?;
+                Ok(UploadedImage { bytes, extension, fields: query })
+            }
+            None if declared.is_empty() => Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                "send multipart/form-data with an `image` part, or an image/jpeg, image/png or image/webp body",
+            )),
+            None => Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                format!(
+                    "content type {declared} is not accepted; use multipart/form-data, image/jpeg, image/png or \
+                     image/webp"
+                ),
+            )),
+        },
+    }
+}
+
+/// The 415 for an image panoloc recognises but cannot decode (HEIC), saying how to convert it.
+fn undecodable() -> ApiError {
+    ApiError::new(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type", HEIF_UNSUPPORTED)
+}
+
+/// The extension an upload is stored under: its magic bytes decide, else its declared type, else
+/// `jpg` (the decoder refuses what is not an image later, with its own reason). HEIC is refused here.
+fn stored_extension(bytes: &[u8], declared: Option<ImageKind>) -> ApiResult<&'static str> {
+    match ImageKind::sniff(bytes).or(declared) {
+        Some(kind) if !kind.decodable() => Err(undecodable()),
+        Some(kind) => Ok(kind.extension()),
+        None => Ok(ImageKind::Jpeg.extension()),
     }
 }
 
@@ -105,11 +129,7 @@ async fn read_multipart(
         }
         None => ApiError::bad_request("missing_image", "no `image` part in the form"),
     })?;
-    let extension = match (sniff(&bytes), declared.as_deref()) {
-        (Some(ext), _) => ext,
-        (None, Some("image/png")) => "png",
-        _ => "jpg",
-    };
+    let extension = stored_extension(&bytes, declared.as_deref().and_then(ImageKind::from_media_type))?;
     Ok(UploadedImage { bytes, extension, fields })
 }
 
@@ -118,18 +138,7 @@ async fn read_multipart(
 fn is_file(has_filename: bool, declared: Option<&str>, data: &[u8]) -> bool {
     has_filename
         || declared.is_some_and(|t| t.starts_with("image/") || t == "application/octet-stream")
-        || sniff(data).is_some()
-}
-
-/// The file type from the magic bytes, when it is one we store.
-fn sniff(bytes: &[u8]) -> Option<&'static str> {
-    if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
-        Some("jpg")
-    } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
-        Some("png")
-    } else {
-        None
-    }
+        || ImageKind::sniff(data).is_some()
 }
 
 fn too_large(limit: usize) -> ApiError {

@@ -3,12 +3,13 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::bail;
+use anyhow::{Context, bail};
 use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
 use panoloc::gallery::{Access, Gallery};
 use panoloc::localize::{self, LocalizeResponse};
+use panoloc::photo_exif::PhotoExif;
 use panoloc::search::{GpsPrior, SearchParams};
 
 use super::gallery_args::{GalleryDir, SearchArgs, runtime};
@@ -17,8 +18,10 @@ use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 pub struct LocalizeArgs {
     #[command(flatten)]
     dir: GalleryDir,
+    /// Photos to localize (JPEG, PNG or WebP).
     #[arg(required = true)]
     images: Vec<PathBuf>,
+    /// Panoramas to list for each photo (1 to 50).
     #[arg(long, default_value_t = 5)]
     top_n: usize,
     /// Print a JSON array, one `POST /v1/localize` answer per image, in input order.
@@ -29,8 +32,10 @@ pub struct LocalizeArgs {
     /// GPS prior: only panoramas within --radius-m of --lat/--lon.
     #[arg(long, requires_all = ["lon", "radius_m"])]
     lat: Option<f64>,
+    /// GPS prior longitude (with --lat and --radius-m).
     #[arg(long, requires_all = ["lat", "radius_m"])]
     lon: Option<f64>,
+    /// GPS prior radius in metres (with --lat and --lon).
     #[arg(long, requires_all = ["lat", "lon"])]
     radius_m: Option<f64>,
 }
@@ -53,12 +58,15 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
     for path in &args.images {
         let start = Instant::now();
-        let photo = preprocess::open_image(path, preprocess::DEFAULT_MAX_PIXELS)?;
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let photo = preprocess::decode_image(&bytes, preprocess::DEFAULT_MAX_PIXELS)
+            .with_context(|| format!("decoding {}", path.display()))?;
         let decode_ms = start.elapsed().as_secs_f64() * 1e3;
         let answer = localize::localize(
             &encoder,
             &snapshot,
             &photo,
+            &PhotoExif::read(&bytes),
             &params,
             reranker.as_ref(),
             calibration.as_ref(),

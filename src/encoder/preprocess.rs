@@ -12,6 +12,7 @@ use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 
+use crate::image_kind::ImageKind;
 use crate::imageops;
 
 /// ImageNet statistics, applied after scaling pixels to [0, 1].
@@ -93,10 +94,15 @@ pub struct TooManyPixels {
     pub limit: u64,
 }
 
-/// Decodes an encoded image (JPEG or PNG), applies its EXIF orientation and converts it to RGB.
+/// Decodes an encoded image (JPEG, PNG or WebP), applies its EXIF orientation and converts it to RGB.
 ///
-/// Refuses images whose header declares more than `max_pixels` before decoding any pixel.
+/// Refuses images whose header declares more than `max_pixels` before decoding any pixel. A HEIC
+/// photo is refused with [`HEIF_UNSUPPORTED`](crate::image_kind::HEIF_UNSUPPORTED), which says how
+/// to convert it.
 pub fn decode_image(bytes: &[u8], max_pixels: u64) -> anyhow::Result<RgbImage> {
+    if ImageKind::sniff(bytes) == Some(ImageKind::Heif) {
+        bail!(crate::image_kind::HEIF_UNSUPPORTED);
+    }
     if bytes.starts_with(&[0xFF, 0xD8]) && !jpeg_has_end(bytes) {
         // The JPEG decoder fills missing scan data with grey instead of failing.
         bail!("truncated JPEG: no end-of-image marker after the last scan");
@@ -161,7 +167,7 @@ fn decode_with<R: std::io::BufRead + std::io::Seek>(
     max_pixels: u64,
 ) -> anyhow::Result<RgbImage> {
     if reader.format().is_none() {
-        bail!("not a JPEG or PNG image");
+        bail!("not a JPEG, PNG or WebP image");
     }
     let mut decoder = reader.into_decoder().context("not a decodable image")?;
     let (w, h) = decoder.dimensions();

@@ -1,0 +1,97 @@
+//! What a query photo's EXIF says about how it was taken: its orientation and its lens.
+//!
+//! The decoder applies the orientation itself (`encoder::preprocess`); this reads it again, with
+//! the focal length, so an answer can say what the photo covers beside the window that matched
+//! it: a 26 mm (35 mm equivalent) phone photo spans about 69° across its long side, and a window
+//! of 60° FoV is then a fair match. JPEG, PNG, WebP and HEIF are read alike (kamadak-exif reads
+//! every container), and a photo without EXIF simply has none of it.
+
+use serde::Serialize;
+
+/// The EXIF fields of a photo that matter for localizing it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PhotoExif {
+    /// EXIF orientation, 1 (upright) to 8.
+    pub orientation: Option<u16>,
+    /// The lens's focal length in mm (`FocalLength`).
+    pub focal_length_mm: Option<f64>,
+    /// The focal length a 36 x 24 mm frame would need for the same view (`FocalLengthIn35mmFilm`).
+    pub focal_length_35mm: Option<f64>,
+}
+
+/// The photo as the answer describes it: its upright size and what its EXIF says.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PhotoInfo {
+    /// Upright, after the EXIF orientation.
+    pub width: u32,
+    pub height: u32,
+    pub orientation: Option<u16>,
+    pub focal_length_mm: Option<f64>,
+    pub focal_length_35mm: Option<f64>,
+    /// Degrees across the upright photo's width, from the 35 mm equivalent focal length.
+    pub horizontal_fov_deg: Option<f64>,
+}
+
+impl PhotoExif {
+    /// Reads the EXIF of an encoded photo; missing or unreadable EXIF gives no fields.
+    pub fn read(bytes: &[u8]) -> Self {
+        let Ok(exif) = exif::Reader::new().read_from_container(&mut std::io::Cursor::new(bytes)) else {
+            return Self::default();
+        };
+        let field = |tag| exif.get_field(tag, exif::In::PRIMARY).map(|f| &f.value);
+        let positive = |v: f64| (v.is_finite() && v > 0.0).then_some(v);
+        let orientation = match field(exif::Tag::Orientation) {
+            Some(exif::Value::Short(v)) => v.first().copied().filter(|o| (1..=8).contains(o)),
+            _ => None,
+        };
+        let focal_length_mm = match field(exif::Tag::FocalLength) {
+            Some(exif::Value::Rational(v)) => v.first().map(|r| r.to_f64()).and_then(positive),
+            _ => None,
+        };
+        // Zero means "unknown" in EXIF.
+        let focal_length_35mm = match field(exif::Tag::FocalLengthIn35mmFilm) {
+            Some(exif::Value::Short(v)) => v.first().map(|&f| f64::from(f)).and_then(positive),
+            _ => None,
+        };
+        Self { orientation, focal_length_mm, focal_length_35mm }
+    }
+
+    /// The answer's description of a photo whose upright size is `width` x `height`.
+    pub fn describe(&self, width: u32, height: u32) -> PhotoInfo {
+        PhotoInfo {
+            width,
+            height,
+            orientation: self.orientation,
+            focal_length_mm: self.focal_length_mm,
+            focal_length_35mm: self.focal_length_35mm,
+            horizontal_fov_deg: self.focal_length_35mm.map(|f| horizontal_fov_deg(f, width, height)),
+        }
+    }
+}
+
+/// The FoV across a `width` x `height` photo's width, for a 35 mm equivalent focal length: the
+/// long side spans the 36 mm of the frame, the short side the same angle's tangent scaled by the
+/// aspect (whatever the sensor's own aspect is).
+fn horizontal_fov_deg(focal_35mm: f64, width: u32, height: u32) -> f64 {
+    let half_long = (18.0 / focal_35mm).atan();
+    let (w, h) = (f64::from(width), f64::from(height));
+    let half = if w >= h { half_long } else { (half_long.tan() * w / h).atan() };
+    (2.0 * half).to_degrees()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fov_follows_the_35mm_focal_length_and_the_upright_aspect() {
+        assert!((horizontal_fov_deg(26.0, 4000, 3000) - 69.39).abs() < 0.01);
+        // Portrait: the width is the short side.
+        let portrait = horizontal_fov_deg(26.0, 3000, 4000);
+        assert!((portrait - 2.0 * (18.0f64 / 26.0 * 0.75).atan().to_degrees()).abs() < 1e-9);
+        assert!(portrait < 69.39);
+        let none = PhotoExif::read(b"not an image");
+        assert_eq!(none, PhotoExif::default());
+        assert_eq!(none.describe(640, 480).horizontal_fov_deg, None);
+    }
+}
