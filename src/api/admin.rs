@@ -93,6 +93,21 @@ fn job_response(job: &IngestJob) -> Response {
     (status, [(header::LOCATION, url)], Json(JobView::from(job))).into_response()
 }
 
+/// An upload must be a full 360° x 180° panorama: jobs carry no coverage, so the answer says
+/// what to do with a partial one instead of pointing at a manifest the client never sent.
+fn check_full_panorama(width: u32, height: u32) -> ApiResult<()> {
+    crate::windows::check_equirectangular(width, height).map_err(|_| {
+        ApiError::bad_request(
+            "invalid_panorama",
+            format!(
+                "the uploaded image is {width}x{height}; POST /v1/admin/panoramas takes full 360° x 180° \
+                 equirectangular panoramas, which are 2:1 (width = 2 x height). Index a partial panorama with \
+                 `panoloc index` and a manifest.csv that declares its h_coverage_deg and v_coverage_deg"
+            ),
+        )
+    })
+}
+
 pub async fn ingest(
     State(state): State<SharedState>,
     Query(query): Query<HashMap<String, String>>,
@@ -117,7 +132,11 @@ pub async fn ingest(
         external_id: upload.field::<String>("external_id")?,
         position: Some((lat, lon)),
         heading_deg: heading_deg.map(|h| h.rem_euclid(360.0)),
-        captured_at: upload.field::<String>("captured_at")?,
+        captured_at: upload
+            .field::<String>("captured_at")?
+            .map(|text| crate::capture_time::normalize(&text))
+            .transpose()
+            .map_err(|e| ApiError::bad_request("invalid_field", format!("{e:#}")))?,
         // The API takes full 2:1 panoramas only; partial ones come through a manifest.
         coverage: None,
     };
@@ -137,6 +156,7 @@ pub async fn ingest(
                 MIN_PANORAMA_WIDTH / 2,
                 "panorama",
             )?;
+            check_full_panorama(panorama.width(), panorama.height())?;
             windows
                 .plan(panorama.width(), panorama.height())
                 .map_err(|e| ApiError::bad_request("invalid_panorama", format!("{e:#}")))?;

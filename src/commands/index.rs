@@ -9,7 +9,7 @@ use clap::Args;
 use panoloc::encoder::Encoder;
 use panoloc::gallery::{Access, Gallery};
 use panoloc::geo::UtmZone;
-use panoloc::indexer::{self, IndexOptions};
+use panoloc::indexer::{self, IndexFailure, IndexOptions};
 
 use super::embed::EncoderArgs;
 use super::gallery_args::{GalleryDir, WindowArgs, runtime};
@@ -51,20 +51,30 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
     let encoder_config = args.encoder.config()?;
     let config = args.windows.gallery_config(&encoder_config)?;
     let zone = args.utm_zone.as_deref().map(UtmZone::parse).transpose()?;
-    let sources = indexer::discover(&args.inputs, zone)?;
-    if sources.is_empty() {
+    let scan = indexer::scan(&args.inputs, zone)?;
+    let rejected: Vec<IndexFailure> = scan.rejected.into_iter().map(IndexFailure::from).collect();
+    if scan.panoramas.is_empty() {
+        list_failures(&rejected);
         bail!("no panoramas found in the inputs");
     }
+    let sources = scan.panoramas;
     let encoder = Arc::new(Encoder::load(encoder_config, &Device::Cpu)?);
+    let gallery_dir = &args.dir.gallery;
+    let created = !Gallery::exists(gallery_dir);
     runtime()?.block_on(async {
-        let mut gallery = Gallery::open(&args.dir.gallery, Access::Write, Some(&config)).await?;
+        let mut gallery = Gallery::open(gallery_dir, Access::Write, Some(&config)).await?;
         gallery.set_seal_threshold(args.seal_threshold);
         let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
         let local = match args.local_features && indexer::has_local_features(&encoder) {
             true => Some(indexer::local_store(&args.dir.gallery, &encoder)?),
             false => None,
         };
-        let report = indexer::index(&gallery, encoder, sources, options, local).await?;
+        let mut report = indexer::index(&gallery, encoder, sources, options, local).await?;
+        report.failed.extend(rejected);
+        let discarded = created && report.added == 0;
+        if discarded {
+            gallery.discard_empty().await?;
+        }
         if args.json {
             println!("{}", serde_json::to_string(&report)?);
         }
@@ -78,12 +88,20 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
             report.skipped_duplicates,
             report.failed.len()
         );
-        for f in &report.failed {
-            eprintln!("  failed: {}: {}", f.file.display(), f.error);
+        list_failures(&report.failed);
+        if discarded {
+            bail!("nothing could be indexed, so no gallery was created at {}", gallery_dir.display());
         }
         if !report.failed.is_empty() {
             bail!("{} of the inputs could not be indexed", report.failed.len());
         }
         Ok(())
     })
+}
+
+/// Each failure once, at the end of the run.
+fn list_failures(failures: &[IndexFailure]) {
+    for failure in failures {
+        eprintln!("  failed: {failure}");
+    }
 }

@@ -18,6 +18,7 @@ mod compact;
 mod disk;
 mod jobs;
 mod open;
+mod preflight;
 mod seal;
 mod segment;
 mod snapshot;
@@ -126,6 +127,38 @@ impl Gallery {
     /// The stored image of a panorama.
     pub fn image_path(&self, panorama: &PanoramaRecord) -> PathBuf {
         self.dir.join(&panorama.image_path)
+    }
+
+    /// Whether `dir` holds a gallery (a catalog), before anything opens or creates one.
+    pub fn exists(dir: &Path) -> bool {
+        dir.join(CATALOG).exists()
+    }
+
+    /// Closes a gallery that was created by this run and received nothing (every input failed),
+    /// and removes what creating it wrote: the catalog, `segments/`, `images/`, `local/`, `LOCK`,
+    /// and `dir` itself when that leaves it empty. Otherwise the next run would find an empty
+    /// gallery whose settings (encoder, windows) nobody chose, and refuse other ones. Refuses a
+    /// gallery that holds a panorama or a job.
+    pub async fn discard_empty(self) -> anyhow::Result<()> {
+        self.ensure_writable()?;
+        let stats = self.stats().await?;
+        ensure!(
+            stats.panoramas == 0 && self.catalog.queued_jobs().await?.is_empty(),
+            "gallery {} is not empty",
+            self.dir.display()
+        );
+        self.catalog.close().await;
+        let dir = self.dir.clone();
+        drop(self);
+        for name in
+            [CATALOG, "catalog.sqlite-wal", "catalog.sqlite-shm", SEGMENTS, IMAGES, crate::rerank::store::DIR, LOCK]
+        {
+            remove_quietly(&dir.join(name));
+        }
+        if fs::read_dir(&dir).is_ok_and(|mut entries| entries.next().is_none()) {
+            fs::remove_dir(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        }
+        Ok(())
     }
 
     fn ensure_writable(&self) -> anyhow::Result<()> {

@@ -19,7 +19,7 @@ use anyhow::{Context, bail};
 use rayon::prelude::*;
 use serde::Serialize;
 
-pub use sources::{SourcePanorama, discover};
+pub use sources::{SourcePanorama, discover, scan};
 
 use crate::encoder::{Descriptor, Encoder, preprocess};
 use crate::gallery::{AddOutcome, Gallery, IndexedPanorama, Store, StoreView};
@@ -54,10 +54,28 @@ pub struct IndexReport {
     pub seconds: f64,
 }
 
+/// A panorama that was not indexed, or a manifest row that named none (then `line` is its line).
 #[derive(Debug, Clone, Serialize)]
 pub struct IndexFailure {
     pub file: PathBuf,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub line: Option<u64>,
     pub error: String,
+}
+
+impl From<sources::RejectedRow> for IndexFailure {
+    fn from(row: sources::RejectedRow) -> Self {
+        Self { file: row.manifest, line: Some(row.line), error: row.error }
+    }
+}
+
+impl std::fmt::Display for IndexFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.line {
+            Some(line) => write!(f, "{} line {line}: {}", self.file.display(), self.error),
+            None => write!(f, "{}: {}", self.file.display(), self.error),
+        }
+    }
 }
 
 /// A panorama decoded and encoded, waiting to be committed.
@@ -157,12 +175,14 @@ pub async fn index(
                         report.windows += p.windows.len();
                     }
                     Ok(AddOutcome::Duplicate(_)) => report.skipped_duplicates += 1,
-                    Err(err) => report.failed.push(IndexFailure { file, error: format!("{err:#}") }),
+                    Err(err) => report.failed.push(IndexFailure { file, line: None, error: format!("{err:#}") }),
                 }
             }
             Work::Duplicate => report.skipped_duplicates += 1,
             Work::Failed(failure) => {
-                tracing::warn!(file = %failure.file.display(), error = %failure.error, "skipped");
+                // Debug only: the caller lists the failures once, at the end (the progress line
+                // counts them meanwhile), so each is not printed twice.
+                tracing::debug!(file = %failure.file.display(), error = %failure.error, "skipped");
                 report.failed.push(failure);
             }
         }
@@ -187,7 +207,7 @@ struct Rendered {
 }
 
 fn fail(source: &SourcePanorama, err: anyhow::Error) -> IndexFailure {
-    IndexFailure { file: source.path.clone(), error: format!("{err:#}") }
+    IndexFailure { file: source.path.clone(), line: None, error: format!("{err:#}") }
 }
 
 fn read_and_render(

@@ -29,23 +29,63 @@ pub struct SourcePanorama {
 pub const PITTS_DATABASE: &str = "database_pano_clean";
 pub const MANIFEST: &str = "manifest.csv";
 
-/// Expands every input into panoramas, in a stable order (inputs in order, files by name).
+/// What [`scan`] found: the panoramas, and the manifest rows it had to skip.
+#[derive(Debug, Default)]
+pub struct Scan {
+    pub panoramas: Vec<SourcePanorama>,
+    pub rejected: Vec<RejectedRow>,
+}
+
+/// A manifest row that was skipped, with where it is and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RejectedRow {
+    pub manifest: PathBuf,
+    /// 1-based, as an editor shows it (the header is line 1).
+    pub line: u64,
+    pub error: String,
+}
+
+impl std::fmt::Display for RejectedRow {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} line {}: {}", self.manifest.display(), self.line, self.error)
+    }
+}
+
+/// Expands every input into panoramas, in a stable order (inputs in order, files by name), and
+/// fails on the first bad manifest row. For tools that need every row; `index` uses [`scan`].
 pub fn discover(inputs: &[PathBuf], utm_zone: Option<UtmZone>) -> anyhow::Result<Vec<SourcePanorama>> {
-    let mut out = Vec::new();
+    let scan = scan(inputs, utm_zone)?;
+    if let Some(row) = scan.rejected.first() {
+        bail!("{row}");
+    }
+    Ok(scan.panoramas)
+}
+
+/// Expands every input into panoramas like [`discover`], but a bad manifest row is skipped and
+/// returned in [`Scan::rejected`], so one typo does not stop a run over thousands of rows. A
+/// manifest whose header is wrong (an unknown column, no `file`) is an error: every row would be.
+pub fn scan(inputs: &[PathBuf], utm_zone: Option<UtmZone>) -> anyhow::Result<Scan> {
+    fn add_manifest(path: &Path, out: &mut Scan) -> anyhow::Result<()> {
+        let manifest = read_manifest_rows(path)?;
+        out.panoramas.extend(manifest.panoramas);
+        out.rejected.extend(manifest.rejected);
+        Ok(())
+    }
+    let mut out = Scan::default();
     for input in inputs {
         if input.is_file() && input.extension().is_some_and(|e| e.eq_ignore_ascii_case("csv")) {
-            out.extend(read_manifest(input)?);
+            add_manifest(input, &mut out)?;
         } else if input.is_file() {
-            out.push(from_image_metadata(input)?);
+            out.panoramas.push(from_image_metadata(input)?);
         } else if input.join(MANIFEST).is_file() {
-            out.extend(read_manifest(&input.join(MANIFEST))?);
+            add_manifest(&input.join(MANIFEST), &mut out)?;
         } else if input.join(PITTS_DATABASE).is_dir() {
-            out.extend(read_pitts_folder(&input.join(PITTS_DATABASE), utm_zone)?);
+            out.panoramas.extend(read_pitts_folder(&input.join(PITTS_DATABASE), utm_zone)?);
         } else if input.file_name().is_some_and(|n| n == PITTS_DATABASE) {
-            out.extend(read_pitts_folder(input, utm_zone)?);
+            out.panoramas.extend(read_pitts_folder(input, utm_zone)?);
         } else if input.is_dir() {
             for path in image_files(input)? {
-                out.push(from_image_metadata(&path)?);
+                out.panoramas.push(from_image_metadata(&path)?);
             }
         } else {
             bail!("{} is neither a panorama file nor a folder", input.display());
@@ -62,74 +102,171 @@ fn image_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
             p.is_file()
                 && p.extension()
                     .and_then(|e| e.to_str())
-                    .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png"))
+                    .is_some_and(|e| crate::image_kind::FOLDER_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
         })
         .collect();
     files.sort();
     Ok(files)
 }
 
-/// Reads `manifest.csv`; `file` paths are relative to the manifest's folder.
+/// A manifest's columns, each with the other names it is accepted under (`gallery.csv` style and
+/// the long spellings). Any other column is an error, so `latitude` is never silently ignored.
+const COLUMNS: [(&str, &[&str]); 8] = [
+    ("file", &[]),
+    ("lat", &[]),
+    ("lon", &[]),
+    ("heading_deg", &[]),
+    ("captured_at", &["capture_date"]),
+    ("external_id", &["id"]),
+    ("h_coverage_deg", &["horizontal_coverage_deg"]),
+    ("v_coverage_deg", &["vertical_coverage_deg"]),
+];
+
+/// The column meant by a common name that is not one of ours, for the error's hint.
+fn meant(column: &str) -> Option<&'static str> {
+    match column.to_ascii_lowercase().as_str() {
+        "latitude" | "y" => Some("lat"),
+        "longitude" | "lng" | "long" | "x" => Some("lon"),
+        "heading" | "bearing" | "yaw" | "heading_degrees" => Some("heading_deg"),
+        "path" | "filename" | "file_name" | "image" => Some("file"),
+        "date" | "datetime" | "timestamp" | "time" => Some("captured_at"),
+        _ => None,
+    }
+}
+
+/// The manifest's columns as the error lists them.
+fn expected_columns() -> String {
+    let names: Vec<String> = COLUMNS
+        .iter()
+        .map(|(name, aliases)| match aliases {
+            [] => (*name).to_string(),
+            _ => format!("{name} (or {})", aliases.join(", ")),
+        })
+        .collect();
+    names.join(", ")
+}
+
+/// Reads a manifest and fails on its first bad row; see [`read_manifest_rows`].
 pub fn read_manifest(path: &Path) -> anyhow::Result<Vec<SourcePanorama>> {
+    let manifest = read_manifest_rows(path)?;
+    if let Some(row) = manifest.rejected.first() {
+        bail!("{row}");
+    }
+    Ok(manifest.panoramas)
+}
+
+/// Reads a manifest (`file` paths are relative to its folder). A bad header is an error; a bad row
+/// is skipped and returned in [`Scan::rejected`] with its line.
+pub fn read_manifest_rows(path: &Path) -> anyhow::Result<Scan> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut reader = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
         .from_path(path)
         .with_context(|| format!("opening {}", path.display()))?;
-    let headers = reader.headers()?.clone();
-    let column = |name: &str| headers.iter().position(|h| h == name);
-    // `id` and `capture_date` are accepted for `external_id` and `captured_at` (gallery.csv style).
-    let either = |a: &str, b: &str| column(a).or_else(|| column(b));
-    let file_col = column("file").with_context(|| format!("{} has no `file` column", path.display()))?;
-    let (lat_col, lon_col) = (column("lat"), column("lon"));
-    if lat_col.is_some() != lon_col.is_some() {
+    let headers = reader.headers().with_context(|| format!("reading the header of {}", path.display()))?.clone();
+    for name in headers.iter().filter(|h| !h.is_empty()) {
+        if !COLUMNS.iter().any(|(column, aliases)| *column == name || aliases.contains(&name)) {
+            let hint = meant(name).map(|m| format!(" (did you mean `{m}`?)")).unwrap_or_default();
+            bail!("{}: unknown column `{name}`{hint}; the columns are {}", path.display(), expected_columns());
+        }
+    }
+    let column = |name: &str| {
+        let (_, aliases) = COLUMNS.iter().find(|(c, _)| *c == name).expect("a listed column");
+        headers.iter().position(|h| h == name || aliases.contains(&h))
+    };
+    let columns = Columns {
+        file: column("file").with_context(|| {
+            format!("{} has no `file` column; the columns are {}", path.display(), expected_columns())
+        })?,
+        lat: column("lat"),
+        lon: column("lon"),
+        heading: column("heading_deg"),
+        captured_at: column("captured_at"),
+        external_id: column("external_id"),
+        h_coverage: column("h_coverage_deg"),
+        v_coverage: column("v_coverage_deg"),
+    };
+    if columns.lat.is_some() != columns.lon.is_some() {
         bail!("{} has only one of `lat` and `lon`", path.display());
     }
-    let (heading_col, date_col, id_col) =
-        (column("heading_deg"), either("captured_at", "capture_date"), either("external_id", "id"));
-    let h_coverage_col = either("h_coverage_deg", "horizontal_coverage_deg");
-    let v_coverage_col = either("v_coverage_deg", "vertical_coverage_deg");
-    let mut out = Vec::new();
-    for (line, record) in reader.records().enumerate() {
-        let record = record.with_context(|| format!("{} line {}", path.display(), line + 2))?;
+    let mut out = Scan::default();
+    let mut record = csv::StringRecord::new();
+    loop {
+        let line = reader.position().line();
+        let reject = |error: String| RejectedRow { manifest: path.to_path_buf(), line, error };
+        match reader.read_record(&mut record) {
+            Ok(false) => break,
+            Ok(true) => match columns.panorama(&record, dir) {
+                Ok(panorama) => out.panoramas.push(panorama),
+                Err(e) => out.rejected.push(reject(format!("{e:#}"))),
+            },
+            // A broken file cannot be read past; a malformed row (a field too many) can.
+            Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => {
+                return Err(e).with_context(|| format!("reading {}", path.display()));
+            }
+            Err(e) => out.rejected.push(reject(csv_row_error(&e))),
+        }
+    }
+    Ok(out)
+}
+
+/// A csv error without the position the rejection already gives.
+fn csv_row_error(err: &csv::Error) -> String {
+    match err.kind() {
+        csv::ErrorKind::UnequalLengths { expected_len, len, .. } => {
+            format!("{len} fields where the header has {expected_len}")
+        }
+        csv::ErrorKind::Utf8 { .. } => "not UTF-8 text".to_string(),
+        _ => err.to_string(),
+    }
+}
+
+/// Where each of the manifest's columns is.
+struct Columns {
+    file: usize,
+    lat: Option<usize>,
+    lon: Option<usize>,
+    heading: Option<usize>,
+    captured_at: Option<usize>,
+    external_id: Option<usize>,
+    h_coverage: Option<usize>,
+    v_coverage: Option<usize>,
+}
+
+impl Columns {
+    /// One row as a panorama, or why it is not one.
+    fn panorama(&self, record: &csv::StringRecord, dir: &Path) -> anyhow::Result<SourcePanorama> {
         let field = |col: Option<usize>| col.and_then(|c| record.get(c)).filter(|v| !v.is_empty());
         let number = |col: Option<usize>, what: &str| -> anyhow::Result<Option<f64>> {
             field(col)
-                .map(|v| {
-                    v.parse::<f64>().with_context(|| format!("{} line {}: bad {what} {v:?}", path.display(), line + 2))
+                .map(|v| match v.parse::<f64>() {
+                    Ok(n) if n.is_finite() => Ok(n),
+                    _ => bail!("bad {what} {v:?}: not a number"),
                 })
                 .transpose()
         };
-        let lat = number(lat_col, "lat")?;
-        let lon = number(lon_col, "lon")?;
-        let position = match (lat, lon) {
+        let file = field(Some(self.file)).context("empty file")?;
+        let position = match (number(self.lat, "lat")?, number(self.lon, "lon")?) {
             (Some(lat), Some(lon)) => Some(check_position(lat, lon)?),
             (None, None) => None,
-            _ => bail!("{} line {}: lat and lon must be given together", path.display(), line + 2),
+            _ => bail!("lat and lon must be given together"),
         };
-        let coverage = match (number(h_coverage_col, "h_coverage_deg")?, number(v_coverage_col, "v_coverage_deg")?) {
-            (Some(h), Some(v)) => {
-                Some(Coverage::new(h, v).with_context(|| format!("{} line {}", path.display(), line + 2))?)
-            }
+        let coverage = match (number(self.h_coverage, "h_coverage_deg")?, number(self.v_coverage, "v_coverage_deg")?) {
+            (Some(h), Some(v)) => Some(Coverage::new(h, v)?),
             (None, None) => None,
-            _ => {
-                bail!("{} line {}: h_coverage_deg and v_coverage_deg must be given together", path.display(), line + 2)
-            }
+            _ => bail!("h_coverage_deg and v_coverage_deg must be given together"),
         };
-        let file =
-            field(Some(file_col)).with_context(|| format!("{} line {}: empty file", path.display(), line + 2))?;
-        out.push(SourcePanorama {
+        Ok(SourcePanorama {
             path: dir.join(file),
             meta: PanoramaMeta {
-                external_id: field(id_col).map(str::to_owned),
+                external_id: field(self.external_id).map(str::to_owned),
                 position,
-                heading_deg: number(heading_col, "heading_deg")?.map(|h| h.rem_euclid(360.0)),
-                captured_at: field(date_col).map(str::to_owned),
+                heading_deg: number(self.heading, "heading_deg")?.map(|h| h.rem_euclid(360.0)),
+                captured_at: field(self.captured_at).map(crate::capture_time::normalize).transpose()?,
                 coverage,
             },
-        });
+        })
     }
-    Ok(out)
 }
 
 fn check_position(lat: f64, lon: f64) -> anyhow::Result<(f64, f64)> {
@@ -186,12 +323,28 @@ pub fn from_image_metadata(path: &Path) -> anyhow::Result<SourcePanorama> {
     let mut source = SourcePanorama { path: path.to_path_buf(), ..Default::default() };
     if let Ok(exif) = exif::Reader::new().read_from_container(&mut std::io::Cursor::new(&bytes)) {
         source.meta.position = exif_position(&exif);
-        source.meta.captured_at = exif
-            .get_field(exif::Tag::DateTimeOriginal, exif::In::PRIMARY)
-            .map(|f| f.display_value().to_string().trim_matches('"').to_owned());
+        source.meta.captured_at = exif_captured_at(&exif, path);
     }
     source.meta.heading_deg = xmp_number(&bytes, "GPano:PoseHeadingDegrees").map(|h| h.rem_euclid(360.0));
     Ok(source)
+}
+
+/// `DateTimeOriginal` (with `OffsetTimeOriginal` when present) in the stored form. A value that is
+/// no date is logged and left out: the panorama is still worth indexing.
+fn exif_captured_at(exif: &exif::Exif, path: &Path) -> Option<String> {
+    let ascii = |tag| match exif.get_field(tag, exif::In::PRIMARY).map(|f| &f.value) {
+        Some(exif::Value::Ascii(parts)) => parts.first().map(|p| String::from_utf8_lossy(p).into_owned()),
+        _ => None,
+    };
+    let date_time = ascii(exif::Tag::DateTimeOriginal)?;
+    let offset = ascii(exif::Tag::OffsetTimeOriginal);
+    match crate::capture_time::from_exif(&date_time, offset.as_deref()) {
+        Ok(stored) => Some(stored),
+        Err(e) => {
+            tracing::warn!(file = %path.display(), error = %format!("{e:#}"), "EXIF capture time left out");
+            None
+        }
+    }
 }
 
 fn exif_position(exif: &exif::Exif) -> Option<(f64, f64)> {
@@ -282,6 +435,57 @@ mod tests {
         assert!(read_manifest(&manifest).is_err(), "latitude out of range");
         fs::write(&manifest, "file,lat,lon\na.jpg,48,\n").unwrap();
         assert!(read_manifest(&manifest).is_err(), "half a position");
+    }
+
+    #[test]
+    fn an_unknown_column_is_an_error_that_lists_the_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let manifest = dir.path().join(MANIFEST);
+        // `latitude,longitude` used to be read as "no GPS" without a word.
+        fs::write(&manifest, "file,latitude,longitude\na.jpg,48.5,7.7\n").unwrap();
+        let err = read_manifest_rows(&manifest).unwrap_err().to_string();
+        assert!(err.contains("unknown column `latitude` (did you mean `lat`?)"), "{err}");
+        assert!(err.contains("file, lat, lon, heading_deg, captured_at (or capture_date)"), "{err}");
+        fs::write(&manifest, "path,lat,lon\na.jpg,48.5,7.7\n").unwrap();
+        assert!(read_manifest_rows(&manifest).unwrap_err().to_string().contains("did you mean `file`?"));
+        // A trailing comma (an empty header cell) is no column.
+        fs::write(&manifest, "file,lat,lon,\na.jpg,48.5,7.7,\n").unwrap();
+        assert_eq!(read_manifest_rows(&manifest).unwrap().panoramas.len(), 1);
+    }
+
+    #[test]
+    fn a_bad_row_is_skipped_with_its_file_and_line_and_the_rest_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let manifest = dir.path().join(MANIFEST);
+        fs::write(
+            &manifest,
+            "file,lat,lon,captured_at\n\
+             a.jpg,48.5,7.7,2021:07:29 11:16:42\n\
+             b.jpg,north,7.7,\n\
+             c.jpg,48.5,7.7,2021-07-29T11:16:42+0200\n\
+             d.jpg,48.5,7.7,last tuesday\n\
+             e.jpg,48.5\n\
+             f.jpg,95,7.7,\n\
+             g.jpg,,,2021-07-29\n",
+        )
+        .unwrap();
+        let scan = read_manifest_rows(&manifest).unwrap();
+        let files: Vec<_> = scan.panoramas.iter().map(|p| p.path.file_name().unwrap().to_str().unwrap()).collect();
+        assert_eq!(files, ["a.jpg", "c.jpg", "g.jpg"]);
+        let stored: Vec<_> = scan.panoramas.iter().map(|p| p.meta.captured_at.as_deref()).collect();
+        assert_eq!(stored, [Some("2021-07-29T11:16:42"), Some("2021-07-29T11:16:42+02:00"), Some("2021-07-29")]);
+        let lines: Vec<u64> = scan.rejected.iter().map(|r| r.line).collect();
+        assert_eq!(lines, [3, 5, 6, 7]);
+        let text: Vec<String> = scan.rejected.iter().map(ToString::to_string).collect();
+        let at = |line| format!("{} line {line}: ", manifest.display());
+        assert!(text[0].starts_with(&at(3)) && text[0].contains("bad lat \"north\""), "{}", text[0]);
+        assert!(text[1].starts_with(&at(5)) && text[1].contains("is not a date"), "{}", text[1]);
+        assert!(text[2].starts_with(&at(6)) && text[2].contains("2 fields where the header has 4"), "{}", text[2]);
+        assert!(text[3].starts_with(&at(7)) && text[3].contains("out of range"), "{}", text[3]);
+        // `scan` passes the rejections on; `discover` (every row needed) stops at the first.
+        let scanned = scan(&[dir.path().to_path_buf()], None).unwrap();
+        assert_eq!((scanned.panoramas.len(), scanned.rejected.len()), (3, 4));
+        assert!(discover(&[dir.path().to_path_buf()], None).unwrap_err().to_string().contains(&at(3)));
     }
 
     #[test]

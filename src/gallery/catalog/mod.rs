@@ -115,6 +115,11 @@ pub struct Catalog {
 }
 
 impl Catalog {
+    /// Closes every connection (checkpointing the WAL), waiting for them to finish.
+    pub(super) async fn close(&self) {
+        self.pool.close().await;
+    }
+
     /// Starts a write transaction (see [`WriteTx`]).
     pub(super) async fn begin_write(&self) -> anyhow::Result<WriteTx> {
         WriteTx::begin(&self.pool).await
