@@ -39,6 +39,8 @@ enum Command {
     Calibrate(commands::calibrate::CalibrateArgs),
     /// Serve the HTTP API and the web page over a gallery.
     Serve(commands::serve::ServeArgs),
+    /// Ask a running server's /healthz (exit 0 when healthy): the Docker image's HEALTHCHECK.
+    Health(commands::health::HealthArgs),
     /// Benchmarks that print figures.
     Bench {
         #[command(subcommand)]
@@ -65,6 +67,7 @@ fn main() -> ExitCode {
         Command::MakeQueries(args) => commands::make_queries::run(args),
         Command::Eval(args) => commands::eval::run(args),
         Command::Serve(args) => commands::serve::run(args),
+        Command::Health(args) => commands::health::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Bench { command } => commands::bench::run(command),
         Command::Demo(args) => commands::demo::run(args),

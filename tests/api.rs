@@ -189,6 +189,32 @@ fn admin_ingest_needs_the_token_then_indexes_and_deletes() {
 }
 
 #[test]
+fn an_upload_that_is_no_full_panorama_or_has_a_bad_date_is_told_what_to_do() {
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+    let post = |fields: &[(&str, &str)], image: &[u8]| {
+        let (ct, body) = multipart(fields, Some((image, "image/jpeg")));
+        let (status, _, reply) = server.request("POST", "/v1/admin/panoramas", Some(&ct), Some(ADMIN_TOKEN), &body);
+        (status, serde_json::from_slice::<Value>(&reply).unwrap())
+    };
+    let position = [("lat", "49.0069"), ("lon", "1.9192")];
+    // 3:1: a partial panorama, which an upload cannot declare; the answer speaks of the upload.
+    let strip = image::RgbImage::from_pixel(1536, 512, image::Rgb([90, 120, 150]));
+    let mut jpeg = Vec::new();
+    strip.write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+    let (status, answer) = post(&position, &jpeg);
+    assert_eq!((status, error_code(&answer)), (400, "invalid_panorama"), "{answer}");
+    let message = answer["error"]["message"].as_str().unwrap();
+    assert!(message.contains("uploaded image is 1536x512") && message.contains("2:1"), "{message}");
+    assert!(!message.contains("its manifest declares"), "{message}");
+    // captured_at must be a date (stored in one form); anything else is refused before decoding.
+    let pano5 = std::fs::read(&common::geovisio_panoramas()[4]).unwrap();
+    let (status, answer) = post(&[position[0], position[1], ("captured_at", "last tuesday")], &pano5);
+    assert_eq!((status, error_code(&answer)), (400, "invalid_field"), "{answer}");
+    assert!(answer["error"]["message"].as_str().unwrap().contains("RFC 3339"), "{answer}");
+}
+
+#[test]
 fn admin_routes_are_disabled_without_a_configured_token() {
     let (_dir, gallery) = base_gallery_copy();
     let server = Server::start(&gallery, &[], None);
@@ -383,6 +409,56 @@ fn a_file_under_another_name_than_image_is_named_in_the_error() {
     let (status, body) =
         post(&[("image", Some("b.jpg"), Some("image/jpeg"), photo), ("note", None, None, &b"\xff\xfe"[..])]);
     assert_eq!((status, error_code(&body)), (400, "invalid_field"), "{body}");
+}
+
+/// `jpeg` re-encoded as lossless WebP, stored turned by 90° with an EXIF orientation (6: rotate
+/// 90° clockwise to display) that puts it upright again, as Android cameras write them.
+fn sideways_webp(jpeg: &[u8]) -> Vec<u8> {
+    use image::ImageEncoder;
+    let upright = image::load_from_memory(jpeg).unwrap().to_rgb8();
+    let stored = image::imageops::rotate270(&upright);
+    // A little-endian TIFF with one IFD entry: Orientation (0x0112), SHORT, 1, value 6.
+    let mut exif = b"II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0\x06\0\0\0".to_vec();
+    exif.extend_from_slice(&[0; 4]);
+    let mut out = Vec::new();
+    let mut encoder = image::codecs::webp::WebPEncoder::new_lossless(&mut out);
+    encoder.set_exif_metadata(exif).unwrap();
+    encoder.write_image(stored.as_raw(), stored.width(), stored.height(), image::ExtendedColorType::Rgb8).unwrap();
+    out
+}
+
+#[test]
+fn phone_formats_webp_is_localized_upright_and_heic_is_refused_with_what_to_do() {
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &[], None);
+    let ids = ids_by_file(&server);
+    let panoramas = common::geovisio_panoramas();
+    let jpeg = rendered_view(&panoramas[1], 200.0);
+    let (_, as_jpeg) = localize(&server, &jpeg, &[("top_n", "1")]);
+    let webp = sideways_webp(&jpeg);
+    assert!(webp.starts_with(b"RIFF") && &webp[8..12] == b"WEBP");
+    let post = |content_type: &str, body: &[u8], path: &str| {
+        let (status, _, body) = server.request("POST", path, Some(content_type), None, body);
+        (status, serde_json::from_slice::<Value>(&body).unwrap())
+    };
+    // Multipart and a raw image/webp body alike; upright (from the EXIF orientation), it finds
+    // the panorama and the yaw the JPEG finds.
+    let (ct, form) = multipart_parts(&[("image", Some("PXL_0001.webp"), Some("image/webp"), &webp)]);
+    for (status, answer) in [post(&ct, &form, "/v1/localize"), post("image/webp", &webp, "/v1/localize?top_n=1")] {
+        assert_eq!(status, 200, "{answer}");
+        let (top, jpeg_top) = (&answer["results"][0], &as_jpeg["results"][0]);
+        assert_eq!(top["panorama_id"].as_i64(), Some(ids[1]), "{answer}");
+        let err = (top["yaw_deg"].as_f64().unwrap() - jpeg_top["yaw_deg"].as_f64().unwrap()).rem_euclid(360.0);
+        assert!(err.min(360.0 - err) < 5.0, "webp {top} vs jpeg {jpeg_top}");
+    }
+    // HEIC: recognised by its ftyp brand or its declared type, refused with what to do.
+    let heic = b"\0\0\0\x18ftypheic\0\0\0\0mif1heic\0\0\0\0meta";
+    let (ct, form) = multipart_parts(&[("image", Some("IMG_0001.HEIC"), Some("image/heic"), &heic[..])]);
+    for (status, answer) in [post(&ct, &form, "/v1/localize"), post("image/heic", &heic[..], "/v1/localize")] {
+        assert_eq!((status, error_code(&answer)), (415, "unsupported_media_type"), "{answer}");
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(message.contains("HEIC") && message.contains("JPEG") && message.contains("heif-convert"), "{message}");
+    }
 }
 
 #[test]

@@ -1,8 +1,10 @@
 //! The web page in a real browser: `panoloc serve` over a gallery of the geovisio panoramas,
 //! headless Chromium driven through chromedriver (W3C WebDriver over HTTP).
 //!
-//! Needs Debian's `chromium` and `chromium-driver` (or `PANOLOC_CHROMEDRIVER` / `PANOLOC_CHROMIUM`).
-//! Without chromedriver the test skips with a message, unless `PANOLOC_REQUIRE_BROWSER=1`.
+//! Needs Debian's `chromium` and `chromium-driver` (or `PANOLOC_CHROMEDRIVER` / `PANOLOC_CHROMIUM`),
+//! so it is `#[ignore]`d: a plain `cargo test` lists it as ignored rather than reporting a pass for
+//! a test that did not run. Run it with `cargo test --test browser -- --ignored` (`.ci/run` does).
+//! Asked for without a browser, it fails with the install command.
 
 mod common;
 #[path = "common/webdriver.rs"]
@@ -30,13 +32,9 @@ fn external_id(i: usize) -> String {
     format!("geovisio-{i}")
 }
 
-/// `PANOLOC_REQUIRE_BROWSER=1`: fail rather than skip when the browser test cannot run.
-fn browser_required() -> bool {
-    std::env::var("PANOLOC_REQUIRE_BROWSER").is_ok_and(|v| !v.is_empty() && v != "0")
-}
-
-/// chromedriver and (if found) the Chromium binary, or None when the test cannot run here.
-fn browser_programs() -> Option<(PathBuf, Option<PathBuf>)> {
+/// chromedriver and the Chromium binary; panics with the install command when either is missing
+/// (the test only runs when asked for, so a missing browser is a failure, never a silent pass).
+fn browser_programs() -> (PathBuf, Option<PathBuf>) {
     let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
     let driver = match env("PANOLOC_CHROMEDRIVER") {
         Some(p) => Some(PathBuf::from(p)).filter(|p| p.is_file()),
@@ -47,20 +45,13 @@ fn browser_programs() -> Option<(PathBuf, Option<PathBuf>)> {
         None => find_program(&["/usr/bin/chromium", "chromium", "chromium-browser", "google-chrome"]),
     };
     match (driver, &chromium) {
-        (Some(driver), Some(_)) => Some((driver, chromium)),
+        (Some(driver), Some(_)) => (driver, chromium),
         (driver, _) => {
             let missing = if driver.is_none() { "chromedriver" } else { "chromium" };
-            let msg = format!(
-                "{missing} not found: install Debian's `chromium chromium-driver` \
-                 (or set PANOLOC_CHROMEDRIVER / PANOLOC_CHROMIUM)"
+            panic!(
+                "{missing} not found: install it with `sudo apt-get install chromium chromium-driver` \
+                 (or set PANOLOC_CHROMEDRIVER / PANOLOC_CHROMIUM), or leave out `--ignored`"
             );
-            if browser_required() {
-                panic!("PANOLOC_REQUIRE_BROWSER is set but {msg}");
-            }
-            eprintln!(
-                "\n!!!!!!!! SKIPPING the browser test: {msg}. Set PANOLOC_REQUIRE_BROWSER=1 to fail instead. !!!!!!!!\n"
-            );
-            None
         }
     }
 }
@@ -180,8 +171,9 @@ impl Server {
 }
 
 #[test]
+#[ignore = "needs chromium and chromium-driver (apt-get install chromium chromium-driver); run with `cargo test --test browser -- --ignored`"]
 fn the_page_localizes_an_uploaded_photo() {
-    let Some((driver_bin, chromium)) = browser_programs() else { return };
+    let (driver_bin, chromium) = browser_programs();
     let dir = tempfile::tempdir().unwrap();
     let (gallery, prior) = build_gallery(dir.path());
     let photo = dir.path().join("query.jpg");

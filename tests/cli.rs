@@ -158,4 +158,101 @@ fn demo_says_what_its_photos_are_and_what_to_try_next() {
         "{stdout}"
     );
     assert!(stdout.contains("gallery: g ("), "{stdout}");
+    // And it shows it: its sample photo is found with a high confidence, a photo of another place
+    // (e1.jpg) with a low one.
+    let confidences: Vec<f64> = stdout
+        .lines()
+        .filter_map(|line| line.split("  confidence ").nth(1))
+        .map(|rest| rest.split_whitespace().next().unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(confidences.len(), 2, "{stdout}");
+    assert!(confidences[0] > 0.5 && confidences[1] < 0.5, "{confidences:?}\n{stdout}");
+}
+
+#[test]
+fn an_index_run_where_every_input_failed_lists_each_once_and_leaves_no_gallery() {
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = dir.path().join("in");
+    std::fs::create_dir(&inputs).unwrap();
+    std::fs::write(inputs.join("notes.jpg"), b"not an image").unwrap();
+    std::fs::write(inputs.join("manifest.csv"), "file,lat,lon\nnotes.jpg,48.5,7.7\nother.jpg,north,7.7\n").unwrap();
+    let gallery = dir.path().join("g");
+    let out = panoloc().arg("index").arg("--gallery").arg(&gallery).arg(&inputs).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    // The bad row is named by file and line, the bad image by its file; each once.
+    assert_eq!(stderr.matches("manifest.csv line 3: bad lat \"north\"").count(), 1, "{stderr}");
+    assert_eq!(stderr.matches("notes.jpg").count(), 1, "{stderr}");
+    assert!(stderr.contains("no gallery was created"), "{stderr}");
+    assert!(!gallery.exists(), "an empty gallery was left at {}", gallery.display());
+}
+
+#[test]
+fn serve_without_a_gallery_says_how_to_get_one_before_listening() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = panoloc()
+        .args(["serve", "--addr", "127.0.0.1:0", "--gallery"])
+        .arg(dir.path().join("missing"))
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(!out.status.success());
+    assert!(!stdout.contains("listening"), "{stdout}");
+    assert!(stderr.contains("panoloc index --gallery") && stderr.contains("docker run -v"), "{stderr}");
+}
+
+#[test]
+fn health_reports_an_unreachable_server() {
+    // Nothing listens on port 9 of loopback (discard, never served here).
+    let out = panoloc().args(["health", "--timeout-s", "2"]).env("PANOLOC_ADDR", "0.0.0.0:9").output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("GET http://127.0.0.1:9/healthz"), "{stderr}");
+}
+
+/// The items of a `--help` page (arguments, options, subcommands) that have no text of their own:
+/// none at all, or only clap's `[default: ..]` / `[env: ..]`. Subcommands are returned to visit.
+fn undocumented_items(help: &str) -> (Vec<String>, Vec<String>) {
+    let (mut bare, mut commands) = (Vec::new(), Vec::new());
+    let lines: Vec<&str> = help.lines().collect();
+    let mut section = "";
+    for (i, line) in lines.iter().enumerate() {
+        if !line.starts_with(' ') {
+            section = line.trim_end_matches(':');
+            continue;
+        }
+        // Items sit two spaces in (`  -x, --flag <V>`, `      --flag`, `  name`); wrapped text deeper.
+        let item = line.trim_start();
+        let is_item =
+            item.starts_with('-') || item.starts_with('<') || (section == "Commands" && line.len() - item.len() == 2);
+        if !is_item || !matches!(section, "Arguments" | "Options" | "Commands") {
+            continue;
+        }
+        let (name, text) = item.split_once("  ").map_or((item, ""), |(n, t)| (n, t.trim()));
+        // clap puts the text on the next line when the name is long.
+        let text = if text.is_empty() { lines.get(i + 1).map_or("", |l| l.trim()) } else { text };
+        if text.is_empty() || text.starts_with('[') || text.starts_with('-') {
+            bare.push(format!("{section}: {name}"));
+        }
+        if section == "Commands" && name != "help" {
+            commands.push(name.to_string());
+        }
+    }
+    (bare, commands)
+}
+
+#[test]
+fn every_help_line_has_text() {
+    let mut queue: Vec<Vec<String>> = vec![vec![]];
+    let (mut pages, mut bare) = (0, Vec::new());
+    while let Some(path) = queue.pop() {
+        let out = panoloc().args(&path).arg("--help").output().unwrap();
+        assert!(out.status.success(), "panoloc {} --help", path.join(" "));
+        let (missing, commands) = undocumented_items(&String::from_utf8_lossy(&out.stdout));
+        bare.extend(missing.into_iter().map(|m| format!("panoloc {}: {m}", path.join(" "))));
+        queue.extend(commands.into_iter().map(|c| [path.clone(), vec![c]].concat()));
+        pages += 1;
+    }
+    assert!(pages > 15, "only {pages} help pages");
+    assert!(bare.is_empty(), "items without help text:\n{}", bare.join("\n"));
 }

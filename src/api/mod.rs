@@ -331,6 +331,10 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
 /// Serves until SIGTERM or Ctrl-C, then drains in-flight requests and stops the ingest worker
 /// after its current job (queued jobs resume at the next start).
 pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
+    // Before "listening": a missing or unreadable gallery is an error that says what to do, not
+    // a load failure after the port opened.
+    let access = if config.read_only { Access::ReadOnly } else { Access::Write };
+    Gallery::preflight(&config.gallery_dir, access).context("loading the gallery")?;
     let listener =
         tokio::net::TcpListener::bind(config.addr).await.with_context(|| format!("binding {}", config.addr))?;
     let local = listener.local_addr()?;

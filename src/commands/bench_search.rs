@@ -21,15 +21,19 @@ pub struct SearchBenchArgs {
     /// Gallery sizes in windows.
     #[arg(long, value_delimiter = ',', default_values_t = [10_000usize, 100_000])]
     windows: Vec<usize>,
+    /// Descriptor dimension of the synthetic vectors.
     #[arg(long, default_value_t = 1280)]
     dim: usize,
+    /// Queries timed per gallery.
     #[arg(long, default_value_t = 200)]
     queries: usize,
+    /// HNSW search breadth.
     #[arg(long, default_value_t = SearchParams::default().ef)]
     ef: usize,
     /// Where to build the galleries (each is removed afterwards); default a temporary directory.
     #[arg(long)]
     dir: Option<PathBuf>,
+    /// Store the descriptors as f16 instead of f32.
     #[arg(long)]
     f16: bool,
     /// Seal into segments of this many windows; default one segment per gallery.

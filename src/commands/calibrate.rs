@@ -26,6 +26,7 @@ pub struct CalibrateArgs {
     /// Results per query, as the API returns by default.
     #[arg(long, default_value_t = 5)]
     top_n: usize,
+    /// Metres within which another panorama counts as the same place.
     #[arg(long, default_value_t = DEFAULT_POSITIVE_DIST_M)]
     positive_dist: f64,
     /// Store the fit in the gallery.

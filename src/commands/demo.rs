@@ -79,6 +79,12 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let gallery = args.gallery.display();
     println!("gallery: {gallery} ({} panoramas)", PANORAMAS.len());
     let first = args.queries.join(format!("pano1_yaw{:03}.jpg", SAMPLE_YAWS[0]));
+    // Shown, not claimed: a sample photo finds its panorama with a high confidence, and a photo of
+    // another place finds nothing confidently.
+    println!("localizing a sample photo and a photo of another place:");
+    let mut localize_argv = vec!["--gallery".to_string(), gallery.to_string(), "--top-n".into(), "1".into()];
+    localize_argv.extend([first.display().to_string(), data.join("e1.jpg").display().to_string()]);
+    super::localize::run(flags(&localize_argv)?)?;
     println!("try next:");
     if args.no_serve {
         println!("  panoloc serve --gallery {gallery} --addr {}", args.addr);

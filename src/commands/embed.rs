@@ -16,6 +16,7 @@ pub struct EmbedArgs {
     images: Vec<PathBuf>,
     #[command(flatten)]
     encoder: EncoderArgs,
+    /// json: one object per line on stdout; npy: an [N, dim] float32 matrix in --out.
     #[arg(long, value_enum, default_value_t = Format::Json)]
     format: Format,
     /// Where `--format npy` writes the [N, dim] float32 matrix.

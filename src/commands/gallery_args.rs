@@ -38,6 +38,7 @@ pub enum StoredDtype {
 /// How a new gallery cuts and stores its windows (ignored, but checked, for an existing one).
 #[derive(Args, Clone)]
 pub struct WindowArgs {
+    /// How windows are cut: gnomonic views, the horizon band, the paper's strip, or one resized image.
     #[arg(long = "windows", value_enum, default_value_t = Kind::Gnomonic)]
     pub kind: Kind,
     /// Windows per panorama (stride 360°/N).

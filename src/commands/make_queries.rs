@@ -13,8 +13,10 @@ pub struct MakeQueriesArgs {
     /// Panorama inputs, as for `panoloc index` (a folder, a manifest CSV, files).
     #[arg(long = "panoramas", required = true, num_args = 1..)]
     panoramas: Vec<PathBuf>,
+    /// Folder for the photos and queries.csv.
     #[arg(long)]
     out: PathBuf,
+    /// Seed of every draw: the same seed gives the same files.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Queries per panorama (per eligible panorama for `neighbour`).

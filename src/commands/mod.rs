@@ -9,6 +9,7 @@ pub mod env_bool;
 pub mod eval;
 pub mod gallery;
 pub mod gallery_args;
+pub mod health;
 pub mod index;
 pub mod localize;
 pub mod make_queries;

@@ -59,8 +59,10 @@ pub struct FitArgs {
     /// Patch features drawn from each window (a 224-px window has 256).
     #[arg(long, default_value_t = 64)]
     per_window: usize,
+    /// k-means iterations.
     #[arg(long, default_value_t = 50)]
     iterations: usize,
+    /// Seed of the sampling and of k-means.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Where the vocabulary is written (it is also installed into $PANOLOC_HOME/tables).

@@ -28,9 +28,16 @@ impl Gallery {
         let lock_file = match access {
             Access::Write => {
                 for sub in [SEGMENTS, IMAGES] {
-                    fs::create_dir_all(dir.join(sub)).with_context(|| format!("creating {}", dir.display()))?;
+                    let path = dir.join(sub);
+                    fs::create_dir_all(&path).map_err(|e| super::preflight::denied(&path, "creating", e))?;
                 }
-                let file = File::options().create(true).truncate(false).write(true).open(dir.join(LOCK))?;
+                let lock = dir.join(LOCK);
+                let file = File::options()
+                    .create(true)
+                    .truncate(false)
+                    .write(true)
+                    .open(&lock)
+                    .map_err(|e| super::preflight::denied(&lock, "writing", e))?;
                 if file.try_lock().is_err() {
                     bail!("gallery {} is open for writing by another process", dir.display());
                 }
