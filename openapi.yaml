@@ -90,9 +90,10 @@ paths:
     post:
       summary: Localize a photo.
       description: >
-        Send `multipart/form-data` with an `image` part (JPEG or PNG) and optional text fields, or a raw
-        `image/jpeg` or `image/png` body with the same fields in the query string. The image's EXIF
-        orientation is applied. A GPS prior (`lat`, `lon` and `radius_m`, all three) restricts the search to
+        Send `multipart/form-data` with an `image` part (JPEG, PNG or WebP) and optional text fields, or a
+        raw `image/jpeg`, `image/png` or `image/webp` body with the same fields in the query string. The
+        image's EXIF orientation is applied, and `photo` reports it with the focal length. HEIC/HEIF
+        (declared or recognised by its bytes) is answered 415 with how to convert it. A GPS prior (`lat`, `lon` and `radius_m`, all three) restricts the search to
         panoramas within the radius and scores all of them exactly.
       operationId: localize
       parameters:
@@ -108,7 +109,7 @@ paths:
               type: object
               required: [image]
               properties:
-                image: {type: string, contentMediaType: image/jpeg, description: The photo (JPEG or PNG).}
+                image: {type: string, contentMediaType: image/jpeg, description: "The photo (JPEG, PNG or WebP; a file part under another name is answered 400 missing_image)."}
                 top_n: {type: integer, minimum: 1, maximum: 50, default: 5}
                 lat: {type: number, minimum: -90, maximum: 90}
                 lon: {type: number, minimum: -180, maximum: 180}
@@ -117,6 +118,8 @@ paths:
             schema: {type: string, contentMediaType: image/jpeg}
           image/png:
             schema: {type: string, contentMediaType: image/png}
+          image/webp:
+            schema: {type: string, contentMediaType: image/webp}
       responses:
         "200":
           description: The best panoramas, best first.
@@ -147,6 +150,7 @@ paths:
                     confidence: null
                     yaw_deg: 350.0
                     window: {index: 15, yaw_deg: 352.5, fov_deg: 60.0, heading_deg: null, bbox: {x: 1900, y: 341, width: 422, height: 342}}
+                photo: {width: 4000, height: 3000, orientation: 1, focal_length_mm: 5.4, focal_length_35mm: 26.0, horizontal_fov_deg: 69.4}
                 timing_ms: {decode: 3.1, encode: 9.8, search: 1.2, rerank: 0.0, total: 14.1}
                 encoder: mobilenetv2/mean/224x224+crop/bilinear
         "400": {$ref: "#/components/responses/BadRequest"}
@@ -194,7 +198,7 @@ paths:
     get:
       summary: The stored panorama image, downscaled, or one window's rendered view.
       description: >
-        Without parameters, the image exactly as ingested (JPEG or PNG). `max_width` gives a JPEG no wider
+        Without parameters, the image exactly as ingested (JPEG, PNG or WebP). `max_width` gives a JPEG no wider
         than that. `window` gives window K's view as the encoder saw it (a JPEG).
       operationId: getPanoramaImage
       parameters:
@@ -209,6 +213,8 @@ paths:
               schema: {type: string, contentMediaType: image/jpeg}
             image/png:
               schema: {type: string, contentMediaType: image/png}
+            image/webp:
+              schema: {type: string, contentMediaType: image/webp}
         "400": {$ref: "#/components/responses/BadRequest"}
         "404": {$ref: "#/components/responses/NotFound"}
         "500": {$ref: "#/components/responses/Internal"}
@@ -233,11 +239,11 @@ paths:
               type: object
               required: [image, lat, lon]
               properties:
-                image: {type: string, contentMediaType: image/jpeg, description: Equirectangular panorama (JPEG or PNG).}
+                image: {type: string, contentMediaType: image/jpeg, description: "A full 360° x 180° equirectangular panorama, 2:1 (JPEG, PNG or WebP). A partial one is indexed with `panoloc index` and a manifest that declares its coverage."}
                 lat: {type: number, minimum: -90, maximum: 90}
                 lon: {type: number, minimum: -180, maximum: 180}
                 heading_deg: {type: number, description: Compass bearing of the centre column (yaw 180°).}
-                captured_at: {type: string}
+                captured_at: {type: string, description: "RFC 3339 (2021-07-29T11:16:42Z), EXIF (2021:07:29 11:16:42) or a date (2021-07-29); stored as ISO 8601 (YYYY-MM-DD[THH:MM:SS[.fff][Z|±HH:MM]]), anything else is 400 invalid_field."}
                 external_id: {type: string}
       responses:
         "200":
@@ -362,11 +368,11 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: image_too_large, message: "image is 30000x30000, more than the limit of 50000000 pixels"}}
     UnsupportedMediaType:
-      description: Neither multipart/form-data nor image/jpeg nor image/png.
+      description: Neither multipart/form-data nor image/jpeg, image/png or image/webp; or a HEIC/HEIF image, which this build cannot decode.
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
-          example: {error: {code: unsupported_media_type, message: "content type text/plain is not accepted; use multipart/form-data, image/jpeg or image/png"}}
+          example: {error: {code: unsupported_media_type, message: "content type text/plain is not accepted; use multipart/form-data, image/jpeg, image/png or image/webp"}}
     Internal:
       description: A fault of the server; details are in its log.
       content:
@@ -478,12 +484,25 @@ components:
         total: {type: number, minimum: 0}
     LocalizeResponse:
       type: object
-      required: [results, timing_ms, encoder]
+      required: [results, photo, timing_ms, encoder]
       additionalProperties: false
       properties:
         results: {type: array, items: {$ref: "#/components/schemas/LocalizeResult"}}
+        photo: {$ref: "#/components/schemas/Photo"}
         timing_ms: {$ref: "#/components/schemas/Timing"}
         encoder: {type: string}
+    Photo:
+      type: object
+      description: The query photo as decoded (upright) and what its EXIF says of its lens; null where the EXIF is silent.
+      required: [width, height, orientation, focal_length_mm, focal_length_35mm, horizontal_fov_deg]
+      additionalProperties: false
+      properties:
+        width: {type: integer, minimum: 1, description: After the EXIF orientation.}
+        height: {type: integer, minimum: 1}
+        orientation: {type: [integer, "null"], minimum: 1, maximum: 8, description: EXIF orientation (1 upright); applied before encoding.}
+        focal_length_mm: {type: [number, "null"], exclusiveMinimum: 0}
+        focal_length_35mm: {type: [number, "null"], exclusiveMinimum: 0, description: EXIF FocalLengthIn35mmFilm.}
+        horizontal_fov_deg: {type: [number, "null"], exclusiveMinimum: 0, maximum: 180, description: "Degrees across the upright photo's width, from the 35 mm equivalent focal length: compare with the window's fov_deg."}
     Panorama:
       type: object
       required: [id, external_id, lat, lon, heading_deg, captured_at, width, height, window_count, image_url, created_at]

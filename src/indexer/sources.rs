@@ -469,14 +469,14 @@ mod tests {
              g.jpg,,,2021-07-29\n",
         )
         .unwrap();
-        let scan = read_manifest_rows(&manifest).unwrap();
-        let files: Vec<_> = scan.panoramas.iter().map(|p| p.path.file_name().unwrap().to_str().unwrap()).collect();
+        let rows = read_manifest_rows(&manifest).unwrap();
+        let files: Vec<_> = rows.panoramas.iter().map(|p| p.path.file_name().unwrap().to_str().unwrap()).collect();
         assert_eq!(files, ["a.jpg", "c.jpg", "g.jpg"]);
-        let stored: Vec<_> = scan.panoramas.iter().map(|p| p.meta.captured_at.as_deref()).collect();
+        let stored: Vec<_> = rows.panoramas.iter().map(|p| p.meta.captured_at.as_deref()).collect();
         assert_eq!(stored, [Some("2021-07-29T11:16:42"), Some("2021-07-29T11:16:42+02:00"), Some("2021-07-29")]);
-        let lines: Vec<u64> = scan.rejected.iter().map(|r| r.line).collect();
+        let lines: Vec<u64> = rows.rejected.iter().map(|r| r.line).collect();
         assert_eq!(lines, [3, 5, 6, 7]);
-        let text: Vec<String> = scan.rejected.iter().map(ToString::to_string).collect();
+        let text: Vec<String> = rows.rejected.iter().map(ToString::to_string).collect();
         let at = |line| format!("{} line {line}: ", manifest.display());
         assert!(text[0].starts_with(&at(3)) && text[0].contains("bad lat \"north\""), "{}", text[0]);
         assert!(text[1].starts_with(&at(5)) && text[1].contains("is not a date"), "{}", text[1]);
