@@ -2,15 +2,18 @@
 //!
 //! Cameras write EXIF's `YYYY:MM:DD HH:MM:SS` (local time, the offset in a tag of its own), map
 //! providers RFC 3339 (`2021-07-29T11:16:42Z`), spreadsheets `2021-07-29 11:16:42` or a bare
-//! date. Stored as they came, the catalog held all of them and neither sorting nor comparing
-//! worked. [`normalize`] checks the value and spells it as ISO 8601's extended form: `YYYY-MM-DD`,
-//! or `YYYY-MM-DDTHH:MM:SS[.fff]` followed by `Z` or `±HH:MM` when the offset is known. Nothing
-//! is invented: a time without an offset stays local, a date stays a date.
+//! date (or only a month or a year: the benchmark's `gallery.csv` has `2019-05`). Stored as they
+//! came, the catalog held all of them and neither sorting nor comparing worked. [`normalize`]
+//! checks the value and spells it as ISO 8601's extended form at the precision it was given:
+//! `YYYY`, `YYYY-MM`, `YYYY-MM-DD`, or `YYYY-MM-DDTHH:MM:SS[.fff]` followed by `Z` or `±HH:MM`
+//! when the offset is known. Nothing is invented: a time without an offset stays local, a date
+//! stays a date.
 
 use anyhow::{Context, bail};
 
-/// Checks `text` and returns it in the stored form (see the module docs). Accepts `YYYY-MM-DD`,
-/// EXIF's `YYYY:MM:DD HH:MM:SS`, and `YYYY-MM-DD[T ]HH:MM:SS[.fff][Z|±HH:MM|±HHMM]`.
+/// Checks `text` and returns it in the stored form (see the module docs). Accepts `YYYY`,
+/// `YYYY-MM`, `YYYY-MM-DD`, EXIF's `YYYY:MM:DD HH:MM:SS`, and
+/// `YYYY-MM-DD[T ]HH:MM:SS[.fff][Z|±HH:MM|±HHMM]`.
 pub fn normalize(text: &str) -> anyhow::Result<String> {
     parse(text.trim()).with_context(|| {
         format!(
@@ -30,8 +33,21 @@ pub fn from_exif(date_time: &str, offset: Option<&str>) -> anyhow::Result<String
 
 fn parse(text: &str) -> anyhow::Result<String> {
     // ASCII only, so every slice below falls on a character boundary.
-    if !text.is_ascii() || text.len() < 10 {
+    if !text.is_ascii() {
         bail!("not an ASCII date");
+    }
+    // Reduced precision: a year, or a year and a month.
+    match text.len() {
+        4 => return Ok(format!("{:04}", digits(text)?)),
+        7 if text.as_bytes()[4] == b'-' => {
+            let (year, month) = (digits(&text[0..4])?, digits(&text[5..7])?);
+            if !(1..=12).contains(&month) {
+                bail!("no such month");
+            }
+            return Ok(format!("{year:04}-{month:02}"));
+        }
+        0..10 => bail!("too short for a date"),
+        _ => {}
     }
     let bytes = text.as_bytes();
     // The date: `-` separators, or EXIF's `:` (then a time must follow).
@@ -131,6 +147,9 @@ mod tests {
             ("2021-07-29T11:16:42.250+0200", "2021-07-29T11:16:42.250+02:00"),
             (" 2021-07-29T11:16:42-05:00 ", "2021-07-29T11:16:42-05:00"),
             ("2024-02-29", "2024-02-29"),
+            ("2019-05", "2019-05"),
+            ("2019", "2019"),
+            ("2021-07-29T11:16:42.123456", "2021-07-29T11:16:42.123456"),
         ] {
             assert_eq!(normalize(input).unwrap(), stored, "{input:?}");
         }
@@ -140,9 +159,17 @@ mod tests {
 
     #[test]
     fn what_is_not_a_date_is_refused_with_the_forms_it_could_take() {
-        for input in
-            ["yesterday", "2023-02-29", "2021-13-01", "2021:07:29", "2021-07-29T25:00:00", "29/07/2021", "2021-07-29Tx"]
-        {
+        for input in [
+            "yesterday",
+            "2023-02-29",
+            "2021-13-01",
+            "2021:07:29",
+            "2021-07-29T25:00:00",
+            "29/07/2021",
+            "2021-07-29Tx",
+            "2019-13",
+            "19",
+        ] {
             let err = normalize(input).unwrap_err().to_string();
             assert!(err.contains("RFC 3339") && err.contains(input), "{input:?}: {err}");
         }

@@ -122,6 +122,11 @@ const COLUMNS: [(&str, &[&str]); 8] = [
     ("v_coverage_deg", &["vertical_coverage_deg"]),
 ];
 
+/// Columns that describe a panorama for people and are read past: those of the benchmark's
+/// `gallery.csv` (which `index` reads directly, through the `id` and `capture_date` aliases), and
+/// notes. Anything else unknown is an error.
+const IGNORED_COLUMNS: [&str; 6] = ["scene", "source_repo", "source_path", "license", "notes", "comment"];
+
 /// The column meant by a common name that is not one of ours, for the error's hint.
 fn meant(column: &str) -> Option<&'static str> {
     match column.to_ascii_lowercase().as_str() {
@@ -164,10 +169,15 @@ pub fn read_manifest_rows(path: &Path) -> anyhow::Result<Scan> {
         .from_path(path)
         .with_context(|| format!("opening {}", path.display()))?;
     let headers = reader.headers().with_context(|| format!("reading the header of {}", path.display()))?.clone();
-    for name in headers.iter().filter(|h| !h.is_empty()) {
+    for name in headers.iter().filter(|h| !h.is_empty() && !IGNORED_COLUMNS.contains(h)) {
         if !COLUMNS.iter().any(|(column, aliases)| *column == name || aliases.contains(&name)) {
             let hint = meant(name).map(|m| format!(" (did you mean `{m}`?)")).unwrap_or_default();
-            bail!("{}: unknown column `{name}`{hint}; the columns are {}", path.display(), expected_columns());
+            bail!(
+                "{}: unknown column `{name}`{hint}; the columns are {} (and, read past, {})",
+                path.display(),
+                expected_columns(),
+                IGNORED_COLUMNS.join(", ")
+            );
         }
     }
     let column = |name: &str| {
@@ -448,9 +458,19 @@ mod tests {
         assert!(err.contains("file, lat, lon, heading_deg, captured_at (or capture_date)"), "{err}");
         fs::write(&manifest, "path,lat,lon\na.jpg,48.5,7.7\n").unwrap();
         assert!(read_manifest_rows(&manifest).unwrap_err().to_string().contains("did you mean `file`?"));
-        // A trailing comma (an empty header cell) is no column.
+        // A trailing comma (an empty header cell) is no column; the benchmark's gallery.csv reads.
         fs::write(&manifest, "file,lat,lon,\na.jpg,48.5,7.7,\n").unwrap();
         assert_eq!(read_manifest_rows(&manifest).unwrap().panoramas.len(), 1);
+        fs::write(
+            &manifest,
+            "id,file,lat,lon,heading_deg,capture_date,scene,source_repo,source_path,license\n\
+             pano_0001,images/pano_0001.jpg,,,,2019-05,street,r,p,CC-BY\n",
+        )
+        .unwrap();
+        let rows = read_manifest_rows(&manifest).unwrap();
+        assert!(rows.rejected.is_empty(), "{:?}", rows.rejected);
+        assert_eq!(rows.panoramas[0].meta.captured_at.as_deref(), Some("2019-05"));
+        assert_eq!(rows.panoramas[0].meta.external_id.as_deref(), Some("pano_0001"));
     }
 
     #[test]
