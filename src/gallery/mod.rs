@@ -136,9 +136,9 @@ impl Gallery {
 
     /// Closes a gallery that was created by this run and received nothing (every input failed),
     /// and removes what creating it wrote: the catalog, `segments/`, `images/`, `local/`, `LOCK`,
-    /// and `dir` itself when that leaves it empty. Otherwise the next run would find an empty
-    /// gallery whose settings (encoder, windows) nobody chose, and refuse other ones. Refuses a
-    /// gallery that holds a panorama or a job.
+    /// and `dir` itself when that leaves it empty and it can go (a volume's mount point stays).
+    /// Otherwise the next run would find an empty gallery whose settings (encoder, windows) nobody
+    /// chose, and refuse other ones. Refuses a gallery that holds a panorama or a job.
     pub async fn discard_empty(self) -> anyhow::Result<()> {
         self.ensure_writable()?;
         let stats = self.stats().await?;
@@ -155,8 +155,12 @@ impl Gallery {
         {
             remove_quietly(&dir.join(name));
         }
-        if fs::read_dir(&dir).is_ok_and(|mut entries| entries.next().is_none()) {
-            fs::remove_dir(&dir).with_context(|| format!("removing {}", dir.display()))?;
+        // Best effort: a mount point (a Docker volume) cannot be removed, and an empty directory
+        // left behind is no gallery.
+        if fs::read_dir(&dir).is_ok_and(|mut entries| entries.next().is_none())
+            && let Err(err) = fs::remove_dir(&dir)
+        {
+            tracing::debug!(dir = %dir.display(), error = %err, "empty gallery directory kept");
         }
         Ok(())
     }
