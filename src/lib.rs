@@ -15,6 +15,7 @@ pub mod geo;
 pub mod home;
 pub mod imageops;
 pub mod indexer;
+pub mod lens;
 pub mod localize;
 pub mod rerank;
 pub mod rng;

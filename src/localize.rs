@@ -3,15 +3,16 @@
 //! This is the one place that turns search hits into the answer both `panoloc localize --json`
 //! and `POST /v1/localize` return, so the two cannot drift apart.
 
+use std::collections::HashSet;
 use std::time::Instant;
 
 use image::RgbImage;
 use serde::Serialize;
 
 use crate::encoder::Encoder;
-use crate::gallery::{PanoramaRecord, StoreView};
+use crate::gallery::{PanoramaRecord, Store, StoreView};
 use crate::rerank::{self, Reranked, Reranker};
-use crate::search::confidence::Calibration;
+use crate::search::confidence::{self, Calibration};
 use crate::search::{self, SearchParams};
 use crate::windows::PixelBox;
 
@@ -80,12 +81,53 @@ pub fn localize(
     calibration: Option<&Calibration>,
     decode_ms: f64,
 ) -> anyhow::Result<LocalizeResponse> {
+    let ranked = rank(encoder, snapshot, photo, params, reranker, &HashSet::new())?;
+    let timing = Timing { decode: decode_ms, total: decode_ms + ranked.timing.total, ..ranked.timing };
+    Ok(LocalizeResponse {
+        results: ranked
+            .hits
+            .iter()
+            .enumerate()
+            .zip(&ranked.margins)
+            .map(|((i, hit), &margin)| {
+                let confidence = calibration.map(|c| c.probability(f64::from(hit.rank_score), f64::from(margin)));
+                answer(i + 1, hit, confidence)
+            })
+            .collect(),
+        timing_ms: timing,
+        encoder: encoder.id().0.clone(),
+    })
+}
+
+/// The top `params.top_n` panoramas in the answer's order, each with the margin its confidence
+/// reads; what `localize` answers and what `calibrate` fits the confidence on, so the two read
+/// the same features.
+pub struct Ranking {
+    pub hits: Vec<Reranked>,
+    /// Per hit: its rank score's margin over the best candidate at another place.
+    pub margins: Vec<f32>,
+    /// Encode, search and re-rank times (decode is the caller's).
+    pub timing: Timing,
+}
+
+/// Encodes, searches and (with a `reranker`) re-ranks, leaving out the `excluded` panoramas as
+/// if the gallery lacked them (`eval`'s neighbour queries exclude their source).
+pub fn rank(
+    encoder: &Encoder,
+    snapshot: &dyn StoreView,
+    photo: &RgbImage,
+    params: &SearchParams,
+    reranker: Option<&Reranker>,
+    excluded: &HashSet<i64>,
+) -> anyhow::Result<Ranking> {
     let start = Instant::now();
     let (query, local) = rerank::encode_query(encoder, photo, reranker)?;
     let encode = start.elapsed().as_secs_f64() * 1e3;
     let start = Instant::now();
-    let wide = SearchParams { top_n: reranker.map_or(params.top_n, |r| r.candidates(params.top_n)), ..*params };
-    let (hits, _) = search::search(snapshot, &query, &wide)?;
+    let wanted = reranker.map_or(params.top_n, |r| r.candidates(params.top_n));
+    let wide = SearchParams { top_n: wanted + excluded.len(), ..*params };
+    let (mut hits, _) = search::search(snapshot, &query, &wide)?;
+    hits.retain(|h| !excluded.contains(&h.panorama.id));
     let search = start.elapsed().as_secs_f64() * 1e3;
     let start = Instant::now();
     let reranked = matches!((reranker, &local), (Some(_), Some(_)));
@@ -93,22 +135,18 @@ pub fn localize(
         (Some(reranker), Some(local)) => reranker.rerank(hits, local),
         _ => rerank::unranked(hits),
     };
-    let margins = rank_margins(&hits, reranked);
+    let mut margins = rank_margins(&hits, reranked);
     hits.truncate(params.top_n);
+    margins.truncate(params.top_n);
     let rerank = start.elapsed().as_secs_f64() * 1e3;
-    Ok(LocalizeResponse {
-        results: hits
-            .iter()
-            .enumerate()
-            .zip(&margins)
-            .map(|((i, hit), &margin)| {
-                let confidence = calibration.map(|c| c.probability(f64::from(hit.rank_score), f64::from(margin)));
-                answer(i + 1, hit, confidence)
-            })
-            .collect(),
-        timing_ms: Timing { decode: decode_ms, encode, search, rerank, total: decode_ms + encode + search + rerank },
-        encoder: encoder.id().0.clone(),
-    })
+    let timing = Timing { decode: 0.0, encode, search, rerank, total: encode + search + rerank };
+    Ok(Ranking { hits, margins, timing })
+}
+
+/// The confidence model for answers of `gallery` ranked by `reranker` (None: the search's order):
+/// the gallery's own fit for that ranking, else the built-in one.
+pub async fn calibration(gallery: &impl Store, reranker: Option<&Reranker>) -> anyhow::Result<Option<Calibration>> {
+    confidence::for_gallery(gallery, reranker.map(Reranker::ranking).as_deref()).await
 }
 
 /// Each hit's margin over the best candidate at another place, in the order's own scores: the

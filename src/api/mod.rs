@@ -308,12 +308,12 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
     let encoder = tokio::task::spawn_blocking(move || Encoder::load(encoder_config, &Device::Cpu))
         .await
         .context("loading the encoder")??;
-    let calibration = crate::search::confidence::for_gallery(&gallery).await?;
     let reranker = crate::rerank::Reranker::open(
         gallery.dir(),
         &gallery.config().encoder,
         crate::rerank::RerankParams::with_k(config.rerank),
     )?;
+    let calibration = crate::localize::calibration(&gallery, reranker.as_ref()).await?;
     let shared_map = gallery.window_encoding().await?.as_deref() == Some("shared-map");
     let local_features = crate::rerank::store::LocalStore::open(gallery.dir(), encoder.id())?;
     Ok(Service {

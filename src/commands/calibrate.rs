@@ -10,11 +10,11 @@ use clap::Args;
 use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
 use panoloc::eval::{self, DEFAULT_POSITIVE_DIST_M};
 use panoloc::gallery::{Access, Gallery};
+use panoloc::localize;
 use panoloc::search::confidence::{self, Calibration, Sample};
-use panoloc::search::{self, SearchParams};
 use serde_json::json;
 
-use super::gallery_args::{GalleryDir, runtime};
+use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 
 #[derive(Args)]
 pub struct CalibrateArgs {
@@ -28,6 +28,9 @@ pub struct CalibrateArgs {
     top_n: usize,
     #[arg(long, default_value_t = DEFAULT_POSITIVE_DIST_M)]
     positive_dist: f64,
+    /// The search and re-ranking the fit is for: a fit applies only to answers ranked the same way.
+    #[command(flatten)]
+    search: SearchArgs,
     /// Store the fit in the gallery.
     #[arg(long, conflicts_with = "check")]
     write: bool,
@@ -46,25 +49,27 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let gallery = rt.block_on(Gallery::open(&args.dir.gallery, access, None))?;
     let snapshot = gallery.snapshot();
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
-    let params = SearchParams { top_n: args.top_n, ..Default::default() };
+    let reranker = args.search.reranker(&gallery)?;
+    let ranking = reranker.as_ref().map(|r| r.ranking());
+    let params = args.search.params(args.top_n);
     let mut samples = Vec::new();
     let mut without_positive = 0;
     for q in &queries {
         let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
-        let descriptor = encoder.encode_images(std::slice::from_ref(&photo))?.remove(0);
+        // The answers as `localize` ranks them, so the fit reads the features it will be given.
         // A query's excluded panoramas (its source, for `neighbour`) are not answers, as in eval.
-        let excluded = q.excluded(&snapshot);
-        let wider = SearchParams { top_n: params.top_n + excluded.len(), ..params };
-        let (hits, _) = search::search(&snapshot, &descriptor, &wider)?;
-        let hits = eval::without_excluded(hits, |h| h.panorama.id, &excluded, params.top_n);
+        let ranked = localize::rank(&encoder, &snapshot, &photo, &params, reranker.as_ref(), &q.excluded(&snapshot))?;
         let positives = q.positives(&snapshot, args.positive_dist);
         without_positive += usize::from(positives.is_empty());
-        for hit in &hits {
-            let (score, margin) = confidence::features(hit);
-            samples.push(Sample { score, margin, correct: positives.contains(&hit.panorama.id) });
+        for (hit, &margin) in ranked.hits.iter().zip(&ranked.margins) {
+            samples.push(Sample {
+                score: f64::from(hit.rank_score),
+                margin: f64::from(margin),
+                correct: positives.contains(&hit.hit.panorama.id),
+            });
         }
     }
-    let current = rt.block_on(confidence::for_gallery(&gallery))?;
+    let current = rt.block_on(localize::calibration(&gallery, reranker.as_ref()))?;
     let report = |c: &Calibration| {
         let predictions: Vec<(f64, bool)> =
             samples.iter().map(|s| (c.probability(s.score, s.margin), s.correct)).collect();
@@ -73,6 +78,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     };
     let mut out = json!({
         "queries": queries.len(),
+        "ranking": ranking,
         "queries_without_positive": without_positive,
         "results": samples.len(),
         "correct_results": samples.iter().filter(|s| s.correct).count(),
@@ -80,7 +86,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     });
     if !args.check {
         let source = format!("panoloc calibrate --queries {}", args.queries.display());
-        let fit = Calibration::fit(&samples, confidence::key(&gallery.config()), source)?;
+        let fit = Calibration::fit(&samples, confidence::key(&gallery.config(), ranking.as_deref()), source)?;
         out["fit"] = report(&fit);
         if args.write {
             rt.block_on(confidence::store(&gallery, &fit))?;

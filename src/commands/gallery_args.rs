@@ -46,6 +46,9 @@ pub struct WindowArgs {
     /// Horizontal field of view of gnomonic windows, degrees.
     #[arg(long, default_value_t = 60.0)]
     pub fov: f64,
+    /// Tilt of gnomonic windows, degrees up (phones are often held tilted up at buildings).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub pitch: f64,
     /// Drop the windows that would wrap around the seam.
     #[arg(long)]
     pub no_cyclic: bool,
@@ -67,7 +70,7 @@ impl WindowArgs {
             None => (encoder.preprocess.width, encoder.preprocess.height),
         };
         let kind = match self.kind {
-            Kind::Gnomonic => WindowKind::Gnomonic { fov_deg: self.fov },
+            Kind::Gnomonic => WindowKind::Gnomonic { fov_deg: self.fov, pitch_deg: self.pitch },
             Kind::Band => WindowKind::Band,
             Kind::Strip => WindowKind::Strip,
             Kind::Resize => WindowKind::Resize,
@@ -99,8 +102,8 @@ pub struct SearchArgs {
     /// Windows asked of each segment's graph before exact re-scoring.
     #[arg(long, default_value_t = SearchParams::default().ann_k)]
     pub ann_k: usize,
-    /// Re-rank the top K panoramas by verified local matches (0, the default: off; 20 measured
-    /// best; a gallery without stored local features, `panoloc gallery local-features`, is
+    /// Re-rank the top K panoramas by verified local matches (20, the default, measured best; 0:
+    /// off; a gallery without stored local features, `panoloc gallery local-features`, is
     /// searched without).
     #[arg(long, default_value_t = RerankParams::DEFAULT_K)]
     pub rerank: usize,

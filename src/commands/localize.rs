@@ -47,8 +47,8 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let rt = runtime()?;
     let gallery = rt.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
     let snapshot = gallery.snapshot();
-    let calibration = rt.block_on(panoloc::search::confidence::for_gallery(&gallery))?;
     let reranker = args.search.reranker(&gallery)?;
+    let calibration = rt.block_on(localize::calibration(&gallery, reranker.as_ref()))?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
     for path in &args.images {

@@ -65,8 +65,8 @@ pub struct ServeArgs {
     /// Windows asked of each segment's graph.
     #[arg(long, default_value_t = panoloc::search::SearchParams::default().ann_k, env = "PANOLOC_ANN_K")]
     pub ann_k: usize,
-    /// Re-rank the top K panoramas by verified local matches (0, the default: off; 20 measured
-    /// best; a gallery without stored local features is served without).
+    /// Re-rank the top K panoramas by verified local matches (20, the default, measured best; 0:
+    /// off; a gallery without stored local features is served without).
     #[arg(long, default_value_t = panoloc::rerank::RerankParams::DEFAULT_K, env = "PANOLOC_RERANK")]
     pub rerank: usize,
     /// Seal the head into a segment once it holds this many windows.

@@ -333,15 +333,21 @@ pub struct RerankParams {
 }
 
 impl RerankParams {
-    /// The default of `--rerank`: off. The odd split measured K = 20 best (docs/RESULTS.md,
-    /// "Re-ranking by local matches"), but the confidence is not calibrated on rank scores yet.
-    pub const DEFAULT_K: usize = 0;
+    /// The default of `--rerank`: the K the odd split measured best (docs/RESULTS.md, "Re-ranking
+    /// by local matches"), for which the default configuration has a built-in calibration.
+    pub const DEFAULT_K: usize = Self::MEASURED_K;
     /// The K and weight the odd split measured best.
     pub const MEASURED_K: usize = 20;
     pub const DEFAULT_WEIGHT: f32 = 1.5;
 
     pub fn off() -> Self {
         Self::with_k(0)
+    }
+
+    /// The ranking these parameters produce, as a calibration names it (`search::confidence::key`):
+    /// K and the weight change the rank scores' scale.
+    pub fn ranking(&self) -> String {
+        format!("rerank k={} w={}", self.k, self.weight)
     }
 
     pub fn with_k(k: usize) -> Self {
@@ -421,6 +427,11 @@ impl Reranker {
             tracing::info!(gallery = %gallery_dir.display(), "no local features stored: re-ranking is off");
         }
         Ok(store.map(|store| Self { store, params }))
+    }
+
+    /// The ranking it produces, as a calibration names it ([`RerankParams::ranking`]).
+    pub fn ranking(&self) -> String {
+        self.params.ranking()
     }
 
     /// How many hits the search should return for `top_n` answers.
@@ -510,6 +521,33 @@ mod tests {
             }
         }
         LocalFeatures { grid: source.grid, dim: source.dim, values }
+    }
+
+    #[test]
+    fn the_default_ranking_has_a_builtin_calibration() {
+        // `--rerank` on by default needs a confidence fitted on its rank scores, or answers would
+        // carry none.
+        let params = RerankParams::with_k(RerankParams::DEFAULT_K);
+        assert_eq!(params.ranking(), "rerank k=20 w=1.5");
+        let encoder = crate::encoder::EncoderConfig::product_default();
+        let windows = crate::windows::WindowConfig {
+            kind: crate::windows::WindowKind::gnomonic(60.0),
+            count: 16,
+            cyclic: true,
+            width: 224,
+            height: 224,
+        };
+        let config =
+            crate::gallery::GalleryConfig { encoder: encoder.id(), windows, dtype: crate::gallery::Dtype::F32 };
+        let key = crate::search::confidence::key(&config, Some(&params.ranking()));
+        let fit = crate::search::confidence::builtin(&key).expect("a built-in fit for the re-ranked default");
+        assert!(fit.fitted_for.ends_with(" rerank k=20 w=1.5"));
+        // Another K or weight is another scale: no fit applies.
+        let other = RerankParams { weight: 2.0, ..params };
+        assert!(
+            crate::search::confidence::builtin(&crate::search::confidence::key(&config, Some(&other.ranking())))
+                .is_none()
+        );
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! Confidence: the probability that a returned panorama is a true match (within the positive
 //! radius of the photo's place), from its score and its margin over the best candidate at another
-//! place (`search::Hit::margin`).
+//! place (`search::Hit::margin`). With re-ranking, the score is the rank score and the margin is
+//! over the re-ranked order; such a fit names its ranking in its key (see [`key`]).
 //!
 //! The model is Platt scaling, a logistic regression `p = σ(a + b·score + c·margin)`, fitted by
 //! `panoloc calibrate` on held-out queries (never the evaluation split). Cosine scores alone are
@@ -34,7 +35,8 @@ pub struct Sample {
 }
 
 /// Built-in fits (fitted for, intercept, score weight, margin weight, samples); see [`builtin`].
-/// Both were fitted with the margin over another place (`Hit::margin`) on synthetic and hard queries.
+/// All were fitted with the margin over another place (`Hit::margin`, or over the re-ranked order)
+/// on synthetic and hard queries.
 const BUILTIN: &[(&str, f64, f64, f64, usize)] = &[
     (
         // The default encoder and window plan (`panoloc index` with no flags).
@@ -43,6 +45,16 @@ const BUILTIN: &[(&str, f64, f64, f64, usize)] = &[
         -13.039984904834586,
         21.619330422141797,
         49.40077370739986,
+        4500,
+    ),
+    (
+        // The default encoder and window plan, re-ranked as `--rerank` does by default.
+        "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear \
+         {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"count\":16,\"cyclic\":true,\"width\":224,\"height\":224} \
+         rerank k=20 w=1.5",
+        -14.705311366179792,
+        21.405760445211403,
+        31.717804849227058,
         4500,
     ),
     (
@@ -72,16 +84,22 @@ pub fn builtin(fitted_for: &str) -> Option<Calibration> {
     })
 }
 
-/// What a calibration must have been fitted for to apply to a gallery built with `config`: its
-/// encoder id and window plan.
-pub fn key(config: &GalleryConfig) -> String {
-    format!("{} {}", config.encoder, serde_json::to_string(&config.windows).unwrap_or_default())
+/// What a calibration must have been fitted for to apply to a gallery built with `config` and
+/// searched with `ranking` (how the answer is ordered beyond the search's cosine, e.g. a re-ranker's
+/// parameters; None for the search's own order): its encoder id, window plan and ranking. Scores
+/// and margins of another ranking are another scale.
+pub fn key(config: &GalleryConfig, ranking: Option<&str>) -> String {
+    let base = format!("{} {}", config.encoder, serde_json::to_string(&config.windows).unwrap_or_default());
+    match ranking {
+        Some(ranking) => format!("{base} {ranking}"),
+        None => base,
+    }
 }
 
-/// The gallery's own calibration, else the built-in one when it fits the gallery. The gallery keeps
-/// its calibration as data; one fitted for another configuration does not apply.
-pub async fn for_gallery(gallery: &impl Store) -> anyhow::Result<Option<Calibration>> {
-    let key = key(&gallery.config());
+/// The gallery's own calibration, else the built-in one when it fits the gallery and `ranking`.
+/// The gallery keeps its calibration as data; one fitted for another configuration does not apply.
+pub async fn for_gallery(gallery: &impl Store, ranking: Option<&str>) -> anyhow::Result<Option<Calibration>> {
+    let key = key(&gallery.config(), ranking);
     if let Some(json) = gallery.stored_calibration().await? {
         let own: Calibration = serde_json::from_str(&json).context("reading the stored calibration")?;
         if own.fitted_for == key {
@@ -93,7 +111,11 @@ pub async fn for_gallery(gallery: &impl Store) -> anyhow::Result<Option<Calibrat
 
 /// Stores a calibration fitted on held-out queries against the gallery's configuration.
 pub async fn store(gallery: &impl Store, calibration: &Calibration) -> anyhow::Result<()> {
-    ensure!(calibration.fitted_for == key(&gallery.config()), "the calibration was fitted for another configuration");
+    let base = key(&gallery.config(), None);
+    ensure!(
+        calibration.fitted_for == base || calibration.fitted_for.starts_with(&format!("{base} ")),
+        "the calibration was fitted for another configuration"
+    );
     gallery.set_stored_calibration(&serde_json::to_string(calibration)?).await
 }
 
@@ -150,18 +172,6 @@ impl Calibration {
             samples: samples.len(),
         })
     }
-}
-
-/// The (score, margin) features of a hit: its score, and its margin over the best candidate at
-/// another place ([`super::Hit::margin`]).
-pub fn features(hit: &super::Hit) -> (f64, f64) {
-    (f64::from(hit.score), f64::from(hit.margin))
-}
-
-/// The calibrated probability that `hit` is a true match.
-pub fn of_hit(calibration: &Calibration, hit: &super::Hit) -> f64 {
-    let (score, margin) = features(hit);
-    calibration.probability(score, margin)
 }
 
 /// Expected calibration error over `bins` equal-width bins, and the Brier score.
@@ -242,7 +252,7 @@ mod tests {
     fn the_builtin_fit_covers_the_default_configuration() {
         let encoder = crate::encoder::EncoderConfig::product_default();
         let windows = crate::windows::WindowConfig {
-            kind: crate::windows::WindowKind::Gnomonic { fov_deg: 60.0 },
+            kind: crate::windows::WindowKind::gnomonic(60.0),
             count: 16,
             cyclic: true,
             width: 224,

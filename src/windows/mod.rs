@@ -29,10 +29,26 @@ pub enum WindowKind {
     Strip,
     /// Keep the aspect: cut squares 1/8 of the panorama's width (45°), centred on the horizon.
     Band,
-    /// Render a level pinhole view with this horizontal field of view.
-    Gnomonic { fov_deg: f64 },
+    /// Render a pinhole view with this horizontal field of view, level unless `pitch_deg` tilts it
+    /// up (positive) or down (left out of the JSON when 0, so level plans keep their old key).
+    Gnomonic {
+        fov_deg: f64,
+        #[serde(default, skip_serializing_if = "is_level")]
+        pitch_deg: f64,
+    },
     /// One window: the whole panorama resized to the window size (the paper's baseline).
     Resize,
+}
+
+fn is_level(pitch_deg: &f64) -> bool {
+    *pitch_deg == 0.0
+}
+
+impl WindowKind {
+    /// Level gnomonic windows of this field of view.
+    pub fn gnomonic(fov_deg: f64) -> Self {
+        Self::Gnomonic { fov_deg, pitch_deg: 0.0 }
+    }
 }
 
 /// The full window plan of a gallery.
@@ -157,10 +173,13 @@ impl WindowConfig {
         if self.kind == WindowKind::Resize && self.count != 1 {
             bail!("a resize plan has exactly one window (the whole panorama), got {}", self.count);
         }
-        if let WindowKind::Gnomonic { fov_deg } = self.kind
-            && !(1.0..=170.0).contains(&fov_deg)
-        {
-            bail!("gnomonic field of view must be in [1, 170] degrees, got {fov_deg}");
+        if let WindowKind::Gnomonic { fov_deg, pitch_deg } = self.kind {
+            if !(1.0..=170.0).contains(&fov_deg) {
+                bail!("gnomonic field of view must be in [1, 170] degrees, got {fov_deg}");
+            }
+            if !(-60.0..=60.0).contains(&pitch_deg) {
+                bail!("gnomonic pitch must be in [-60, 60] degrees, got {pitch_deg}");
+            }
         }
         Ok(())
     }
@@ -169,7 +188,7 @@ impl WindowConfig {
     pub fn fov_deg(&self) -> f64 {
         match self.kind {
             WindowKind::Strip | WindowKind::Band => 45.0,
-            WindowKind::Gnomonic { fov_deg } => fov_deg,
+            WindowKind::Gnomonic { fov_deg, .. } => fov_deg,
             WindowKind::Resize => 360.0,
         }
     }
@@ -208,8 +227,8 @@ impl WindowConfig {
                     square_box(left, span, pano_width, (pano_height.saturating_sub(side)) / 2, side.min(pano_height))
                 }
                 WindowKind::Resize => PixelBox { x: 0, y: 0, width: pano_width, height: pano_height },
-                WindowKind::Gnomonic { fov_deg } => gnomonic_box(
-                    &View::level(yaw_deg, fov_deg, self.width, self.height),
+                WindowKind::Gnomonic { fov_deg, pitch_deg } => gnomonic_box(
+                    &View { pitch_deg, ..View::level(yaw_deg, fov_deg, self.width, self.height) },
                     &coverage,
                     pano_width,
                     pano_height,
@@ -261,9 +280,12 @@ impl WindowConfig {
                 .iter()
                 .map(|w| crop_wrapped(panorama, w.bbox.x, w.bbox.y, w.bbox.width, w.bbox.height))
                 .collect(),
-            WindowKind::Gnomonic { fov_deg } => windows
+            WindowKind::Gnomonic { fov_deg, pitch_deg } => windows
                 .iter()
-                .map(|w| View::level(w.yaw_deg, fov_deg, self.width, self.height).render_covering(panorama, &coverage))
+                .map(|w| {
+                    let view = View { pitch_deg, ..View::level(w.yaw_deg, fov_deg, self.width, self.height) };
+                    view.render_covering(panorama, &coverage)
+                })
                 .collect(),
             WindowKind::Resize => {
                 vec![imageops::resize(panorama, self.width, self.height, ResizeFilter::Bilinear, None)?]
@@ -387,13 +409,7 @@ mod tests {
 
     #[test]
     fn gnomonic_windows_centre_on_their_yaw_and_bound_their_view() {
-        let cfg = WindowConfig {
-            kind: WindowKind::Gnomonic { fov_deg: 60.0 },
-            count: 12,
-            cyclic: true,
-            width: 64,
-            height: 64,
-        };
+        let cfg = WindowConfig { kind: WindowKind::gnomonic(60.0), count: 12, cyclic: true, width: 64, height: 64 };
         let windows = cfg.plan(3600, 1800).unwrap();
         assert_eq!(windows[0].yaw_deg, 30.0);
         assert_eq!(windows[11].yaw_deg, 0.0);
@@ -403,6 +419,29 @@ mod tests {
         let seam = windows[11].bbox;
         assert!(seam.x + seam.width > 3600, "the window centred on the seam wraps: {seam:?}");
         assert!(b.y < 900 && b.y + b.height > 900, "covers the horizon");
+    }
+
+    #[test]
+    fn pitched_gnomonic_windows_look_up_and_name_their_pitch() {
+        let level = WindowConfig { kind: WindowKind::gnomonic(60.0), count: 8, cyclic: true, width: 64, height: 64 };
+        let up = WindowConfig { kind: WindowKind::Gnomonic { fov_deg: 60.0, pitch_deg: 20.0 }, ..level };
+        let (l, u) = (level.plan(3600, 1800).unwrap()[2].bbox, up.plan(3600, 1800).unwrap()[2].bbox);
+        // 10 px a degree: the level view spans latitudes ±30° or more, the tilted one reaches 50° up.
+        assert!(u.y + 150 < l.y, "the tilted window reaches higher: {u:?} against {l:?}");
+        assert!(u.y + u.height < l.y + l.height, "and ends higher: {u:?} against {l:?}");
+        // Its centre row is the horizon's 20° up: the pixel at the image centre looks at 20° latitude.
+        let pano = coordinate_pano(720, 360);
+        let (_, images) = up.render(&pano).unwrap();
+        let [_, _, row] = images[0].get_pixel(32, 32).0;
+        assert!((i32::from(row) - (180 - 40)).abs() <= 2, "centre row {row}");
+        // A level plan keeps the JSON it had before pitch existed (calibration keys name it).
+        assert_eq!(serde_json::to_string(&level.kind).unwrap(), r#"{"kind":"gnomonic","fov_deg":60.0}"#);
+        assert!(serde_json::to_string(&up.kind).unwrap().contains(r#""pitch_deg":20.0"#));
+        let parsed: WindowKind = serde_json::from_str(r#"{"kind":"gnomonic","fov_deg":60.0}"#).unwrap();
+        assert_eq!(parsed, WindowKind::gnomonic(60.0));
+        assert!(
+            WindowConfig { kind: WindowKind::Gnomonic { fov_deg: 60.0, pitch_deg: 75.0 }, ..level }.validate().is_err()
+        );
     }
 
     #[test]
@@ -421,13 +460,7 @@ mod tests {
     fn partial_panoramas_plan_windows_inside_their_coverage() {
         // 180° x 90° at 10 px per degree: column x is yaw x / 10, row y is latitude 45 - y / 10.
         let half = Some(Coverage::new(180.0, 90.0).unwrap());
-        let cfg = WindowConfig {
-            kind: WindowKind::Gnomonic { fov_deg: 60.0 },
-            count: 16,
-            cyclic: true,
-            width: 64,
-            height: 64,
-        };
+        let cfg = WindowConfig { kind: WindowKind::gnomonic(60.0), count: 16, cyclic: true, width: 64, height: 64 };
         let windows = cfg.plan_covering(1800, 900, half).unwrap();
         // Stride 22.5°; a 60° window fits from yaw 0 up to a left edge of 120°: windows 0..=5.
         assert_eq!(windows.iter().map(|w| w.index).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5]);
@@ -498,6 +531,6 @@ mod tests {
         assert!(err.contains("2:1") && err.contains("h_coverage_deg"), "{err}");
         assert_eq!(cfg.plan_covering(1000, 600, Some(Coverage::new(200.0, 120.0).unwrap())).unwrap().len(), 4);
         assert!(WindowConfig { count: 0, ..cfg }.plan(200, 100).is_err());
-        assert!(WindowConfig { kind: WindowKind::Gnomonic { fov_deg: 180.0 }, ..cfg }.plan(200, 100).is_err());
+        assert!(WindowConfig { kind: WindowKind::gnomonic(180.0), ..cfg }.plan(200, 100).is_err());
     }
 }

@@ -48,7 +48,7 @@ pub fn default_gallery_config(encoder: &panoloc::encoder::EncoderConfig) -> pano
     panoloc::gallery::GalleryConfig {
         encoder: encoder.id(),
         windows: WindowConfig {
-            kind: WindowKind::Gnomonic { fov_deg: 60.0 },
+            kind: WindowKind::gnomonic(60.0),
             count: 16,
             cyclic: true,
             width: encoder.preprocess.width,
