@@ -99,7 +99,7 @@ paths:
         - {name: top_n, in: query, required: false, description: For raw bodies. Results to return., schema: {type: integer, minimum: 1, maximum: 50, default: 5}}
         - {name: lat, in: query, required: false, description: For raw bodies. GPS prior latitude., schema: {type: number, minimum: -90, maximum: 90}}
         - {name: lon, in: query, required: false, description: For raw bodies. GPS prior longitude., schema: {type: number, minimum: -180, maximum: 180}}
-        - {name: radius_m, in: query, required: false, description: For raw bodies. GPS prior radius in metres., schema: {type: number, exclusiveMinimum: 0}}
+        - {name: radius_m, in: query, required: false, description: For raw bodies. GPS prior radius in metres, at most 50 km., schema: {type: number, exclusiveMinimum: 0, maximum: 50000}}
       requestBody:
         required: true
         content:
@@ -112,7 +112,7 @@ paths:
                 top_n: {type: integer, minimum: 1, maximum: 50, default: 5}
                 lat: {type: number, minimum: -90, maximum: 90}
                 lon: {type: number, minimum: -180, maximum: 180}
-                radius_m: {type: number, exclusiveMinimum: 0}
+                radius_m: {type: number, exclusiveMinimum: 0, maximum: 50000}
           image/jpeg:
             schema: {type: string, contentMediaType: image/jpeg}
           image/png:

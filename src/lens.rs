@@ -83,6 +83,32 @@ pub fn from_exif(exif: &Exif, width: u32, height: u32) -> Option<PhotoFov> {
     })
 }
 
+/// The 35 mm-equivalent focal length of a photo `width` x `height` spanning `horizontal_deg`.
+pub fn equivalent_focal_mm(horizontal_deg: f64, width: u32, height: u32) -> f64 {
+    let (w, h) = (f64::from(width), f64::from(height));
+    let half_diagonal_tan = (horizontal_deg.to_radians() / 2.0).tan() * w.hypot(h) / w;
+    FULL_FRAME_DIAGONAL_MM / (2.0 * half_diagonal_tan)
+}
+
+/// An EXIF block (TIFF bytes, as JPEG encoders embed them) that states a photo's lens as a phone
+/// does: its 35 mm-equivalent focal length in whole millimetres.
+pub fn exif_block(horizontal_deg: f64, width: u32, height: u32) -> anyhow::Result<Vec<u8>> {
+    let focal = equivalent_focal_mm(horizontal_deg, width, height).round().clamp(1.0, 65535.0) as u16;
+    let field = exif::Field { tag: Tag::FocalLengthIn35mmFilm, ifd_num: In::PRIMARY, value: Value::Short(vec![focal]) };
+    let mut writer = exif::experimental::Writer::new();
+    writer.push_field(&field);
+    let mut out = std::io::Cursor::new(Vec::new());
+    writer.write(&mut out, false)?;
+    Ok(out.into_inner())
+}
+
+/// The field of view stated by the EXIF in an encoded image (JPEG, PNG, WebP, HEIF), for its
+/// stored size; None when it has no EXIF or the EXIF does not say.
+pub fn from_image_bytes(bytes: &[u8], width: u32, height: u32) -> Option<PhotoFov> {
+    let exif = exif::Reader::new().read_from_container(&mut std::io::Cursor::new(bytes)).ok()?;
+    from_exif(&exif, width, height)
+}
+
 fn rational(exif: &Exif, tag: Tag) -> Option<f64> {
     match &exif.get_field(tag, In::PRIMARY)?.value {
         Value::Rational(v) => v.first().map(|r| r.to_f64()).filter(|x| x.is_finite() && *x > 0.0),
@@ -128,6 +154,19 @@ mod tests {
         let fov = PhotoFov::from_sensor(4.0, 6.4, 4.8).unwrap();
         assert!(close(fov.horizontal_deg, 77.32) && close(fov.vertical_deg, 61.93), "{fov:?}");
         assert!(PhotoFov::from_sensor(4.0, 0.0, 4.8).is_none());
+    }
+
+    #[test]
+    fn an_exif_block_states_the_focal_length_that_gives_the_angle_back() {
+        for (hfov, w, h) in [(60.0, 1024, 768), (35.0, 768, 1024), (100.0, 1024, 768)] {
+            let focal = equivalent_focal_mm(hfov, w, h);
+            let back = PhotoFov::from_35mm_equivalent(focal, w, h).unwrap().horizontal_deg;
+            assert!((back - hfov).abs() < 1e-9, "{hfov} -> {focal} mm -> {back}");
+            let exif = exif::Reader::new().read_raw(exif_block(hfov, w, h).unwrap()).unwrap();
+            // Whole millimetres, as phones write them: within a degree or two.
+            let stated = from_exif(&exif, w, h).unwrap().horizontal_deg;
+            assert!((stated - hfov).abs() < 2.5, "{hfov}° stated as {stated}°");
+        }
     }
 
     #[test]

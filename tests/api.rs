@@ -327,6 +327,8 @@ fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
         (vec![("top_n", "many")], "invalid_field"),
         (vec![("lat", "10")], "invalid_field"),
         (vec![("lat", "100"), ("lon", "0"), ("radius_m", "5")], "invalid_field"),
+        // 10,000 km would score every panorama window by window: no prior, refused.
+        (vec![("lat", "45"), ("lon", "4"), ("radius_m", "1e7")], "invalid_field"),
     ] {
         let (status, body) = localize(&server, &good, &fields);
         assert_eq!((status, error_code(&body)), (400, code), "{fields:?}: {body}");

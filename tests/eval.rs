@@ -90,6 +90,23 @@ fn eval_writes_summary_predictions_and_a_self_contained_report() {
         assert!(data.len() > 100 && data.len().is_multiple_of(4), "a whole base64 JPEG");
         assert!(data.starts_with("/9j/"), "JPEG magic FF D8 FF");
     }
+
+    // An unreadable photo is a miss that the run reports; it does not void the other queries.
+    let broken = dir.path().join("q/broken.jpg");
+    std::fs::write(&broken, b"\xFF\xD8 not a JPEG").unwrap();
+    let listed = std::fs::read_to_string(dir.path().join("q/queries.csv")).unwrap();
+    let with_broken = dir.path().join("q/with_broken.csv");
+    std::fs::write(&with_broken, format!("{}broken.jpg,street_1,,,,,,,,\n", listed)).unwrap();
+    let out = run_ok(
+        panoloc().args(["eval", "--json", "--gallery"]).arg(dir.path().join("g")).arg("--queries").arg(&with_broken),
+    );
+    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(s["queries"], 4);
+    assert_eq!(s["recall"]["r@20"], 75.0, "the unreadable query counts as a miss: {s}");
+    let unreadable = s["unreadable_queries"].as_array().unwrap();
+    assert_eq!(unreadable.len(), 1, "{s}");
+    assert!(unreadable[0]["file"].as_str().unwrap().ends_with("broken.jpg"), "{s}");
+    assert!(!unreadable[0]["error"].as_str().unwrap().is_empty());
 }
 
 #[test]

@@ -68,13 +68,9 @@ fn search_params(upload: &UploadedImage, state: &SharedState) -> ApiResult<Searc
     let prior = match (upload.field::<f64>("lat")?, upload.field::<f64>("lon")?, upload.field::<f64>("radius_m")?) {
         (None, None, None) => None,
         (Some(lat), Some(lon), Some(radius_m)) => {
-            if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-                return Err(ApiError::bad_request("invalid_field", "lat must be in [-90, 90] and lon in [-180, 180]"));
-            }
-            if !(radius_m.is_finite() && radius_m > 0.0) {
-                return Err(ApiError::bad_request("invalid_field", "radius_m must be a positive number of metres"));
-            }
-            Some(GpsPrior { lat, lon, radius_m })
+            let prior = GpsPrior { lat, lon, radius_m };
+            prior.validate().map_err(|e| ApiError::bad_request("invalid_field", e.to_string()))?;
+            Some(prior)
         }
         _ => return Err(ApiError::bad_request("invalid_field", "a GPS prior needs all of lat, lon and radius_m")),
     };

@@ -99,6 +99,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         "queries": s.queries,
         "queries_without_positives": s.queries_without_positives,
         "queries_with_exclusions": s.queries_with_exclusions,
+        "unreadable_queries": outcomes
+            .iter()
+            .filter_map(|o| o.unreadable.as_ref().map(|why| json!({"file": o.file, "error": why})))
+            .collect::<Vec<_>>(),
         "positive_dist_m": args.positive_dist,
         "search": search,
         "recall": percent(&s.recall),
@@ -139,6 +143,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "queries excluding panoramas from their ranking (e.g. their source, for `neighbour`): {}",
             s.queries_with_exclusions
         );
+    }
+    if s.unreadable_queries > 0 {
+        println!("queries whose photo could not be read (counted as misses): {}", s.unreadable_queries);
+        for o in outcomes.iter().filter(|o| o.unreadable.is_some()) {
+            println!("  {}: {}", o.file.display(), o.unreadable.as_deref().unwrap_or_default());
+        }
     }
     println!(
         "queries without any positive: {} (they stay in the denominator and count as misses, the standard protocol)",

@@ -306,6 +306,8 @@ pub struct QueryOutcome {
     /// Whether ANN's top 10 equals brute force's (None when only exact search ran).
     pub ann_equals_exact: Option<bool>,
     pub timing_ms: QueryTiming,
+    /// Why the query's photo could not be read (then it has no answers: a miss).
+    pub unreadable: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -343,7 +345,17 @@ pub fn evaluate(
             let exact_params = SearchParams { exact: true, prior: None, ..params };
             let keep = |hits| without_excluded(hits, |h: &search::Hit| h.panorama.id, &excluded, top_n);
             let mut timing = QueryTiming::default();
-            let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
+            let photo = match preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS) {
+                Ok(photo) => photo,
+                // One bad file must not void a long run: it is a miss, and reported.
+                Err(err) => {
+                    let reason = format!("{err:#}");
+                    tracing::warn!(query = %q.file.display(), error = %reason, "query unreadable: counted as a miss");
+                    let mut missed = outcome(snapshot, q, Vec::new(), &excluded, options.positive_dist_m, None, timing);
+                    missed.unreadable = Some(reason);
+                    return Ok(missed);
+                }
+            };
             let start = Instant::now();
             let (descriptor, local) = rerank::encode_query(encoder, &photo, reranker)?;
             timing.encode = start.elapsed().as_secs_f64() * 1e3;
@@ -427,6 +439,7 @@ fn outcome(
         yaw_error_deg,
         ann_equals_exact,
         timing_ms,
+        unreadable: None,
     }
 }
 
@@ -460,6 +473,8 @@ pub struct EvalSummary {
     pub protocols: Vec<String>,
     /// Queries that exclude at least one gallery panorama.
     pub queries_with_exclusions: usize,
+    /// Queries whose photo could not be read, counted as misses.
+    pub unreadable_queries: usize,
 }
 
 pub fn summarize(outcomes: &[QueryOutcome]) -> EvalSummary {
@@ -493,6 +508,7 @@ pub fn summarize(outcomes: &[QueryOutcome]) -> EvalSummary {
             seen
         }),
         queries_with_exclusions: outcomes.iter().filter(|o| !o.excluded.is_empty()).count(),
+        unreadable_queries: outcomes.iter().filter(|o| o.unreadable.is_some()).count(),
     }
 }
 
@@ -686,6 +702,7 @@ mod tests {
             yaw_error_deg: found_at.map(|_| 4.0),
             ann_equals_exact: Some(found_at.is_some()),
             timing_ms: QueryTiming { encode: 10.0, ..Default::default() },
+            unreadable: None,
         }
     }
 

@@ -41,6 +41,7 @@ fn to_jsonl(outcomes: &[QueryOutcome]) -> anyhow::Result<Vec<u8>> {
                 "found_at": o.found_at,
                 "own_found_at": o.own_found_at,
                 "yaw_error_deg": o.yaw_error_deg,
+                "unreadable": o.unreadable,
                 "answers": o.answers,
             }),
         )?;

@@ -340,6 +340,7 @@ mod tests {
             yaw_error_deg: None,
             ann_equals_exact: None,
             timing_ms: Default::default(),
+            unreadable: None,
         }
     }
 

@@ -222,14 +222,16 @@ fn encode(
     options: &IndexOptions,
     local: Option<&LocalStore>,
 ) -> Result<Prepared, IndexFailure> {
-    let descriptors = if options.shared_map {
-        encode_band(encoder, &r.panorama, &r.windows)
-    } else if let Some(store) = local {
-        encode_with_local(encoder, store, &r.sha256, &r.crops)
+    let encoded = if options.shared_map {
+        encode_band(encoder, &r.panorama, &r.windows).map(|d| (d, None))
     } else {
-        encoder.encode_images(&r.crops)
+        encode_windows(encoder, &r.crops, local)
+    };
+    let (descriptors, local_features) = encoded.map_err(|e| fail(&r.source, e))?;
+    if let (Some(store), Some(bytes)) = (local, local_features) {
+        // Before the caller commits the panorama, so a committed panorama has its features.
+        store.write_file(&r.sha256, &bytes).map_err(|e| fail(&r.source, e))?;
     }
-    .map_err(|e| fail(&r.source, e))?;
     Ok(Prepared {
         source: r.source,
         bytes: r.bytes,
@@ -257,20 +259,23 @@ pub fn local_store(dir: &Path, encoder: &Encoder) -> anyhow::Result<LocalStore> 
     LocalStore::create(dir, meta)
 }
 
-/// Encodes one panorama's windows and stores their local features (before the caller commits).
-fn encode_with_local(
+/// Encodes one panorama's rendered windows and, with `local` (the gallery's sidecar), their
+/// local-features file, not yet stored: `index`, `gallery local-features` and the ingest worker
+/// all encode through here.
+fn encode_windows(
     encoder: &Encoder,
-    store: &LocalStore,
-    sha256: &str,
     crops: &[image::RgbImage],
-) -> anyhow::Result<Vec<Descriptor>> {
+    local: Option<&LocalStore>,
+) -> anyhow::Result<(Vec<Descriptor>, Option<Vec<u8>>)> {
+    let Some(store) = local else {
+        return Ok((encoder.encode_images(crops)?, None));
+    };
     let (descriptors, patches) = encoder.encode_images_with_patches(crops)?;
     let patches = patches.context("the encoder gave no patch features")?;
     if patches.grid != store.meta().grid {
         bail!("windows give a {:?} patch grid; the local features are {:?}", patches.grid, store.meta().grid);
     }
-    store.write_panorama(sha256, &patches.images)?;
-    Ok(descriptors)
+    Ok((descriptors, Some(store.encode_panorama(&patches.images)?)))
 }
 
 /// What [`local_features`] did.
@@ -307,7 +312,8 @@ pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> a
         if windows.len() != stored.len() {
             bail!("panorama {} renders {} windows, the gallery holds {}", p.id, windows.len(), stored.len());
         }
-        encode_with_local(encoder, &store, &p.image_sha256, &crops)?;
+        let (_, bytes) = encode_windows(encoder, &crops, Some(&store))?;
+        store.write_file(&p.image_sha256, &bytes.context("no local features encoded")?)?;
         report.written += 1;
         report.windows += windows.len();
         shown.tick(&IndexReport { added: report.written, ..Default::default() });
@@ -386,16 +392,7 @@ pub fn encode_panorama(
         return Ok(EncodedPanorama { windows, descriptors, local_features: None });
     }
     let (windows, crops) = config.render(panorama)?;
-    let Some(store) = local else {
-        let descriptors = encoder.encode_images(&crops)?.into_iter().map(|d| d.values).collect();
-        return Ok(EncodedPanorama { windows, descriptors, local_features: None });
-    };
-    let (descriptors, patches) = encoder.encode_images_with_patches(&crops)?;
-    let patches = patches.context("the encoder gave no patch features")?;
-    if patches.grid != store.meta().grid {
-        bail!("windows give a {:?} patch grid; the local features are {:?}", patches.grid, store.meta().grid);
-    }
-    let local_features = Some(store.encode_panorama(&patches.images)?);
+    let (descriptors, local_features) = encode_windows(encoder, &crops, local)?;
     Ok(EncodedPanorama { windows, descriptors: descriptors.into_iter().map(|d| d.values).collect(), local_features })
 }
 

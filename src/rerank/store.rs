@@ -112,14 +112,9 @@ impl LocalStore {
         self.path(sha256).is_file()
     }
 
-    /// Projects, quantises and stores one panorama's windows' patch features (`windows[i]` is
-    /// window i's [rows*cols, in_dim] patches), replacing any earlier file.
-    pub fn write_panorama(&self, sha256: &str, windows: &[Vec<f32>]) -> anyhow::Result<()> {
-        self.write_file(sha256, &self.encode_panorama(windows)?)
-    }
-
-    /// The file [`LocalStore::write_panorama`] stores for these windows, in memory: what a writer
-    /// that must retry after a full disk keeps instead of the patch features.
+    /// One panorama's local-features file, in memory: its windows' patch features (`windows[i]` is
+    /// window i's [rows*cols, in_dim] patches) projected and quantised. Writers keep it (a retry
+    /// after a full disk needs no re-encoding) and store it with [`LocalStore::write_file`].
     pub fn encode_panorama(&self, windows: &[Vec<f32>]) -> anyhow::Result<Vec<u8>> {
         let (rows, cols) = self.meta.grid;
         let mut bytes = Vec::with_capacity(HEADER + windows.len() * self.meta.window_bytes());
@@ -188,7 +183,7 @@ mod tests {
         let windows: Vec<Vec<f32>> = (0..4).map(|_| (0..6 * 32).map(|_| rng.gaussian() as f32).collect()).collect();
         let sha = "ab".repeat(32);
         assert!(!store.contains(&sha));
-        store.write_panorama(&sha, &windows).unwrap();
+        store.write_file(&sha, &store.encode_panorama(&windows).unwrap()).unwrap();
         let reopened = LocalStore::open(dir.path(), &id).unwrap().unwrap();
         let w2 = reopened.read_window(&sha, 2).unwrap().unwrap();
         let direct = store.projection().apply(&windows[2], (2, 3));

@@ -28,6 +28,30 @@ pub struct GpsPrior {
     pub radius_m: f64,
 }
 
+impl GpsPrior {
+    /// The widest prior accepted. A phone's fix is off by metres, a coarse network fix by a few
+    /// kilometres; a wider radius is no prior, and every panorama inside one is scored window by
+    /// window (a country's worth would be a full scan).
+    pub const MAX_RADIUS_M: f64 = 50_000.0;
+
+    /// Refuses a prior outside the globe or with a radius outside (0, [`Self::MAX_RADIUS_M`]].
+    pub fn validate(&self) -> anyhow::Result<()> {
+        ensure!(
+            (-90.0..=90.0).contains(&self.lat) && (-180.0..=180.0).contains(&self.lon),
+            "a GPS prior needs lat in [-90, 90] and lon in [-180, 180], got {}, {}",
+            self.lat,
+            self.lon
+        );
+        ensure!(
+            self.radius_m.is_finite() && self.radius_m > 0.0 && self.radius_m <= Self::MAX_RADIUS_M,
+            "radius_m must be a positive number of metres, at most {} (a wider radius is no prior: leave the prior out), got {}",
+            Self::MAX_RADIUS_M,
+            self.radius_m
+        );
+        Ok(())
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SearchParams {
     pub top_n: usize,
@@ -86,11 +110,7 @@ pub fn search(
         ensure!(q.len() == dim, "query has {} values; the gallery's descriptors have {dim}", q.len());
     }
     if let Some(p) = params.prior {
-        let valid = p.radius_m.is_finite()
-            && p.radius_m > 0.0
-            && (-90.0..=90.0).contains(&p.lat)
-            && (-180.0..=180.0).contains(&p.lon);
-        ensure!(valid, "a GPS prior needs lat in [-90, 90], lon in [-180, 180] and a positive radius");
+        p.validate()?;
     }
     let mut timing = SearchTiming::default();
     let start = Instant::now();
