@@ -100,7 +100,7 @@ paths:
         - {name: top_n, in: query, required: false, description: For raw bodies. Results to return., schema: {type: integer, minimum: 1, maximum: 50, default: 5}}
         - {name: lat, in: query, required: false, description: For raw bodies. GPS prior latitude., schema: {type: number, minimum: -90, maximum: 90}}
         - {name: lon, in: query, required: false, description: For raw bodies. GPS prior longitude., schema: {type: number, minimum: -180, maximum: 180}}
-        - {name: radius_m, in: query, required: false, description: For raw bodies. GPS prior radius in metres., schema: {type: number, exclusiveMinimum: 0}}
+        - {name: radius_m, in: query, required: false, description: For raw bodies. GPS prior radius in metres, at most 50 km., schema: {type: number, exclusiveMinimum: 0, maximum: 50000}}
       requestBody:
         required: true
         content:
@@ -113,7 +113,7 @@ paths:
                 top_n: {type: integer, minimum: 1, maximum: 50, default: 5}
                 lat: {type: number, minimum: -90, maximum: 90}
                 lon: {type: number, minimum: -180, maximum: 180}
-                radius_m: {type: number, exclusiveMinimum: 0}
+                radius_m: {type: number, exclusiveMinimum: 0, maximum: 50000}
           image/jpeg:
             schema: {type: string, contentMediaType: image/jpeg}
           image/png:
@@ -150,7 +150,7 @@ paths:
                     confidence: null
                     yaw_deg: 350.0
                     window: {index: 15, yaw_deg: 352.5, fov_deg: 60.0, heading_deg: null, bbox: {x: 1900, y: 341, width: 422, height: 342}}
-                photo: {width: 4000, height: 3000, orientation: 1, focal_length_mm: 5.4, focal_length_35mm: 26.0, horizontal_fov_deg: 69.4}
+                photo: {width: 4000, height: 3000, orientation: 1, focal_length_mm: 5.4, focal_length_35mm: 26.0, horizontal_fov_deg: 67.3}
                 timing_ms: {decode: 3.1, encode: 9.8, search: 1.2, rerank: 0.0, total: 14.1}
                 encoder: mobilenetv2/mean/224x224+crop/bilinear
         "400": {$ref: "#/components/responses/BadRequest"}

@@ -17,6 +17,7 @@ pub mod home;
 pub mod image_kind;
 pub mod imageops;
 pub mod indexer;
+pub mod lens;
 pub mod localize;
 pub mod photo_exif;
 pub mod rerank;

@@ -2,8 +2,8 @@
 //!
 //! The decoder applies the orientation itself (`encoder::preprocess`); this reads it again, with
 //! the focal length, so an answer can say what the photo covers beside the window that matched
-//! it: a 26 mm (35 mm equivalent) phone photo spans about 69° across its long side, and a window
-//! of 60° FoV is then a fair match. JPEG, PNG, WebP and HEIF are read alike (kamadak-exif reads
+//! it: a 4:3 photo at a 26 mm (35 mm) equivalent spans about 67° across its long side (the
+//! equivalence is by the frame's diagonal, see `lens`), and a window of 60° FoV is then a fair match. JPEG, PNG, WebP and HEIF are read alike (kamadak-exif reads
 //! every container), and a photo without EXIF simply has none of it.
 
 use serde::Serialize;
@@ -64,19 +64,12 @@ impl PhotoExif {
             orientation: self.orientation,
             focal_length_mm: self.focal_length_mm,
             focal_length_35mm: self.focal_length_35mm,
-            horizontal_fov_deg: self.focal_length_35mm.map(|f| horizontal_fov_deg(f, width, height)),
+            horizontal_fov_deg: self
+                .focal_length_35mm
+                .and_then(|f| crate::lens::PhotoFov::from_35mm_equivalent(f, width, height))
+                .map(|fov| fov.horizontal_deg),
         }
     }
-}
-
-/// The FoV across a `width` x `height` photo's width, for a 35 mm equivalent focal length: the
-/// long side spans the 36 mm of the frame, the short side the same angle's tangent scaled by the
-/// aspect (whatever the sensor's own aspect is).
-fn horizontal_fov_deg(focal_35mm: f64, width: u32, height: u32) -> f64 {
-    let half_long = (18.0 / focal_35mm).atan();
-    let (w, h) = (f64::from(width), f64::from(height));
-    let half = if w >= h { half_long } else { (half_long.tan() * w / h).atan() };
-    (2.0 * half).to_degrees()
 }
 
 #[cfg(test)]
@@ -85,11 +78,12 @@ mod tests {
 
     #[test]
     fn the_fov_follows_the_35mm_focal_length_and_the_upright_aspect() {
-        assert!((horizontal_fov_deg(26.0, 4000, 3000) - 69.39).abs() < 0.01);
+        let exif = PhotoExif { focal_length_35mm: Some(26.0), ..Default::default() };
+        let landscape = exif.describe(4000, 3000).horizontal_fov_deg.unwrap();
+        assert!((landscape - 67.30).abs() < 0.01, "{landscape}");
         // Portrait: the width is the short side.
-        let portrait = horizontal_fov_deg(26.0, 3000, 4000);
-        assert!((portrait - 2.0 * (18.0f64 / 26.0 * 0.75).atan().to_degrees()).abs() < 1e-9);
-        assert!(portrait < 69.39);
+        let portrait = exif.describe(3000, 4000).horizontal_fov_deg.unwrap();
+        assert!((portrait - 53.06).abs() < 0.01, "{portrait}");
         let none = PhotoExif::read(b"not an image");
         assert_eq!(none, PhotoExif::default());
         assert_eq!(none.describe(640, 480).horizontal_fov_deg, None);
