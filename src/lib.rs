@@ -20,5 +20,6 @@ pub mod rerank;
 pub mod rng;
 pub mod search;
 pub mod sha256;
+pub mod train;
 pub mod weights;
 pub mod windows;

@@ -46,6 +46,8 @@ enum Command {
     },
     /// Fetch the models and the demo panoramas, then encode sample photos.
     Demo(commands::demo::DemoArgs),
+    /// Train a linear head with PanoVPR's window triplet loss (use the training split).
+    Train(commands::train::TrainArgs),
     /// Fit the VLAD vocabularies that encoder ids pin by hash.
     Vocab {
         #[command(subcommand)]
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Bench { command } => commands::bench::run(command),
         Command::Demo(args) => commands::demo::run(args),
         Command::Vocab { command } => commands::vocab::run(command),
+        Command::Train(args) => commands::train::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

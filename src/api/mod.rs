@@ -76,6 +76,9 @@ pub struct ServeConfig {
     /// Hits re-ranked by local matches (0: off; also off for a gallery without local features).
     pub rerank: usize,
     pub seal_threshold: usize,
+    /// The trained head (`serve --head`) the gallery must have been built with; the server
+    /// refuses to start on a gallery that names none or another.
+    pub head: Option<crate::encoder::WhitenRef>,
 }
 
 impl ServeConfig {
@@ -101,6 +104,7 @@ impl ServeConfig {
             ann_k: crate::search::SearchParams::default().ann_k,
             rerank: crate::rerank::RerankParams::DEFAULT_K,
             seal_threshold: crate::gallery::DEFAULT_SEAL_THRESHOLD,
+            head: None,
         }
     }
 }
@@ -305,6 +309,9 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
     let mut gallery = Gallery::open(&config.gallery_dir, access, None).await?;
     gallery.set_seal_threshold(config.seal_threshold);
     let encoder_config = EncoderConfig::from_id(&gallery.config().encoder)?;
+    if let Some(head) = config.head {
+        encoder_config.ensure_head(head)?;
+    }
     let encoder = tokio::task::spawn_blocking(move || Encoder::load(encoder_config, &Device::Cpu))
         .await
         .context("loading the encoder")??;

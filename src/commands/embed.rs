@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use clap::{Args, ValueEnum};
-use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, Facet, WhitenRef, preprocess, vlad};
+use panoloc::encoder::whiten::Whitening;
+use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, EncoderId, Facet, ProjectionKind, preprocess, vlad};
 use panoloc::weights::ModelKind;
 use serde::Serialize;
 
@@ -51,8 +52,10 @@ pub struct EncoderArgs {
     pub vocab: Option<PathBuf>,
     /// A PCA-whitening file (from `panoloc vocab whiten`) applied after the aggregator; it is
     /// copied into $PANOLOC_HOME/tables like a vocabulary.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "head")]
     pub whiten: Option<PathBuf>,
+    #[command(flatten)]
+    pub head: HeadArg,
     /// Model input size, WxH.
     #[arg(long, default_value = "224x224")]
     pub size: String,
@@ -98,8 +101,10 @@ impl EncoderArgs {
             bail!("--vocab needs --aggregator vlad");
         }
         if let Some(path) = &self.whiten {
-            let whitening = panoloc::encoder::whiten::Whitening::install(path)?;
-            config.whiten = Some(WhitenRef { dims: whitening.out_dim, hash: whitening.hash });
+            config.whiten = Some(Whitening::install(ProjectionKind::Pca, path)?.reference(ProjectionKind::Pca));
+        }
+        if let Some(head) = self.head.install()? {
+            config.whiten = Some(head);
         }
         let (w, h) = self.size.split_once('x').context("--size must look like 224x224")?;
         config.preprocess.width = w.parse().context("--size width")?;
@@ -107,6 +112,32 @@ impl EncoderArgs {
         config.preprocess.center_crop = self.center_crop;
         config.validate()?;
         Ok(config)
+    }
+}
+
+/// `--head FILE`: a linear head trained by `panoloc train` (its `best.safetensors`), applied after
+/// the aggregator in place of a whitening. The file is copied into $PANOLOC_HOME/tables, and the
+/// encoder id names it by hash (`+head512-1a2b3c4d`), so galleries and queries of two heads never meet.
+#[derive(Args, Clone, Default)]
+pub struct HeadArg {
+    #[arg(long)]
+    pub head: Option<PathBuf>,
+}
+
+impl HeadArg {
+    /// Installs the head, if one was given, and returns how an encoder id names it.
+    pub fn install(&self) -> anyhow::Result<Option<panoloc::encoder::WhitenRef>> {
+        let Some(path) = &self.head else { return Ok(None) };
+        Ok(Some(Whitening::install(ProjectionKind::Head, path)?.reference(ProjectionKind::Head)))
+    }
+
+    /// For commands that take their encoder from a gallery: installs the head (so its hash
+    /// resolves here) and refuses a gallery built without it or with another head.
+    pub fn check_gallery(&self, gallery_encoder: &EncoderId) -> anyhow::Result<()> {
+        if let Some(head) = self.install()? {
+            EncoderConfig::from_id(gallery_encoder)?.ensure_head(head)?;
+        }
+        Ok(())
     }
 }
 

@@ -13,6 +13,7 @@ use panoloc::gallery::{Access, Gallery};
 use panoloc::geo::UtmZone;
 use serde_json::json;
 
+use super::embed::HeadArg;
 use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 
 #[derive(Args)]
@@ -32,6 +33,8 @@ pub struct EvalArgs {
     /// `--exact` ranks by brute force only; otherwise both run, to measure ANN against exact.
     #[command(flatten)]
     search: SearchArgs,
+    #[command(flatten)]
+    head: HeadArg,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
@@ -54,6 +57,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     }
     let gallery = runtime()?.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
     let snapshot = gallery.snapshot();
+    args.head.check_gallery(&snapshot.config().encoder)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let top_n = *RECALL_AT.iter().max().expect("non-empty");
     let options = EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n) };

@@ -11,6 +11,7 @@ use panoloc::gallery::{Access, Gallery};
 use panoloc::localize::{self, LocalizeResponse};
 use panoloc::search::{GpsPrior, SearchParams};
 
+use super::embed::HeadArg;
 use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 
 #[derive(Args)]
@@ -26,6 +27,8 @@ pub struct LocalizeArgs {
     json: bool,
     #[command(flatten)]
     search: SearchArgs,
+    #[command(flatten)]
+    head: HeadArg,
     /// GPS prior: only panoramas within --radius-m of --lat/--lon.
     #[arg(long, requires_all = ["lon", "radius_m"])]
     lat: Option<f64>,
@@ -49,6 +52,7 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let snapshot = gallery.snapshot();
     let calibration = rt.block_on(panoloc::search::confidence::for_gallery(&gallery))?;
     let reranker = args.search.reranker(&gallery)?;
+    args.head.check_gallery(&snapshot.config().encoder)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
     for path in &args.images {

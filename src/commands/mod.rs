@@ -14,4 +14,5 @@ pub mod localize;
 pub mod make_queries;
 pub mod models;
 pub mod serve;
+pub mod train;
 pub mod vocab;

@@ -6,6 +6,7 @@ use std::time::Duration;
 use clap::Args;
 use panoloc::api::{self, ServeConfig};
 
+use super::embed::HeadArg;
 use super::gallery_args::GalleryDir;
 
 #[derive(Args)]
@@ -72,11 +73,13 @@ pub struct ServeArgs {
     /// Seal the head into a segment once it holds this many windows.
     #[arg(long, default_value_t = panoloc::gallery::DEFAULT_SEAL_THRESHOLD, env = "PANOLOC_SEAL_THRESHOLD")]
     pub seal_threshold: usize,
+    #[command(flatten)]
+    pub head: HeadArg,
 }
 
 impl ServeArgs {
-    pub fn config(&self) -> ServeConfig {
-        ServeConfig {
+    pub fn config(&self) -> anyhow::Result<ServeConfig> {
+        Ok(ServeConfig {
             admin_token: self.admin_token.clone().filter(|t| !t.is_empty()),
             read_only: self.read_only,
             encode_workers: self.encode_workers.max(1),
@@ -95,12 +98,13 @@ impl ServeArgs {
             ann_k: self.ann_k,
             rerank: self.rerank,
             seal_threshold: self.seal_threshold.max(1),
+            head: self.head.install()?,
             ..ServeConfig::new(self.dir.gallery.clone(), self.addr)
-        }
+        })
     }
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    runtime.block_on(api::serve(args.config()))
+    runtime.block_on(api::serve(args.config()?))
 }

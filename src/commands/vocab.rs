@@ -8,7 +8,7 @@ use candle_core::Device;
 use clap::{Args, Subcommand};
 use panoloc::encoder::vlad::{self, Vocabulary, VocabularyInfo};
 use panoloc::encoder::whiten::{self, Whitening, WhiteningInfo};
-use panoloc::encoder::{Aggregator, Encoder};
+use panoloc::encoder::{Aggregator, Encoder, ProjectionKind};
 use panoloc::indexer;
 
 use super::embed::EncoderArgs;
@@ -104,7 +104,7 @@ fn whiten(args: WhitenArgs) -> anyhow::Result<()> {
     };
     let bytes = Whitening::to_bytes(&mean, &projection, &info)?;
     panoloc::durable::write_atomic(&args.out, |file| Ok(std::io::Write::write_all(file, &bytes)?))?;
-    let whitening = Whitening::install(&args.out)?;
+    let whitening = Whitening::install(ProjectionKind::Pca, &args.out)?;
     eprintln!("fitted on {samples} windows in {:.1} s", started.elapsed().as_secs_f64());
     println!("{}  +pca{}-{}  {}", args.out.display(), whitening.out_dim, whitening.hash, info.input);
     Ok(())

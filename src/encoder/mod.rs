@@ -63,9 +63,32 @@ impl Facet {
     }
 }
 
-/// An optional PCA-whitening after the aggregator: `dims` outputs, the pinned table of `hash`.
+/// What produced the linear table after the aggregator. Both are the same kind of table (a mean and
+/// a [d, D] projection, then L2), applied by one code path; the kind only says where it came from,
+/// so a trained head never passes for a fitted whitening in an id or in the tables directory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ProjectionKind {
+    /// PCA-whitening fitted by `panoloc vocab whiten`: `+pcaD-hash` in the id, `pca-hash` on disk.
+    #[default]
+    Pca,
+    /// A linear head trained by `panoloc train`: `+headD-hash` in the id, `head-hash` on disk.
+    Head,
+}
+
+impl ProjectionKind {
+    /// The id's and the tables directory's name for this kind.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pca => "pca",
+            Self::Head => "head",
+        }
+    }
+}
+
+/// An optional linear table after the aggregator: `dims` outputs, the pinned table of `hash`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WhitenRef {
+    pub kind: ProjectionKind,
     pub dims: usize,
     pub hash: vlad::TableHash,
 }
@@ -157,7 +180,7 @@ impl EncoderConfig {
     pub fn id(&self) -> EncoderId {
         let p = &self.preprocess;
         let crop = if p.center_crop { "+crop" } else { "" };
-        let whiten = self.whiten.map(|w| format!("+pca{}-{}", w.dims, w.hash)).unwrap_or_default();
+        let whiten = self.whiten.map(|w| format!("+{}{}-{}", w.kind.name(), w.dims, w.hash)).unwrap_or_default();
         EncoderId(format!(
             "{}/{}{whiten}/{}x{}{crop}/{}",
             self.readout(),
@@ -196,11 +219,15 @@ impl EncoderConfig {
             }
             None => (model_block, None, Facet::Token),
         };
-        let (aggregator, whiten) = match aggregator.rsplit_once("+pca") {
-            Some((aggregator, pca)) => {
-                let (dims, hash) = pca.split_once('-').with_context(|| format!("whitening in {text:?}"))?;
-                let dims = dims.parse().with_context(|| format!("whitening dimensions in {text:?}"))?;
-                (aggregator, Some(WhitenRef { dims, hash: vlad::TableHash::parse(hash)? }))
+        let projection = [ProjectionKind::Pca, ProjectionKind::Head]
+            .into_iter()
+            .find_map(|kind| aggregator.rsplit_once(&format!("+{}", kind.name())).map(|(a, rest)| (kind, a, rest)));
+        let (aggregator, whiten) = match projection {
+            Some((kind, aggregator, table)) => {
+                let (dims, hash) =
+                    table.split_once('-').with_context(|| format!("{} table in {text:?}", kind.name()))?;
+                let dims = dims.parse().with_context(|| format!("{} dimensions in {text:?}", kind.name()))?;
+                (aggregator, Some(WhitenRef { kind, dims, hash: vlad::TableHash::parse(hash)? }))
             }
             None => (aggregator, None),
         };
@@ -244,6 +271,16 @@ impl EncoderConfig {
             Some(w) => w.dims,
             None => self.aggregator.dim(channels),
         }
+    }
+
+    /// Refuses this configuration unless its table after the aggregator is `head`: a gallery built
+    /// with one trained head never answers queries encoded with another (or with none).
+    pub fn ensure_head(&self, head: WhitenRef) -> anyhow::Result<()> {
+        if self.whiten != Some(head) {
+            let named = format!("+{}{}-{}", head.kind.name(), head.dims, head.hash);
+            bail!("the gallery's encoder is {}, which does not name the head {named}", self.id());
+        }
+        Ok(())
     }
 
     /// This configuration without its whitening: what a whitening table is fitted on.
@@ -304,12 +341,13 @@ impl Encoder {
             _ => None,
         };
         let whitening = match config.whiten {
-            Some(WhitenRef { dims, hash }) => {
-                let whitening = whiten::Whitening::resolve(hash)?;
+            Some(WhitenRef { kind, dims, hash }) => {
+                let whitening = whiten::Whitening::resolve(kind, hash)?;
                 let input = config.unwhitened().id();
                 if whitening.out_dim != dims || whitening.info.input != input.0 {
                     bail!(
-                        "whitening {hash} maps {} to {} dimensions, not {input} to {dims}",
+                        "{} table {hash} maps {} to {} dimensions, not {input} to {dims}",
+                        kind.name(),
                         whitening.info.input,
                         whitening.out_dim
                     );
@@ -484,13 +522,19 @@ mod tests {
         assert_ne!(other.id(), v.id(), "another vocabulary, another id");
         configs.push(other);
         let mut w = v;
-        w.whiten = Some(WhitenRef { dims: 512, hash: vlad::TableHash(0xdead_beef) });
+        w.whiten = Some(WhitenRef { kind: ProjectionKind::Pca, dims: 512, hash: vlad::TableHash(0xdead_beef) });
         assert_eq!(w.id().0, "dinov2-s14.b7v/vlad32-1a2b3c4d+pca512-deadbeef/224x224/bilinear");
         assert_eq!((w.dim(), w.unwhitened()), (512, v));
         configs.push(w);
+        let mut h = v;
+        h.whiten = Some(WhitenRef { kind: ProjectionKind::Head, dims: 512, hash: vlad::TableHash(0xdead_beef) });
+        assert_eq!(h.id().0, "dinov2-s14.b7v/vlad32-1a2b3c4d+head512-deadbeef/224x224/bilinear");
+        assert_ne!(h.id(), w.id(), "a trained head is not the whitening it started from");
+        assert!(h.ensure_head(h.whiten.unwrap()).is_ok() && w.ensure_head(h.whiten.unwrap()).is_err());
+        configs.push(h);
         let mut g = EncoderConfig::default_for(ModelKind::Dinov2S14);
         g.aggregator = Aggregator::ClsGem { p: 3.0 };
-        g.whiten = Some(WhitenRef { dims: 256, hash: vlad::TableHash(7) });
+        g.whiten = Some(WhitenRef { kind: ProjectionKind::Pca, dims: 256, hash: vlad::TableHash(7) });
         assert_eq!(g.id().0, "dinov2-s14.b8/cls+gem+pca256-00000007/224x224/bilinear");
         configs.push(g);
         for config in configs {

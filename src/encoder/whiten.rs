@@ -1,6 +1,7 @@
 //! PCA-whitening of descriptors: a pinned table (mean [D], projection [d, D]) fitted on training
 //! windows' descriptors, applied after the aggregator and followed by L2 normalisation. It is named
-//! in the encoder id by its hash (`+pca512-1a2b3c4d`), as VLAD vocabularies are.
+//! in the encoder id by its hash (`+pca512-1a2b3c4d`), as VLAD vocabularies are. A linear head
+//! trained by `panoloc train` is the same table under another kind (`+head512-1a2b3c4d`).
 //!
 //! The fit works on the n x n Gram matrix of the centred samples (n is far below D for VLAD) and
 //! diagonalises it by cyclic Jacobi rotations, so it needs no linear-algebra library.
@@ -13,6 +14,7 @@ use rayon::prelude::*;
 use safetensors::{Dtype, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 
+use super::ProjectionKind;
 use super::vlad::{TableHash, install_bytes, normalise, read_f32, read_info, resolve_bytes};
 
 /// The whitenings that ship with panoloc, compiled in.
@@ -61,16 +63,25 @@ impl Whitening {
         Ok(Self { in_dim, out_dim, mean, projection, info, hash: TableHash::of(bytes) })
     }
 
-    pub fn resolve(hash: TableHash) -> anyhow::Result<Arc<Self>> {
-        Ok(Arc::new(Self::from_bytes(&resolve_bytes(BUILTIN_WHITENINGS, "pca", hash)?)?))
+    pub fn resolve(kind: ProjectionKind, hash: TableHash) -> anyhow::Result<Arc<Self>> {
+        let builtin = match kind {
+            ProjectionKind::Pca => BUILTIN_WHITENINGS,
+            ProjectionKind::Head => &[],
+        };
+        Ok(Arc::new(Self::from_bytes(&resolve_bytes(builtin, kind.name(), hash)?)?))
     }
 
-    /// Copies a whitening file into the tables directory under its hash and returns it.
-    pub fn install(path: &Path) -> anyhow::Result<Self> {
+    /// Copies a table file into the tables directory under its kind and hash and returns it.
+    pub fn install(kind: ProjectionKind, path: &Path) -> anyhow::Result<Self> {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let whitening = Self::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
-        install_bytes("pca", whitening.hash, &bytes)?;
+        install_bytes(kind.name(), whitening.hash, &bytes)?;
         Ok(whitening)
+    }
+
+    /// How an encoder configuration names this table as `kind`.
+    pub fn reference(&self, kind: ProjectionKind) -> super::WhitenRef {
+        super::WhitenRef { kind, dims: self.out_dim, hash: self.hash }
     }
 
     /// Projects each row of `rows` [n * in_dim] and L2-normalises it: [n * out_dim].

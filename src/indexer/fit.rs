@@ -59,10 +59,18 @@ pub fn window_descriptors(
 ) -> anyhow::Result<Vec<f32>> {
     let mut out = Vec::new();
     for (i, source) in sources.iter().enumerate() {
-        let crops = windows_of(source, windows)?;
-        let rows: Vec<Vec<f32>> = encoder.encode_images(&crops)?.into_par_iter().map(|d| d.values).collect();
-        rows.iter().for_each(|r| out.extend_from_slice(r));
+        panorama_window_descriptors(encoder, windows, source)?.iter().for_each(|r| out.extend_from_slice(r));
         tracing::info!(panorama = i + 1, of = sources.len(), "encoded windows");
     }
     Ok(out)
+}
+
+/// The descriptor of each window of one panorama, in window order (what `index` would store).
+pub fn panorama_window_descriptors(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    source: &SourcePanorama,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    let crops = windows_of(source, windows)?;
+    Ok(encoder.encode_images(&crops)?.into_par_iter().map(|d| d.values).collect())
 }

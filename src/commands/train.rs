@@ -1,0 +1,214 @@
+//! `panoloc train --panoramas INPUT... --out run/`: trains a linear head with PanoVPR's window
+//! triplet loss (see `panoloc::train`); `--head run/best.safetensors` then uses it everywhere.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use candle_core::Device;
+use clap::{Args, ValueEnum};
+use panoloc::encoder::Encoder;
+use panoloc::encoder::whiten::{self, Whitening, WhiteningInfo};
+use panoloc::eval::queries::Protocol;
+use panoloc::eval::query_set::QuerySetOptions;
+use panoloc::indexer;
+use panoloc::rng::Rng;
+use panoloc::train::data::{self, QueryInput, TrainingData};
+use panoloc::train::{self, TrainOptions};
+
+use super::embed::EncoderArgs;
+use super::gallery_args::WindowArgs;
+
+/// What learns. Only the head on a frozen backbone and aggregator is implemented.
+#[derive(Clone, Copy, ValueEnum)]
+enum Trainable {
+    /// A linear projection + L2 after the aggregator, initialised from a PCA-whitening.
+    Head,
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Training panoramas: a manifest CSV, folders or Pitts250k-P2E `database_pano_clean` (as
+    /// `index` reads them). Use the training split only.
+    #[arg(long, required = true, num_args = 1..)]
+    panoramas: Vec<PathBuf>,
+    /// Where checkpoints (last/best.safetensors), state.json, log.csv and curves.svg go.
+    #[arg(long)]
+    out: PathBuf,
+    /// Real training photos: query CSVs or Pitts250k-P2E `queries_split` folders with coordinates.
+    #[arg(long, num_args = 1..)]
+    queries: Vec<PathBuf>,
+    /// Render K views per panorama with the `hard` protocol's augmentations (once, kept in the cache).
+    #[arg(long, default_value_t = 0)]
+    synthetic_queries: usize,
+    /// Render K views per panorama that has a geotagged neighbour; its positives are the
+    /// neighbours, the panorama itself excluded.
+    #[arg(long, default_value_t = 0)]
+    neighbour_queries: usize,
+    /// Seed of the rendered training views (the dev protocols use 1-4: keep clear of them).
+    #[arg(long, default_value_t = 14)]
+    query_seed: u64,
+    #[arg(long, value_enum, default_value_t = Trainable::Head)]
+    trainable: Trainable,
+    /// The table the head starts from: a whitening of the encoder's output (`vocab whiten`) or an
+    /// earlier head. Without it, a PCA-whitening is fitted on a sample of training windows.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Without --init: the head's output dimensions and the windows sampled for its PCA.
+    #[arg(long, default_value_t = 512)]
+    dims: usize,
+    #[arg(long, default_value_t = 800)]
+    init_samples: usize,
+    #[arg(long, default_value_t = 30)]
+    epochs: usize,
+    /// Adam's learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// Queries per step.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = train::loss::DEFAULT_MARGIN)]
+    margin: f64,
+    /// Hard negatives per query.
+    #[arg(long, default_value_t = 10)]
+    negatives: usize,
+    /// A panorama within this distance (m) of a query, or named by it, may be its positive.
+    #[arg(long, default_value_t = 10.0)]
+    train_positive_dist: f64,
+    /// Negatives lie farther than this (m), or at an unknown distance.
+    #[arg(long, default_value_t = 25.0)]
+    train_negative_dist: f64,
+    /// The share of panoramas held out for validation, by whole places.
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// Queries and panoramas sampled by each cache refresh (partial mining).
+    #[arg(long, default_value_t = 1000)]
+    mining_queries: usize,
+    #[arg(long, default_value_t = 200)]
+    mining_panoramas: usize,
+    /// Epochs without a better validation R@5 before stopping.
+    #[arg(long, default_value_t = 5)]
+    patience: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Where the encoded windows and queries are cached; default OUT/cache.
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    #[command(flatten)]
+    encoder: EncoderArgs,
+    #[command(flatten)]
+    windows: WindowArgs,
+}
+
+pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let Trainable::Head = args.trainable;
+    let config = args.encoder.config()?;
+    if config.whiten.is_some() {
+        bail!("the head is trained on the aggregator's output: leave --whiten/--head out and give the start as --init");
+    }
+    let windows = args.windows.gallery_config(&config)?.windows;
+    let sources = indexer::discover(&args.panoramas, None)?;
+    if sources.is_empty() {
+        bail!("no panoramas found in {:?}", args.panoramas);
+    }
+    let mut inputs: Vec<QueryInput> = args.queries.iter().cloned().map(QueryInput::Listed).collect();
+    let rendered = |protocol, per_panorama| QuerySetOptions {
+        protocol,
+        seed: args.query_seed,
+        per_panorama,
+        ..Default::default()
+    };
+    if args.synthetic_queries > 0 {
+        inputs.push(QueryInput::Rendered(rendered(Protocol::Hard, args.synthetic_queries)));
+    }
+    if args.neighbour_queries > 0 {
+        // The neighbours a view names are its positives, so they are chosen by the training radius.
+        let options = QuerySetOptions {
+            neighbour_radius_m: args.train_positive_dist,
+            ..rendered(Protocol::Neighbour, args.neighbour_queries)
+        };
+        inputs.push(QueryInput::Rendered(options));
+    }
+    let encoder = Encoder::load(config, &Device::Cpu)?;
+    let cache = args.cache.clone().unwrap_or_else(|| args.out.join("cache"));
+    let started = std::time::Instant::now();
+    let data = data::prepare(&encoder, &windows, &sources, &inputs, &cache, true)?;
+    eprintln!(
+        "{} panoramas x {} windows and {} queries ready in {:.0} s",
+        data.places.len(),
+        data.windows_per_panorama,
+        data.queries.len(),
+        started.elapsed().as_secs_f64()
+    );
+    let init = match &args.init {
+        Some(path) => {
+            Whitening::from_bytes(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?)
+                .with_context(|| format!("reading {}", path.display()))?
+        }
+        None => fit_init(&data, args.dims, args.init_samples, args.seed)?,
+    };
+    let options = TrainOptions {
+        out: args.out.clone(),
+        epochs: args.epochs,
+        learning_rate: args.lr,
+        batch: args.batch,
+        margin: args.margin,
+        negatives: args.negatives,
+        positive_dist_m: args.train_positive_dist,
+        negative_dist_m: args.train_negative_dist,
+        val_fraction: args.val_fraction,
+        mining_queries: args.mining_queries,
+        mining_panoramas: args.mining_panoramas,
+        patience: args.patience,
+        seed: args.seed,
+        resume: args.resume,
+        progress: true,
+        ..Default::default()
+    };
+    let started = std::time::Instant::now();
+    let summary = train::train(&data, &init, &options)?;
+    let best = Whitening::from_bytes(&std::fs::read(&summary.best)?)?;
+    eprintln!(
+        "trained {} epochs in {:.0} s on {} queries of {} panoramas ({} validation queries of {} held-out panoramas, \
+         {} queries without a positive skipped)",
+        summary.state.epoch,
+        started.elapsed().as_secs_f64(),
+        summary.train_queries,
+        summary.train_panoramas,
+        summary.val_queries,
+        summary.val_panoramas,
+        summary.skipped_queries
+    );
+    println!(
+        "{}  +head{}-{}  best epoch {} (validation R@1 {:.2}, R@5 {:.2})",
+        summary.best.display(),
+        best.out_dim,
+        best.hash,
+        summary.state.best_epoch,
+        summary.state.best_r1,
+        summary.state.best_r5
+    );
+    Ok(())
+}
+
+/// A PCA-whitening (power 1) of up to `samples` training windows drawn with `seed`.
+fn fit_init(data: &TrainingData, dims: usize, samples: usize, seed: u64) -> anyhow::Result<Whitening> {
+    let windows = data.windows.len() / data.dim;
+    let mut order: Vec<usize> = (0..windows).collect();
+    let mut rng = Rng::new(seed);
+    for i in (1..order.len()).rev() {
+        order.swap(i, rng.below(i + 1));
+    }
+    order.truncate(samples);
+    let rows: Vec<f32> =
+        order.iter().flat_map(|&w| data.windows[w * data.dim..(w + 1) * data.dim].iter().copied()).collect();
+    eprintln!("fitting the initial PCA-whitening to {dims} dimensions on {} windows", order.len());
+    let (mean, projection) = whiten::fit_pca(&rows, data.dim, dims, 1.0)?;
+    let info = WhiteningInfo {
+        input: data.encoder.0.clone(),
+        fitted_with: format!("PCA to {dims} dimensions, power 1; {} training windows, seed {seed}", order.len()),
+    };
+    Whitening::from_bytes(&Whitening::to_bytes(&mean, &projection, &info)?)
+}
