@@ -44,6 +44,10 @@ pub struct TrainArgs {
     /// neighbours, the panorama itself excluded.
     #[arg(long, default_value_t = 0)]
     neighbour_queries: usize,
+    /// How near a neighbour must be for a `--neighbour-queries` view to name it as a positive
+    /// (m); default: --train-positive-dist.
+    #[arg(long)]
+    neighbour_radius: Option<f64>,
     /// Seed of the rendered training views (the dev protocols use 1-4: keep clear of them).
     #[arg(long, default_value_t = 14)]
     query_seed: u64,
@@ -60,11 +64,13 @@ pub struct TrainArgs {
     init_samples: usize,
     #[arg(long, default_value_t = 30)]
     epochs: usize,
-    /// Adam's learning rate.
-    #[arg(long, default_value_t = 1e-4)]
+    /// Adam's learning rate (1e-4 barely moved the head in an epoch on the odd split; see
+    /// docs/RESULTS.md "Training (issue 14)").
+    #[arg(long, default_value_t = 1e-3)]
     lr: f64,
-    /// Queries per step.
-    #[arg(long, default_value_t = 16)]
+    /// Queries per step. A batch of 64 shares most of its panoramas, so an epoch costs about a
+    /// third of what batches of 16 cost.
+    #[arg(long, default_value_t = 64)]
     batch: usize,
     #[arg(long, default_value_t = train::loss::DEFAULT_MARGIN)]
     margin: f64,
@@ -126,7 +132,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if args.neighbour_queries > 0 {
         // The neighbours a view names are its positives, so they are chosen by the training radius.
         let options = QuerySetOptions {
-            neighbour_radius_m: args.train_positive_dist,
+            neighbour_radius_m: args.neighbour_radius.unwrap_or(args.train_positive_dist),
             ..rendered(Protocol::Neighbour, args.neighbour_queries)
         };
         inputs.push(QueryInput::Rendered(options));

@@ -69,15 +69,11 @@ pub fn svg(records: &[EpochRecord]) -> String {
     out + "</svg>\n"
 }
 
+/// A named, coloured line of (epoch, value) points.
+type Series<'a> = (&'a str, &'a str, &'a [(f64, f64)]);
+
 /// One chart at x offset `left`: axes, the y range's ends, epoch ticks and a polyline per series.
-fn chart(
-    left: f64,
-    w: f64,
-    h: f64,
-    title: &str,
-    series: &[(&str, &str, &[(f64, f64)])],
-    (y0, y1): (f64, f64),
-) -> String {
+fn chart(left: f64, w: f64, h: f64, title: &str, series: &[Series], (y0, y1): (f64, f64)) -> String {
     let (pl, pr, pt, pb) = (48.0, 12.0, 24.0, 32.0);
     let last = series.iter().flat_map(|s| s.2.iter().map(|p| p.0)).fold(1.0, f64::max);
     let first = series.iter().flat_map(|s| s.2.iter().map(|p| p.0)).fold(last, f64::min);

@@ -66,8 +66,8 @@ impl Default for TrainOptions {
         Self {
             out: PathBuf::from("run"),
             epochs: 30,
-            learning_rate: 1e-4,
-            batch: 16,
+            learning_rate: 1e-3,
+            batch: 64,
             margin: loss::DEFAULT_MARGIN,
             negatives: 10,
             positive_dist_m: 10.0,
@@ -89,7 +89,8 @@ impl TrainOptions {
         if self.epochs == 0 || self.batch == 0 || self.negatives == 0 || self.mining_queries == 0 {
             bail!("--epochs, --batch, --negatives and --mining-queries must be at least 1");
         }
-        if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) || !(self.margin > 0.0) {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !positive(self.learning_rate) || !positive(self.margin) {
             bail!("the learning rate and the margin must be positive");
         }
         if !(0.0..1.0).contains(&self.val_fraction) {
