@@ -105,6 +105,13 @@ pub fn prepare(
     if queries.is_empty() {
         bail!("no training queries: give --synthetic-queries, --neighbour-queries or --queries");
     }
+    // Training panoramas are not in a gallery yet, so a gallery id names nothing here.
+    if let Some(q) = queries.iter().find(|q| !q.panorama_ids.is_empty() || !q.excluded_ids.is_empty()) {
+        bail!(
+            "{} names panoramas by gallery id; training queries name them by external id or by position",
+            q.file.display()
+        );
+    }
     let query_key = format!("{}\n{}", encoder.id(), files_key(queries.iter().map(|q| q.file.as_path()))?);
     let bar = progress_bar(queries.len() as u64, "encoding queries", progress);
     let query_descriptors = cached(&dir.join("queries"), &query_key, dim, || {

@@ -215,6 +215,15 @@ pub fn train(data: &TrainingData, init: &Whitening, options: &TrainOptions) -> a
     let (mut state, head) = if options.resume && state_path.exists() {
         let state: RunState = serde_json::from_slice(&std::fs::read(&state_path)?).context("reading state.json")?;
         let last = Whitening::from_bytes(&std::fs::read(&last_path).context("reading last.safetensors")?)?;
+        if last.info.input != init.info.input || last.in_dim != init.in_dim || last.out_dim != init.out_dim {
+            bail!(
+                "--resume: {} maps {} to {} dimensions, not this run's {}",
+                last_path.display(),
+                last.info.input,
+                last.out_dim,
+                init.info.input
+            );
+        }
         (state, LinearHead::from_table(&last, &device)?)
     } else {
         if options.resume {
@@ -456,7 +465,7 @@ impl Run<'_> {
         Ok(out)
     }
 
-    /// Recall@1 and @5 (percent) of the validation queries, each ranking every panoramas it does
+    /// Recall@1 and @5 (percent) of the validation queries, each ranking every panorama it does
     /// not exclude by d(q, y); (0, 0) without validation queries.
     fn validate(&self) -> anyhow::Result<(f64, f64)> {
         if self.roles.val.is_empty() {
