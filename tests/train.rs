@@ -99,6 +99,20 @@ fn bad_options_and_mismatched_tables_are_refused() {
     other.info.input = "another/encoder/1x1/bilinear".into();
     let err = train(&data, &other, &options).err().unwrap().to_string();
     assert!(err.contains("initial table"), "{err}");
-    let err = train(&data, &init(&data), &TrainOptions { val_fraction: 1.0, ..options }).err().unwrap().to_string();
+    let err =
+        train(&data, &init(&data), &TrainOptions { val_fraction: 1.0, ..options.clone() }).err().unwrap().to_string();
     assert!(err.contains("--val-fraction"), "{err}");
+    // A run of an 8-d head cannot be resumed as a 6-d one.
+    train(
+        &data,
+        &init(&data),
+        &TrainOptions { epochs: 1, mining_panoramas: PANORAMAS, negatives: 3, ..options.clone() },
+    )
+    .unwrap();
+    let (mean, projection) = fit_pca(&data.windows, DIM, 6, 1.0).unwrap();
+    let info = WhiteningInfo { input: data.encoder.0.clone(), fitted_with: "test".into() };
+    let narrower = Whitening::from_bytes(&Whitening::to_bytes(&mean, &projection, &info).unwrap()).unwrap();
+    let resume = TrainOptions { epochs: 2, resume: true, mining_panoramas: PANORAMAS, negatives: 3, ..options };
+    let err = train(&data, &narrower, &resume).err().unwrap().to_string();
+    assert!(err.contains("--resume"), "{err}");
 }
