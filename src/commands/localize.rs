@@ -12,6 +12,7 @@ use panoloc::localize::{self, LocalizeResponse};
 use panoloc::photo_exif::PhotoExif;
 use panoloc::search::{GpsPrior, SearchParams};
 
+use super::embed::HeadArg;
 use super::gallery_args::{GalleryDir, SearchArgs, runtime};
 
 #[derive(Args)]
@@ -29,6 +30,8 @@ pub struct LocalizeArgs {
     json: bool,
     #[command(flatten)]
     search: SearchArgs,
+    #[command(flatten)]
+    head: HeadArg,
     /// GPS prior: only panoramas within --radius-m of --lat/--lon.
     #[arg(long, requires_all = ["lon", "radius_m"])]
     lat: Option<f64>,
@@ -54,6 +57,7 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     let snapshot = gallery.snapshot();
     let reranker = args.search.reranker(&gallery)?;
     let calibration = rt.block_on(localize::calibration(&gallery, reranker.as_ref()))?;
+    args.head.check_gallery(&snapshot.config().encoder)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
     for path in &args.images {
