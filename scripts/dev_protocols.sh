@@ -69,6 +69,8 @@ if [ ! -f "$gallery.done" ]; then
     "$bin" index --gallery "$gallery" "$set_dir/manifest.csv" "$@" >&2
     echo "$(( $(date +%s) - start ))" > "$gallery.done"
 fi
+# DEV_INDEX_ONLY=1: render and index, no eval (scripts/window_banks.sh evaluates with --predictions).
+[ -z "${DEV_INDEX_ONLY:-}" ] || exit 0
 table=""
 for protocol in synthetic hard neighbour; do
     result=$("$bin" eval --gallery "$gallery" --queries "$set_dir/q_$protocol/queries.csv" --json)

@@ -24,8 +24,8 @@ for bank in "${banks[@]}"; do
     [[ "$bank" == *:* ]] && pitch=${bank#*:}
     flags=("${encoder[@]}" --fov "$fov" --local-features false)
     [ "$pitch" = 0 ] || flags+=(--pitch "$pitch")
-    # dev_protocols.sh indexes once (the gallery is reused on a second run) and prints the row.
-    "$(dirname "$0")/dev_protocols.sh" "$dev" "${flags[@]}" > /dev/null
+    # dev_protocols.sh renders the query sets and indexes once (the gallery is reused on a second run).
+    DEV_INDEX_ONLY=1 "$(dirname "$0")/dev_protocols.sh" "$dev" "${flags[@]}" > /dev/null
     gallery="$dev/odd/$(echo "g ${flags[*]}" | tr -c 'a-zA-Z0-9\n' '_')"
     for protocol in synthetic hard neighbour; do
         pred="$gallery.$protocol.jsonl"

@@ -121,6 +121,7 @@ impl EncoderArgs {
 /// encoder id names it by hash (`+head512-1a2b3c4d`), so galleries and queries of two heads never meet.
 #[derive(Args, Clone, Default)]
 pub struct HeadArg {
+    /// A head trained by `panoloc train` (its best.safetensors), named by hash in the encoder id
     #[arg(long)]
     pub head: Option<PathBuf>,
 }
