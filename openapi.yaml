@@ -77,7 +77,8 @@ paths:
       summary: Prometheus metrics.
       description: >
         `panoloc_http_request_duration_seconds` (histogram by `route` and `status`),
-        `panoloc_encode_queue_depth`, `panoloc_encode_queue_capacity`, `panoloc_gallery_panoramas`,
+        `panoloc_encode_queue_depth`, `panoloc_encode_queue_capacity`, `panoloc_encode_service_seconds`,
+        `panoloc_encode_wait_budget_seconds`, `panoloc_gallery_panoramas`,
         `panoloc_gallery_windows`, `panoloc_gallery_segments`, `panoloc_indexing_backlog`, `panoloc_ready`.
       operationId: metrics
       responses:
@@ -157,6 +158,7 @@ paths:
         "408": {$ref: "#/components/responses/BodyTimeout"}
         "413": {$ref: "#/components/responses/TooLarge"}
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
+        "429": {$ref: "#/components/responses/RateLimited"}
         "500": {$ref: "#/components/responses/Internal"}
         "503": {$ref: "#/components/responses/Unavailable"}
   /v1/panoramas:
@@ -388,13 +390,21 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: not_ready, message: the gallery is still loading}}
     Unavailable:
-      description: "Overloaded (the encode queue is full: overloaded, answered before the body is read), still loading (not_ready), too slow (timeout), or past the connection limit (too_many_connections). Retry after the Retry-After seconds."
+      description: "Overloaded (the encode queue is full, or a photo's expected wait is over the wait budget: overloaded, answered before the body is read), still loading (not_ready), too slow (timeout), or past the connection limit (too_many_connections). Retry after the Retry-After seconds."
       headers:
         Retry-After: {schema: {type: integer}}
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: overloaded, message: the server is busy encoding other photos; retry shortly}}
+    RateLimited:
+      description: "This client (by IP) sent more than `--rate-limit-per-minute` (rate_limited; off by default). Retry after the Retry-After seconds."
+      headers:
+        Retry-After: {schema: {type: integer}}
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+          example: {error: {code: rate_limited, message: too many requests from this client; retry in 10 s}}
     BodyTimeout:
       description: "The body did not arrive within the body read timeout (body_timeout); the connection is closed."
       content:

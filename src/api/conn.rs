@@ -75,7 +75,7 @@ pub async fn serve(listener: TcpListener, app: Router, limits: ConnLimits, shutd
     loop {
         let stream = tokio::select! {
             accepted = listener.accept() => match accepted {
-                Ok((stream, _)) => stream,
+                Ok(accepted) => accepted,
                 Err(e) => {
                     // EMFILE and friends: wait a little rather than spin; the connection stays queued.
                     tracing::warn!(error = %e, "accept failed");
@@ -85,6 +85,7 @@ pub async fn serve(listener: TcpListener, app: Router, limits: ConnLimits, shutd
             },
             () = &mut shutdown => break,
         };
+        let (stream, peer) = stream;
         let _ = stream.set_nodelay(true);
         let Some(slot) = Slot::take(&open, limits.max_connections) else {
             refuse(stream, &refusing);
@@ -99,6 +100,8 @@ pub async fn serve(listener: TcpListener, app: Router, limits: ConnLimits, shutd
             let flag = BodyTimedOut::default();
             let (mut parts, body) = request.into_parts();
             parts.extensions.insert(flag.clone());
+            // The peer, for per-client rate limiting.
+            parts.extensions.insert(axum::extract::ConnectInfo(peer));
             let body = Body::new(TimedBody::new(body, body_timeout, flag));
             let response = app.clone().oneshot(Request::from_parts(parts, body));
             async move {

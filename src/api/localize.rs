@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::time::Instant;
 
 use axum::Json;
-use axum::extract::{Query, Request, State};
+use axum::extract::{ConnectInfo, Query, Request, State};
 use axum::http::StatusCode;
 
 use super::SharedState;
@@ -38,13 +38,19 @@ pub async fn localize(
     request: Request,
 ) -> ApiResult<Json<LocalizeResponse>> {
     let service = state.service()?;
-    // A place in the encode pool before a byte of the body is read: a full pool is a 503 at once.
-    let admission = state.pool.admit().map_err(pool_error)?;
+    if let (Some(limiter), Some(ConnectInfo(peer))) =
+        (&state.rate_limit, request.extensions().get::<ConnectInfo<std::net::SocketAddr>>())
+    {
+        limiter.check(peer.ip())?;
+    }
+    // A place in the encode pool before a byte of the body is read: a full pool, or a wait over
+    // the budget, is a 503 at once.
+    let admission = state.pool.admit_by_wait().map_err(pool_error)?;
     let upload = read_upload(request, state.config.max_query_bytes, query).await?;
     let params = search_params(&upload, &state)?;
     let max_pixels = state.config.max_query_pixels;
     let snapshot = service.gallery.snapshot();
-    let answer = state
+    let (answer, took) = state
         .pool
         .run_admitted(admission, move || {
             let start = Instant::now();
@@ -54,11 +60,23 @@ pub async fn localize(
             let reranker = service.reranker.as_ref();
             let calibration = service.calibration.as_ref();
             let exif = PhotoExif::read(&upload.bytes);
-            localize::localize(&service.encoder, &snapshot, &photo, &exif, &params, reranker, calibration, decode_ms)
-                .map_err(ApiError::from)
+            let answer = localize::localize(
+                &service.encoder,
+                &snapshot,
+                &photo,
+                &exif,
+                &params,
+                reranker,
+                calibration,
+                decode_ms,
+            )
+            .map_err(ApiError::from)?;
+            Ok::<_, ApiError>((answer, start.elapsed()))
         })
         .await
         .map_err(pool_error)??;
+    // Only photos that were searched: a quick refusal of a bad image says nothing of the queue's pace.
+    state.pool.record_service(took);
     Ok(Json(answer))
 }
 
@@ -88,8 +106,12 @@ pub fn image_error(err: anyhow::Error) -> ApiError {
 }
 
 pub fn pool_error(err: PoolError) -> ApiError {
-    match err {
+    match &err {
         PoolError::Busy => ApiError::busy("the server is busy encoding other photos; retry shortly", 1),
+        PoolError::WaitTooLong { .. } => {
+            let retry_after = err.retry_after_s();
+            ApiError::busy(format!("the server is busy: {err}; retry shortly"), retry_after)
+        }
         PoolError::Panicked => ApiError::internal(&anyhow::anyhow!("an encode job panicked")),
     }
 }

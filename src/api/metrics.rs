@@ -41,6 +41,9 @@ pub struct Metrics {
 pub struct Gauges {
     pub queue_depth: usize,
     pub queue_capacity: usize,
+    /// Seconds: the EWMA of photos' service time, and the wait budget (0 until measured).
+    pub service_s: f64,
+    pub wait_budget_s: f64,
     pub panoramas: usize,
     pub windows: usize,
     pub segments: usize,
@@ -92,6 +95,18 @@ impl Metrics {
             "Jobs the encode pool holds before answering 503.",
             gauges.queue_capacity as f64,
         );
+        gauge(
+            &mut out,
+            "panoloc_encode_service_seconds",
+            "Recent photos' decode, encode and search time (EWMA).",
+            gauges.service_s,
+        );
+        gauge(
+            &mut out,
+            "panoloc_encode_wait_budget_seconds",
+            "A photo is admitted while its expected wait fits this.",
+            gauges.wait_budget_s,
+        );
         gauge(&mut out, "panoloc_gallery_panoramas", "Searchable panoramas.", gauges.panoramas as f64);
         gauge(&mut out, "panoloc_gallery_windows", "Searchable window descriptors.", gauges.windows as f64);
         gauge(&mut out, "panoloc_gallery_segments", "Sealed segments.", gauges.segments as f64);
@@ -128,6 +143,8 @@ mod tests {
         let text = m.render(&Gauges {
             queue_depth: 1,
             queue_capacity: 9,
+            service_s: 0.25,
+            wait_budget_s: 0.75,
             panoramas: 3,
             windows: 48,
             segments: 1,
@@ -140,5 +157,6 @@ mod tests {
         assert!(text.contains(r#"count{route="/v1/localize",status="200"} 2"#), "{text}");
         assert!(text.contains(r#"count{route="/v1/localize",status="503"} 1"#), "{text}");
         assert!(text.contains("panoloc_indexing_backlog 2"), "{text}");
+        assert!(text.contains("panoloc_encode_wait_budget_seconds 0.75"), "{text}");
     }
 }

@@ -16,6 +16,7 @@ pub mod metrics;
 pub mod ops;
 pub mod panoramas;
 pub mod pool;
+pub mod rate_limit;
 pub mod upload;
 pub mod web;
 
@@ -52,8 +53,16 @@ pub struct ServeConfig {
     /// Serve searches only: no admin routes, and the gallery opened read-only beside its writer.
     pub read_only: bool,
     pub encode_workers: usize,
-    /// Requests waiting for the encode pool before it answers 503.
+    /// Requests waiting for the encode pool before it answers 503 (the hard cap).
     pub queue_depth: usize,
+    /// A photo is admitted while its expected wait fits this; None: 3x the measured unloaded
+    /// service time (`pool::WaitBudget::Auto`).
+    pub max_wait: Option<Duration>,
+    /// `POST /v1/localize` requests a minute per client address (0: no limit), and the burst.
+    pub rate_limit_per_minute: u32,
+    pub rate_limit_burst: u32,
+    /// Origins a browser may call the API from (CORS); empty: none but the page's own.
+    pub cors_origins: Vec<String>,
     /// Largest `POST /v1/localize` body.
     pub max_query_bytes: usize,
     /// Largest admin upload.
@@ -90,6 +99,10 @@ impl ServeConfig {
             read_only: false,
             encode_workers: 1,
             queue_depth: 16,
+            max_wait: None,
+            rate_limit_per_minute: 0,
+            rate_limit_burst: 5,
+            cors_origins: Vec::new(),
             max_query_bytes: 16 << 20,
             max_upload_bytes: 128 << 20,
             max_query_pixels: 50_000_000,
@@ -130,13 +143,16 @@ pub struct AppState {
     pub config: ServeConfig,
     pub pool: pool::EncodePool,
     pub metrics: metrics::Metrics,
+    pub rate_limit: Option<rate_limit::ClientLimiter>,
     service: OnceLock<Arc<Service>>,
 }
 
 impl AppState {
     pub fn new(config: ServeConfig) -> Self {
-        let pool = pool::EncodePool::new(config.encode_workers, config.queue_depth);
-        Self { config, pool, metrics: metrics::Metrics::default(), service: OnceLock::new() }
+        let budget = config.max_wait.map_or(pool::WaitBudget::Auto, pool::WaitBudget::Fixed);
+        let pool = pool::EncodePool::with_budget(config.encode_workers, config.queue_depth, budget);
+        let rate_limit = rate_limit::ClientLimiter::new(config.rate_limit_per_minute, config.rate_limit_burst);
+        Self { config, pool, metrics: metrics::Metrics::default(), rate_limit, service: OnceLock::new() }
     }
 
     /// The loaded service, or 503 while loading.
@@ -188,18 +204,44 @@ pub fn routes() -> Vec<(&'static str, &'static str)> {
 }
 
 pub fn router(state: SharedState) -> Router {
+    let cors = cors_layer(&state.config.cors_origins);
     let mut router = Router::new();
     for (_, path, handler) in route_table(&state.config) {
         // Each path appears once: axum panics on a duplicate, so a slip fails at start-up.
         router = router.route(path, handler);
     }
-    router
+    let router = router
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(CatchPanicLayer::custom(panic_response))
         .layer(middleware::map_response(json_errors))
-        .layer(middleware::from_fn_with_state(Arc::clone(&state), guard))
-        .with_state(state)
+        .layer(middleware::from_fn_with_state(Arc::clone(&state), guard));
+    match cors {
+        Some(cors) => router.layer(cors).with_state(state),
+        None => router.with_state(state),
+    }
+}
+
+/// CORS for the configured origins (`*`: any), read routes and localize only: admin calls stay
+/// same-origin. None configured: no CORS headers, so browsers keep other sites out.
+fn cors_layer(origins: &[String]) -> Option<tower_http::cors::CorsLayer> {
+    use tower_http::cors::{AllowOrigin, CorsLayer};
+    if origins.is_empty() {
+        return None;
+    }
+    let allow = if origins.iter().any(|o| o == "*") {
+        AllowOrigin::any()
+    } else {
+        AllowOrigin::list(origins.iter().filter_map(|o| HeaderValue::from_str(o).ok()))
+    };
+    Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([Method::GET, Method::POST])
+            .allow_headers([header::CONTENT_TYPE])
+            .expose_headers([header::RETRY_AFTER])
+            .max_age(Duration::from_secs(600)),
+    )
 }
 
 async fn not_found(method: Method, uri: axum::http::Uri) -> ApiError {

@@ -30,6 +30,8 @@ pub async fn metrics(State(state): State<SharedState>) -> impl IntoResponse {
     let mut gauges = Gauges {
         queue_depth: state.pool.depth(),
         queue_capacity: state.pool.capacity(),
+        service_s: state.pool.service_time().ewma_s,
+        wait_budget_s: state.pool.budget_s().unwrap_or(0.0),
         panoramas: 0,
         windows: 0,
         segments: 0,

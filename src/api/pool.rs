@@ -1,24 +1,116 @@
 //! The bounded pool that runs decoding and encoding off the async runtime.
 //!
-//! A request takes a place ([`EncodePool::admit`]) before its body is read, so a full pool refuses
-//! before reading a byte and at most `workers + queue` bodies wait in memory.
-//! A fixed number of threads take jobs from a bounded queue. When the queue is full, `run` fails at
-//! once with [`PoolError::Busy`] (the API answers 503 with Retry-After) rather than queueing without
-//! bound: under overload, latency stays bounded and the client decides when to retry.
+//! A request takes a place before its body is read, so a refusal comes before a byte is read and
+//! at most `workers + queue` bodies wait in memory. A photo is admitted by its expected wait
+//! ([`EncodePool::admit_by_wait`]): the requests ahead of it times the measured service time (an
+//! EWMA of recent jobs) must fit the wait budget, so the answer time stays bounded whatever the
+//! client count and however slow the jobs get; the queue depth stays a hard cap on top. A refusal
+//! is [`PoolError::Busy`] (the API answers 503 with Retry-After), never a growing queue.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 type Job = Box<dyn FnOnce() + Send>;
+
+/// The automatic wait budget, in unloaded service times: admitted photos keep their answer time
+/// within about this multiple of an unloaded one (issue 17's goal: p99 within 3x).
+pub const AUTO_BUDGET_MULTIPLE: f64 = 3.0;
+
+/// Weight of the newest sample in the service-time EWMA.
+const EWMA_ALPHA: f64 = 0.2;
+/// How fast the unloaded service time (the floor) follows a slower EWMA per sample: a lasting change
+/// (a bigger gallery) is taken up over some 50 photos, a burst of contention is not.
+const FLOOR_RISE: f64 = 0.02;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PoolError {
     #[error("the encoding queue is full")]
     Busy,
+    #[error("the expected wait, {} ms, is over the budget of {} ms", .expected.as_millis(), .budget.as_millis())]
+    WaitTooLong { expected: Duration, budget: Duration },
     #[error("the job panicked")]
     Panicked,
+}
+
+impl PoolError {
+    /// Seconds a refused client should wait: until the queue ahead has drained to the budget.
+    pub fn retry_after_s(&self) -> u64 {
+        match self {
+            Self::WaitTooLong { expected, budget } => {
+                (expected.saturating_sub(*budget).as_secs_f64().ceil() as u64).max(1)
+            }
+            _ => 1,
+        }
+    }
+}
+
+/// The wait budget of a photo: fixed, or a multiple of the measured unloaded service time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum WaitBudget {
+    Fixed(Duration),
+    /// [`AUTO_BUDGET_MULTIPLE`] x the unloaded service time.
+    Auto,
+}
+
+/// Measured service times: an EWMA of recent ones and a floor of it (the unloaded service time).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ServiceTime {
+    /// Seconds; 0 until the first sample.
+    pub ewma_s: f64,
+    /// Seconds: follows the EWMA down at once and up slowly.
+    pub floor_s: f64,
+    pub samples: u64,
+}
+
+impl ServiceTime {
+    pub fn record(&mut self, sample: Duration) {
+        let s = sample.as_secs_f64();
+        if self.samples == 0 {
+            (self.ewma_s, self.floor_s) = (s, s);
+        } else {
+            self.ewma_s += EWMA_ALPHA * (s - self.ewma_s);
+            self.floor_s = if self.ewma_s < self.floor_s {
+                self.ewma_s
+            } else {
+                self.floor_s + FLOOR_RISE * (self.ewma_s - self.floor_s)
+            };
+        }
+        self.samples += 1;
+    }
+
+    /// The budget in seconds, None before the first sample when it is automatic.
+    pub fn budget_s(&self, budget: WaitBudget) -> Option<f64> {
+        match budget {
+            WaitBudget::Fixed(d) => Some(d.as_secs_f64()),
+            WaitBudget::Auto => (self.samples > 0).then(|| AUTO_BUDGET_MULTIPLE * self.floor_s),
+        }
+    }
+}
+
+/// Whether a photo finds room with `ahead` requests admitted before it: always when a worker is free
+/// (refusing then cannot help), else when its expected answer time (the rounds of work ahead of it
+/// and its own, at the measured service time) fits the budget. With nothing measured yet, a fixed
+/// budget admits (the depth still caps) and an automatic one only admits to free workers.
+pub fn admits(ahead: usize, workers: usize, service: &ServiceTime, budget: WaitBudget) -> Result<(), PoolError> {
+    let workers = workers.max(1);
+    if ahead < workers {
+        return Ok(());
+    }
+    if service.samples == 0 {
+        return if matches!(budget, WaitBudget::Fixed(_)) { Ok(()) } else { Err(PoolError::Busy) };
+    }
+    let budget_s = service.budget_s(budget).unwrap_or(0.0);
+    let expected_s = (ahead / workers + 1) as f64 * service.ewma_s;
+    if expected_s <= budget_s {
+        return Ok(());
+    }
+    Err(PoolError::WaitTooLong {
+        expected: Duration::from_secs_f64(expected_s),
+        budget: Duration::from_secs_f64(budget_s),
+    })
 }
 
 pub struct EncodePool {
@@ -26,6 +118,9 @@ pub struct EncodePool {
     /// Requests admitted: reading their body, queued or running.
     admitted: Arc<AtomicUsize>,
     capacity: usize,
+    workers: usize,
+    budget: WaitBudget,
+    service: Mutex<ServiceTime>,
 }
 
 /// A place in the pool, taken before a request's body is read and held until its job has run, so
@@ -41,13 +136,19 @@ impl Drop for Admission {
 }
 
 impl EncodePool {
-    /// `workers` threads and room for `queue` waiting jobs.
+    /// `workers` threads and room for `queue` waiting jobs, photos admitted within an automatic budget.
     pub fn new(workers: usize, queue: usize) -> Self {
-        let capacity = workers.max(1) + queue;
+        Self::with_budget(workers, queue, WaitBudget::Auto)
+    }
+
+    /// `workers` threads, room for `queue` waiting jobs, photos admitted within `budget`.
+    pub fn with_budget(workers: usize, queue: usize, budget: WaitBudget) -> Self {
+        let workers = workers.max(1);
+        let capacity = workers + queue;
         // Admission bounds what is sent, so the channel never refuses an admitted job.
         let (tx, rx) = sync_channel::<Job>(capacity);
         let rx = Arc::new(std::sync::Mutex::new(rx));
-        for i in 0..workers.max(1) {
+        for i in 0..workers {
             let rx = Arc::clone(&rx);
             std::thread::Builder::new()
                 .name(format!("panoloc-encode-{i}"))
@@ -63,16 +164,60 @@ impl EncodePool {
                 })
                 .expect("spawning an encode thread");
         }
-        Self { tx, admitted: Arc::new(AtomicUsize::new(0)), capacity }
+        Self {
+            tx,
+            admitted: Arc::new(AtomicUsize::new(0)),
+            capacity,
+            workers,
+            budget,
+            service: Mutex::new(ServiceTime::default()),
+        }
     }
 
-    /// Takes a place, or fails at once when every place is taken.
+    /// Takes a place, or fails at once when every place is taken (the hard cap; admin uploads).
     pub fn admit(&self) -> Result<Admission, PoolError> {
         let capacity = self.capacity;
         self.admitted
             .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < capacity).then_some(n + 1))
             .map_err(|_| PoolError::Busy)?;
         Ok(Admission { admitted: Arc::clone(&self.admitted) })
+    }
+
+    /// Takes a place for a photo: within the hard cap, and only when its expected wait fits the budget.
+    pub fn admit_by_wait(&self) -> Result<Admission, PoolError> {
+        let service = self.service_time();
+        let (capacity, workers, budget) = (self.capacity, self.workers, self.budget);
+        let mut refused = PoolError::Busy;
+        self.admitted
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+                if n >= capacity {
+                    refused = PoolError::Busy;
+                    return None;
+                }
+                match admits(n, workers, &service, budget) {
+                    Ok(()) => Some(n + 1),
+                    Err(e) => {
+                        refused = e;
+                        None
+                    }
+                }
+            })
+            .map_err(|_| refused)?;
+        Ok(Admission { admitted: Arc::clone(&self.admitted) })
+    }
+
+    /// Records how long a photo's job took (what admission by wait measures).
+    pub fn record_service(&self, took: Duration) {
+        self.service.lock().expect("service time lock").record(took);
+    }
+
+    pub fn service_time(&self) -> ServiceTime {
+        *self.service.lock().expect("service time lock")
+    }
+
+    /// The wait budget now, seconds (None: automatic and nothing measured yet).
+    pub fn budget_s(&self) -> Option<f64> {
+        self.service_time().budget_s(self.budget)
     }
 
     /// Runs `f` on a pool thread; fails at once when the queue is full.
@@ -163,5 +308,104 @@ mod tests {
         let pool = EncodePool::new(1, 1);
         assert!(matches!(pool.run(|| panic!("boom")).await, Err(PoolError::Panicked)));
         assert_eq!(pool.run(|| 5).await.unwrap(), 5);
+    }
+
+    fn measured(ms: u64) -> ServiceTime {
+        let mut service = ServiceTime::default();
+        service.record(Duration::from_millis(ms));
+        service
+    }
+
+    #[test]
+    fn the_ewma_follows_samples_and_the_floor_rises_slowly() {
+        let mut service = measured(100);
+        assert_eq!((service.ewma_s, service.floor_s), (0.1, 0.1));
+        service.record(Duration::from_millis(200));
+        assert!((service.ewma_s - 0.12).abs() < 1e-9, "{service:?}");
+        // The floor moves 2 % of the way up per sample, and down at once.
+        assert!((service.floor_s - (0.1 + 0.02 * 0.02)).abs() < 1e-9, "{service:?}");
+        for _ in 0..30 {
+            service.record(Duration::from_millis(50));
+        }
+        assert!((service.ewma_s - 0.05).abs() < 1e-3, "{service:?}");
+        assert!((service.floor_s - service.ewma_s).abs() < 1e-12, "{service:?}");
+    }
+
+    #[test]
+    fn a_photo_is_admitted_while_its_expected_wait_fits_the_budget() {
+        let service = measured(100);
+        let budget = WaitBudget::Fixed(Duration::from_millis(300));
+        // One worker: answer times 100, 200, 300 ms fit; 400 ms does not.
+        for ahead in 0..3 {
+            assert!(admits(ahead, 1, &service, budget).is_ok(), "{ahead} ahead");
+        }
+        match admits(3, 1, &service, budget) {
+            Err(PoolError::WaitTooLong { expected, budget }) => {
+                assert_eq!((expected.as_millis(), budget.as_millis()), (400, 300));
+            }
+            other => panic!("{other:?}"),
+        }
+        // Two workers take two at a time.
+        assert!(admits(5, 2, &service, budget).is_ok());
+        assert!(admits(6, 2, &service, budget).is_err());
+        // A free worker always admits, even when one job alone is over the budget.
+        let tiny = WaitBudget::Fixed(Duration::from_millis(10));
+        assert!(admits(0, 1, &service, tiny).is_ok());
+        assert!(admits(1, 1, &service, tiny).is_err());
+    }
+
+    #[test]
+    fn the_automatic_budget_is_three_unloaded_service_times_and_sheds_when_jobs_slow_down() {
+        let mut service = measured(100);
+        assert!((service.budget_s(WaitBudget::Auto).unwrap() - 0.3).abs() < 1e-9);
+        assert!(admits(2, 1, &service, WaitBudget::Auto).is_ok());
+        assert!(admits(3, 1, &service, WaitBudget::Auto).is_err());
+        // Jobs twice as slow (contention): the budget stays near 300 ms, so none may wait behind one.
+        for _ in 0..10 {
+            service.record(Duration::from_millis(200));
+        }
+        assert!(service.ewma_s > 0.18 && service.floor_s < 0.12, "{service:?}");
+        assert!(admits(0, 1, &service, WaitBudget::Auto).is_ok());
+        assert!(admits(1, 1, &service, WaitBudget::Auto).is_err());
+    }
+
+    #[test]
+    fn before_any_measurement_an_automatic_budget_admits_only_free_workers() {
+        let none = ServiceTime::default();
+        assert_eq!(none.budget_s(WaitBudget::Auto), None);
+        assert!(admits(1, 2, &none, WaitBudget::Auto).is_ok());
+        assert!(matches!(admits(2, 2, &none, WaitBudget::Auto), Err(PoolError::Busy)));
+        assert!(admits(9, 2, &none, WaitBudget::Fixed(Duration::from_millis(1))).is_ok());
+    }
+
+    #[test]
+    fn retry_after_covers_the_wait_over_the_budget() {
+        let e = PoolError::WaitTooLong { expected: Duration::from_millis(2500), budget: Duration::from_millis(300) };
+        assert_eq!(e.retry_after_s(), 3);
+        let e = PoolError::WaitTooLong { expected: Duration::from_millis(400), budget: Duration::from_millis(300) };
+        assert_eq!(e.retry_after_s(), 1);
+        assert_eq!(PoolError::Busy.retry_after_s(), 1);
+    }
+
+    #[tokio::test]
+    async fn admission_by_wait_counts_the_places_taken_and_keeps_the_depth_as_a_hard_cap() {
+        let pool = EncodePool::with_budget(1, 16, WaitBudget::Fixed(Duration::from_millis(250)));
+        pool.record_service(Duration::from_millis(100));
+        let held: Vec<Admission> = (0..2).map(|_| pool.admit_by_wait().unwrap()).collect();
+        assert!(matches!(pool.admit_by_wait(), Err(PoolError::WaitTooLong { .. })), "a third would wait 300 ms");
+        // Admin uploads take places by depth only, and they count ahead of photos.
+        drop(held);
+        let admin: Vec<Admission> = (0..17).map(|_| pool.admit().unwrap()).collect();
+        assert!(matches!(pool.admit(), Err(PoolError::Busy)));
+        assert!(matches!(pool.admit_by_wait(), Err(PoolError::Busy)));
+        drop(admin);
+        // A huge budget is still capped by the depth.
+        let pool = EncodePool::with_budget(1, 2, WaitBudget::Fixed(Duration::from_secs(3600)));
+        pool.record_service(Duration::from_millis(1));
+        let held: Vec<Admission> = (0..3).map(|_| pool.admit_by_wait().unwrap()).collect();
+        assert!(matches!(pool.admit_by_wait(), Err(PoolError::Busy)));
+        drop(held);
+        assert_eq!(pool.depth(), 0);
+        assert_eq!(pool.run_admitted(pool.admit_by_wait().unwrap(), || 7).await.unwrap(), 7);
     }
 }

@@ -14,6 +14,10 @@ use axum::extract::{FromRequest, Multipart, Request};
 use axum::http::{StatusCode, header};
 
 use super::error::{ApiError, ApiResult};
+
+/// Parts a form may have: an image and a handful of fields. Thousands of tiny parts are refused
+/// rather than parsed one by one into the field map.
+pub const MAX_PARTS: usize = 64;
 use crate::image_kind::{HEIF_UNSUPPORTED, ImageKind};
 
 pub struct UploadedImage {
@@ -28,11 +32,19 @@ impl UploadedImage {
     pub fn field<T: std::str::FromStr>(&self, name: &'static str) -> ApiResult<Option<T>> {
         match self.fields.get(name).map(|s| s.trim()).filter(|s| !s.is_empty()) {
             None => Ok(None),
-            Some(text) => text
-                .parse()
-                .map(Some)
-                .map_err(|_| ApiError::bad_request("invalid_field", format!("field {name}: cannot parse {text:?}"))),
+            Some(text) => text.parse().map(Some).map_err(|_| {
+                ApiError::bad_request("invalid_field", format!("field {name}: cannot parse {:?}", clip(text)))
+            }),
         }
+    }
+}
+
+/// A client's text as an error message quotes it: its first 64 characters, so a megabyte field is
+/// not echoed back whole.
+fn clip(text: &str) -> String {
+    match text.char_indices().nth(64) {
+        Some((end, _)) => format!("{}...", &text[..end]),
+        None => text.to_string(),
     }
 }
 
@@ -95,12 +107,20 @@ async fn read_multipart(
     // The first file part under another name (`photo`, `file`...), for the error if `image` is missing.
     let mut stray_file: Option<String> = None;
     let mut total = 0usize;
+    let mut parts = 0usize;
     loop {
         let field = match form.next_field().await {
             Ok(Some(field)) => field,
             Ok(None) => break,
             Err(e) => return Err(multipart_error(e.status(), e.body_text(), limit)),
         };
+        parts += 1;
+        if parts > MAX_PARTS {
+            return Err(ApiError::bad_request(
+                "invalid_multipart",
+                format!("the form has more than {MAX_PARTS} parts"),
+            ));
+        }
         let name = field.name().unwrap_or("").to_string();
         let declared = field.content_type().map(str::to_ascii_lowercase);
         let has_filename = field.file_name().is_some();

@@ -15,6 +15,9 @@ pub enum BenchCommand {
     Encoder(EncoderBenchArgs),
     /// Query latency and bytes per window on synthetic galleries of 10^4.. windows.
     Search(super::bench_search::SearchBenchArgs),
+    /// Load on `POST /v1/localize` of a running (or self-started) server: closed-loop QPS and
+    /// p50/p99, then the shedding at a multiple of the sustained rate, and the recovery.
+    Http(super::bench_http::HttpBenchArgs),
 }
 
 #[derive(Args)]
@@ -51,6 +54,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     let args = match command {
         BenchCommand::Encoder(args) => args,
         BenchCommand::Search(args) => return super::bench_search::run(args),
+        BenchCommand::Http(args) => return super::bench_http::run(args),
     };
     let models = if args.model.is_empty() {
         ModelKind::ALL.to_vec()

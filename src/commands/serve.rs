@@ -27,9 +27,24 @@ pub struct ServeArgs {
     /// Threads that decode and encode photos.
     #[arg(long, default_value_t = 1, env = "PANOLOC_ENCODE_WORKERS")]
     pub encode_workers: usize,
-    /// Photos that may wait for an encode thread; beyond it the server answers 503 at once.
+    /// Requests that may wait for an encode thread, a hard cap; beyond it the server answers 503 at once.
     #[arg(long, default_value_t = 16, env = "PANOLOC_QUEUE_DEPTH")]
     pub queue_depth: usize,
+    /// A photo is admitted while its expected wait (the requests ahead of it x the measured service
+    /// time) fits this many ms, else 503 at once; default 3x the measured unloaded service time.
+    #[arg(long, env = "PANOLOC_MAX_WAIT_MS")]
+    pub max_wait_ms: Option<u64>,
+    /// `POST /v1/localize` requests a minute per client IP, else 429 `rate_limited` (0, the
+    /// default: no limit; clients behind one NAT or proxy share an address).
+    #[arg(long, default_value_t = 0, env = "PANOLOC_RATE_LIMIT_PER_MINUTE")]
+    pub rate_limit_per_minute: u32,
+    /// Requests a client may send at once before the per-minute pace applies.
+    #[arg(long, default_value_t = 5, env = "PANOLOC_RATE_LIMIT_BURST")]
+    pub rate_limit_burst: u32,
+    /// Origins a browser page may call the API from (CORS), comma-separated, `*` for any;
+    /// default none (the served page is same-origin and needs none).
+    #[arg(long, value_delimiter = ',', env = "PANOLOC_CORS_ORIGINS")]
+    pub cors_origin: Vec<String>,
     /// Largest photo upload, MiB.
     #[arg(long, default_value_t = 16, env = "PANOLOC_MAX_QUERY_MB")]
     pub max_query_mb: usize,
@@ -79,11 +94,21 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     pub fn config(&self) -> anyhow::Result<ServeConfig> {
+        for origin in &self.cors_origin {
+            let origin = origin.trim();
+            if origin != "*" && !origin.is_empty() && axum::http::HeaderValue::from_str(origin).is_err() {
+                anyhow::bail!("--cors-origin {origin:?} is not a valid origin (e.g. https://app.example.com)");
+            }
+        }
         Ok(ServeConfig {
             admin_token: self.admin_token.clone().filter(|t| !t.is_empty()),
             read_only: self.read_only,
             encode_workers: self.encode_workers.max(1),
             queue_depth: self.queue_depth,
+            max_wait: self.max_wait_ms.map(Duration::from_millis),
+            rate_limit_per_minute: self.rate_limit_per_minute,
+            rate_limit_burst: self.rate_limit_burst,
+            cors_origins: self.cors_origin.iter().map(|o| o.trim().to_string()).filter(|o| !o.is_empty()).collect(),
             max_query_bytes: self.max_query_mb << 20,
             max_upload_bytes: self.max_upload_mb << 20,
             max_query_pixels: self.max_query_pixels,

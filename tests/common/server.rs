@@ -65,6 +65,17 @@ impl Server {
 
     /// [`Server::start`] with environment variables set for the child.
     pub fn start_with_env(gallery: &Path, extra: &[&str], token: Option<&str>, env: &[(&str, &str)]) -> Self {
+        Self::start_with_stderr(gallery, extra, token, env, Stdio::inherit())
+    }
+
+    /// [`Server::start_with_env`] with the child's stderr (its log) sent to `stderr`.
+    pub fn start_with_stderr(
+        gallery: &Path,
+        extra: &[&str],
+        token: Option<&str>,
+        env: &[(&str, &str)],
+        stderr: Stdio,
+    ) -> Self {
         let mut command = panoloc();
         command
             .arg("serve")
@@ -76,7 +87,7 @@ impl Server {
             .env_remove("PANOLOC_READ_ONLY")
             .envs(env.iter().copied())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit());
+            .stderr(stderr);
         if let Some(token) = token {
             command.env("PANOLOC_ADMIN_TOKEN", token);
         }
