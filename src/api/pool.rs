@@ -104,7 +104,8 @@ pub fn admits(ahead: usize, workers: usize, service: &ServiceTime, budget: WaitB
     }
     let budget_s = service.budget_s(budget).unwrap_or(0.0);
     let expected_s = (ahead / workers + 1) as f64 * service.ewma_s;
-    if expected_s <= budget_s {
+    // A rounding margin: three 100 ms jobs fit a 300 ms budget.
+    if expected_s <= budget_s * (1.0 + 1e-9) {
         return Ok(());
     }
     Err(PoolError::WaitTooLong {
