@@ -85,7 +85,7 @@ impl ServiceTime {
     pub fn budget_s(&self, budget: WaitBudget) -> Option<f64> {
         match budget {
             WaitBudget::Fixed(d) => Some(d.as_secs_f64()),
-            WaitBudget::Auto => (self.samples > 0).then(|| AUTO_BUDGET_MULTIPLE * self.floor_s),
+            WaitBudget::Auto => (self.samples > 0).then_some(AUTO_BUDGET_MULTIPLE * self.floor_s),
         }
     }
 }
