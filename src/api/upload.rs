@@ -14,11 +14,11 @@ use axum::extract::{FromRequest, Multipart, Request};
 use axum::http::{StatusCode, header};
 
 use super::error::{ApiError, ApiResult};
+use crate::image_kind::{HEIF_UNSUPPORTED, ImageKind};
 
 /// Parts a form may have: an image and a handful of fields. Thousands of tiny parts are refused
 /// rather than parsed one by one into the field map.
 pub const MAX_PARTS: usize = 64;
-use crate::image_kind::{HEIF_UNSUPPORTED, ImageKind};
 
 pub struct UploadedImage {
     pub bytes: Bytes,
