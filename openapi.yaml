@@ -239,12 +239,14 @@ paths:
               type: object
               required: [image, lat, lon]
               properties:
-                image: {type: string, contentMediaType: image/jpeg, description: "A full 360° x 180° equirectangular panorama, 2:1 (JPEG, PNG or WebP). A partial one is indexed with `panoloc index` and a manifest that declares its coverage."}
+                image: {type: string, contentMediaType: image/jpeg, description: "An equirectangular panorama (JPEG, PNG or WebP): a full 360° x 180° one, 2:1, or a partial one that declares its coverage below."}
                 lat: {type: number, minimum: -90, maximum: 90}
                 lon: {type: number, minimum: -180, maximum: 180}
                 heading_deg: {type: number, description: Compass bearing of the centre column (yaw 180°).}
                 captured_at: {type: string, description: "RFC 3339 (2021-07-29T11:16:42Z), EXIF (2021:07:29 11:16:42) or a date (2021-07-29); stored as ISO 8601 (YYYY-MM-DD[THH:MM:SS[.fff][Z|±HH:MM]]), anything else is 400 invalid_field."}
                 external_id: {type: string}
+                h_coverage_deg: {type: number, exclusiveMinimum: 0, maximum: 360, description: "For a partial panorama, with v_coverage_deg: the degrees of yaw the image spans from its left edge (column 0 is yaw 0). Both or neither; without them the image must be 2:1 (400 invalid_panorama otherwise). Windows are planned only where they fit (360 wraps at the seam); heading_deg is then the bearing of the centre column, yaw h_coverage_deg / 2. Out of range or alone: 400 invalid_field."}
+                v_coverage_deg: {type: number, exclusiveMinimum: 0, maximum: 180, description: "For a partial panorama, with h_coverage_deg: the degrees of latitude the image spans, centred on the horizon."}
       responses:
         "200":
           description: Already indexed (a repeat of an earlier upload, or `wait=true` and done).

@@ -20,6 +20,7 @@ pub mod indexer;
 pub mod lens;
 pub mod localize;
 pub mod photo_exif;
+pub mod progress;
 pub mod rerank;
 pub mod rng;
 pub mod search;

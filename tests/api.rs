@@ -198,7 +198,7 @@ fn an_upload_that_is_no_full_panorama_or_has_a_bad_date_is_told_what_to_do() {
         (status, serde_json::from_slice::<Value>(&reply).unwrap())
     };
     let position = [("lat", "49.0069"), ("lon", "1.9192")];
-    // 3:1: a partial panorama, which an upload cannot declare; the answer speaks of the upload.
+    // 3:1 without declared coverage; the answer names the upload's coverage fields.
     let strip = image::RgbImage::from_pixel(1536, 512, image::Rgb([90, 120, 150]));
     let mut jpeg = Vec::new();
     strip.write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
@@ -206,12 +206,78 @@ fn an_upload_that_is_no_full_panorama_or_has_a_bad_date_is_told_what_to_do() {
     assert_eq!((status, error_code(&answer)), (400, "invalid_panorama"), "{answer}");
     let message = answer["error"]["message"].as_str().unwrap();
     assert!(message.contains("uploaded image is 1536x512") && message.contains("2:1"), "{message}");
-    assert!(!message.contains("its manifest declares"), "{message}");
+    assert!(message.contains("h_coverage_deg") && message.contains("v_coverage_deg"), "{message}");
+    assert!(!message.contains("manifest"), "the upload's own fields, not a manifest: {message}");
     // captured_at must be a date (stored in one form); anything else is refused before decoding.
     let pano5 = std::fs::read(&common::geovisio_panoramas()[4]).unwrap();
     let (status, answer) = post(&[position[0], position[1], ("captured_at", "last tuesday")], &pano5);
     assert_eq!((status, error_code(&answer)), (400, "invalid_field"), "{answer}");
     assert!(answer["error"]["message"].as_str().unwrap().contains("RFC 3339"), "{answer}");
+}
+
+#[test]
+fn a_partial_panorama_upload_declares_its_coverage() {
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+    let spec = common::openapi::Spec::load();
+    // The left half of geovisio panorama 5, latitudes ±30°: 180° x 60°, 2880x960 (3:1).
+    let path = &common::geovisio_panoramas()[4];
+    let full = panoloc::encoder::preprocess::open_image(path, 1 << 30).unwrap();
+    assert_eq!(full.dimensions(), (5760, 2880));
+    let crop = image::imageops::crop_imm(&full, 0, 960, 2880, 960).to_image();
+    let mut jpeg = Vec::new();
+    crop.write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+    let post = |fields: &[(&str, &str)], query: &str| {
+        let mut all = vec![("lat", "48.8583"), ("lon", "2.2945"), ("heading_deg", "100")];
+        all.extend_from_slice(fields);
+        let (ct, body) = multipart(&all, Some((&jpeg, "image/jpeg")));
+        let (status, _, reply) =
+            server.request("POST", &format!("/v1/admin/panoramas{query}"), Some(&ct), Some(ADMIN_TOKEN), &body);
+        (status, serde_json::from_slice::<Value>(&reply).unwrap())
+    };
+    // Alone, out of range or not a number: refused before anything is stored.
+    for fields in [
+        vec![("h_coverage_deg", "180")],
+        vec![("v_coverage_deg", "60")],
+        vec![("h_coverage_deg", "400"), ("v_coverage_deg", "60")],
+        vec![("h_coverage_deg", "180"), ("v_coverage_deg", "0")],
+        vec![("h_coverage_deg", "180"), ("v_coverage_deg", "190")],
+        vec![("h_coverage_deg", "NaN"), ("v_coverage_deg", "60")],
+        vec![("h_coverage_deg", "half"), ("v_coverage_deg", "60")],
+    ] {
+        let (status, answer) = post(&fields, "");
+        assert_eq!((status, error_code(&answer)), (400, "invalid_field"), "{fields:?}: {answer}");
+        spec.validate_response("/v1/admin/panoramas", "post", 400, &answer);
+    }
+    // Narrower than one 60° window.
+    let (status, answer) = post(&[("h_coverage_deg", "40"), ("v_coverage_deg", "60")], "");
+    assert_eq!((status, error_code(&answer)), (400, "invalid_panorama"), "{answer}");
+    assert_eq!(ids_by_file(&server).len(), 4, "a refused upload stores nothing");
+
+    let (status, job) = post(&[("h_coverage_deg", "180"), ("v_coverage_deg", "60")], "?wait=true");
+    assert_eq!(status, 200, "{job}");
+    spec.validate_response("/v1/admin/panoramas", "post", 200, &job);
+    assert_eq!(job["state"], "done", "{job}");
+    let id = job["panorama_id"].as_i64().unwrap();
+    let (status, p) = server.json(&format!("/v1/panoramas/{id}"));
+    assert_eq!(status, 200);
+    assert_eq!((p["width"].as_i64(), p["height"].as_i64()), (Some(2880), Some(960)));
+    // 60° windows at 22.5° strides fit six times in 180° (a full panorama has 16).
+    assert_eq!(p["window_count"], 6, "{p}");
+
+    for yaw in [75.0, 110.0] {
+        let (status, answer) = localize(&server, &rendered_view(path, yaw), &[("top_n", "1")]);
+        assert_eq!(status, 200, "{answer}");
+        let best = &answer["results"][0];
+        assert_eq!(best["panorama_id"].as_i64(), Some(id), "a view at yaw {yaw}: {answer}");
+        let b = &best["window"]["bbox"];
+        let (x, w) = (b["x"].as_i64().unwrap(), b["width"].as_i64().unwrap());
+        assert!(x + w <= 2880 && b["y"].as_i64().unwrap() + b["height"].as_i64().unwrap() <= 960, "{b}");
+        // The heading is the bearing of the crop's centre column, yaw 90°.
+        let heading = best["window"]["heading_deg"].as_f64().unwrap();
+        let refined = best["yaw_deg"].as_f64().unwrap();
+        assert!((heading - (100.0 + refined - 90.0).rem_euclid(360.0)).abs() < 1e-6, "{best}");
+    }
 }
 
 #[test]
@@ -495,6 +561,70 @@ fn openapi_documents_exactly_the_served_routes_and_its_examples_validate() {
     assert_eq!(documented, served);
     let checked = spec.validate_examples();
     assert!(checked >= 10, "only {checked} examples");
+}
+
+/// A served job as the spec's example has it; each mutation below breaks one rule of its schema.
+fn valid_job() -> Value {
+    serde_json::json!({"job_id": 1, "panorama_id": 6, "state": "queued", "error": null,
+        "image_sha256": "9f2c5b1e0d8a7c6b5a4f3e2d1c0b9a8f7e6d5c4b3a2f1e0d9c8b7a6f5e4d3c2b",
+        "job_url": "/v1/admin/jobs/1", "panorama_url": "/v1/panoramas/6",
+        "created_at": "2026-12-13T19:00:00.000Z", "updated_at": "2026-12-13T19:00:00.000Z"})
+}
+
+#[test]
+fn the_openapi_validator_rejects_a_response_that_breaks_its_schema() {
+    use serde_json::json;
+    let spec = common::openapi::Spec::load();
+    let check = |v: &Value| spec.check_response("/v1/admin/panoramas", "post", 202, v);
+    assert_eq!(check(&valid_job()), Ok(()));
+    type Mutation = fn(&mut serde_json::Map<String, Value>);
+    let mutations: [(&str, Mutation); 8] = [
+        ("a missing required field", |j| {
+            j.remove("state");
+        }),
+        ("an unknown field", |j| {
+            j.insert("extra".into(), json!(1));
+        }),
+        ("a state outside the enum", |j| {
+            j.insert("state".into(), json!("running"));
+        }),
+        ("a digest of the wrong length", |j| {
+            j.insert("image_sha256".into(), json!("9f2c"));
+        }),
+        ("an upper-case digest", |j| {
+            let upper = j["image_sha256"].as_str().unwrap().to_uppercase();
+            j.insert("image_sha256".into(), json!(upper));
+        }),
+        ("a string for an integer", |j| {
+            j.insert("job_id".into(), json!("1"));
+        }),
+        ("a float for an integer", |j| {
+            j.insert("panorama_id".into(), json!(6.0));
+        }),
+        ("null where null is not allowed", |j| {
+            j.insert("job_url".into(), Value::Null);
+        }),
+    ];
+    for (what, mutate) in mutations {
+        let mut bad = valid_job();
+        mutate(bad.as_object_mut().unwrap());
+        assert!(check(&bad).is_err(), "{what} passed: {bad}");
+    }
+
+    // Through a response $ref (BadRequest), into nested objects, and bounds.
+    let error = json!({"error": {"code": "invalid_image", "message": "decoding image"}});
+    assert_eq!(spec.check_response("/v1/localize", "post", 400, &error), Ok(()));
+    let nested = json!({"error": {"code": "invalid_image"}});
+    assert!(spec.check_response("/v1/localize", "post", 400, &nested).is_err());
+    let window = json!({"index": 0, "yaw_deg": 10.0, "fov_deg": 60.0, "heading_deg": null,
+                        "bbox": {"x": 0, "y": 0, "width": 10, "height": 10}});
+    assert_eq!(spec.check("/components/schemas/Window", &window), Ok(()));
+    let mut far = window.clone();
+    far["yaw_deg"] = json!(361.0);
+    assert!(spec.check("/components/schemas/Window", &far).is_err());
+    let mut empty = window;
+    empty["bbox"]["width"] = json!(0);
+    assert!(spec.check("/components/schemas/Window", &empty).is_err());
 }
 
 /// A panorama file decoded and encoded again: the same picture, different bytes (a new upload).

@@ -19,6 +19,7 @@ use super::localize::{check_min_size, image_error, pool_error};
 use super::upload::read_upload;
 use crate::encoder::preprocess;
 use crate::gallery::{EnqueueError, IngestJob, JobState, PanoramaMeta, Upload};
+use crate::windows::Coverage;
 
 /// The narrowest panorama accepted (and half that high): at 16 windows of 60°, a narrower one gives
 /// windows of under 85 source pixels for the encoder's 224.
@@ -93,19 +94,34 @@ fn job_response(job: &IngestJob) -> Response {
     (status, [(header::LOCATION, url)], Json(JobView::from(job))).into_response()
 }
 
-/// An upload must be a full 360° x 180° panorama: jobs carry no coverage, so the answer says
-/// what to do with a partial one instead of pointing at a manifest the client never sent.
+/// An upload without declared coverage must be a full 360° x 180° panorama; the answer names the
+/// upload's own coverage fields (not a manifest the client never sent).
 fn check_full_panorama(width: u32, height: u32) -> ApiResult<()> {
     crate::windows::check_equirectangular(width, height).map_err(|_| {
         ApiError::bad_request(
             "invalid_panorama",
             format!(
-                "the uploaded image is {width}x{height}; POST /v1/admin/panoramas takes full 360° x 180° \
-                 equirectangular panoramas, which are 2:1 (width = 2 x height). Index a partial panorama with \
-                 `panoloc index` and a manifest.csv that declares its h_coverage_deg and v_coverage_deg"
+                "the uploaded image is {width}x{height}; a full 360° x 180° equirectangular panorama is 2:1 \
+                 (width = 2 x height). For a partial panorama, send the fields h_coverage_deg (degrees of yaw \
+                 from its left edge, up to 360) and v_coverage_deg (degrees of latitude centred on the horizon, \
+                 up to 180)"
             ),
         )
     })
+}
+
+/// The upload's declared coverage: both fields or neither, within (0, 360] x (0, 180] degrees.
+fn declared_coverage(h: Option<f64>, v: Option<f64>) -> ApiResult<Option<Coverage>> {
+    match (h, v) {
+        (None, None) => Ok(None),
+        (Some(h), Some(v)) => Coverage::new(h, v).map(Some).map_err(|_| {
+            ApiError::bad_request(
+                "invalid_field",
+                format!("h_coverage_deg must be in (0, 360] and v_coverage_deg in (0, 180], got {h} and {v}"),
+            )
+        }),
+        _ => Err(ApiError::bad_request("invalid_field", "h_coverage_deg and v_coverage_deg must be given together")),
+    }
 }
 
 pub async fn ingest(
@@ -128,6 +144,7 @@ pub async fn ingest(
     if heading_deg.is_some_and(|h| !h.is_finite()) {
         return Err(ApiError::bad_request("invalid_field", "heading_deg must be a number of degrees"));
     }
+    let coverage = declared_coverage(upload.field("h_coverage_deg")?, upload.field("v_coverage_deg")?)?;
     let meta = PanoramaMeta {
         external_id: upload.field::<String>("external_id")?,
         position: Some((lat, lon)),
@@ -137,8 +154,7 @@ pub async fn ingest(
             .map(|text| crate::capture_time::normalize(&text))
             .transpose()
             .map_err(|e| ApiError::bad_request("invalid_field", format!("{e:#}")))?,
-        // The API takes full 2:1 panoramas only; partial ones come through a manifest.
-        coverage: None,
+        coverage,
     };
 
     // Decode it all now, so a truncated or oversized upload is a 4xx here rather than a failed job.
@@ -156,10 +172,19 @@ pub async fn ingest(
                 MIN_PANORAMA_WIDTH / 2,
                 "panorama",
             )?;
-            check_full_panorama(panorama.width(), panorama.height())?;
-            windows
-                .plan(panorama.width(), panorama.height())
+            if coverage.is_none() {
+                check_full_panorama(panorama.width(), panorama.height())?;
+            }
+            // A partial panorama too narrow for one window is refused here, not failed as a job.
+            let plan = windows
+                .plan_covering(panorama.width(), panorama.height(), coverage)
                 .map_err(|e| ApiError::bad_request("invalid_panorama", format!("{e:#}")))?;
+            if plan.is_empty() {
+                return Err(ApiError::bad_request(
+                    "invalid_panorama",
+                    "the declared coverage is narrower than one window of the gallery's plan",
+                ));
+            }
             Ok(())
         })
         .await

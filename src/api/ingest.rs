@@ -182,11 +182,12 @@ async fn encode_job(service: &Service, job: &IngestJob, max_pixels: u64) -> anyh
     let encoder = Arc::clone(&service.encoder);
     let windows = service.gallery.config().windows;
     let shared_map = service.shared_map;
+    let coverage = job.meta.coverage;
     // A gallery that stores local features (for re-ranking) gets them for uploads too.
     let local = service.local_features.clone();
     let (bytes, width, height, encoded) = tokio::task::spawn_blocking(move || {
         let panorama = preprocess::decode_image(&bytes, max_pixels)?;
-        let encoded = indexer::encode_panorama(&encoder, &windows, &panorama, shared_map, local.as_ref())?;
+        let encoded = indexer::encode_panorama(&encoder, &windows, &panorama, coverage, shared_map, local.as_ref())?;
         anyhow::Ok((bytes, panorama.width(), panorama.height(), encoded))
     })
     .await

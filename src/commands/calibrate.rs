@@ -11,6 +11,7 @@ use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
 use panoloc::eval::{self, DEFAULT_POSITIVE_DIST_M};
 use panoloc::gallery::{Access, Gallery};
 use panoloc::localize;
+use panoloc::progress::{Progress, Unit};
 use panoloc::search::confidence::{self, Calibration, Sample};
 use serde_json::json;
 
@@ -55,6 +56,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let params = args.search.params(args.top_n);
     let mut samples = Vec::new();
     let mut without_positive = 0;
+    let progress = Progress::new("calibrate", queries.len() as u64, Unit::Items("queries"), true);
     for q in &queries {
         let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
         // The answers as `localize` ranks them, so the fit reads the features it will be given.
@@ -69,7 +71,9 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
                 correct: positives.contains(&hit.hit.panorama.id),
             });
         }
+        progress.inc(1);
     }
+    progress.finish();
     let current = rt.block_on(localize::calibration(&gallery, reranker.as_ref()))?;
     let report = |c: &Calibration| {
         let predictions: Vec<(f64, bool)> =

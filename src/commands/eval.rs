@@ -60,7 +60,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     args.head.check_gallery(&snapshot.config().encoder)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let top_n = *RECALL_AT.iter().max().expect("non-empty");
-    let options = EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n) };
+    let options =
+        EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n), progress: true };
     let reranker = args.search.reranker(&gallery)?;
     let outcomes = eval::evaluate(&snapshot, &encoder, &queries, &options, reranker.as_ref())?;
     let s = eval::summarize(&outcomes);

@@ -46,7 +46,7 @@ pub fn run(args: MakeQueriesArgs) -> anyhow::Result<()> {
         per_panorama: args.per_panorama,
         neighbour_radius_m: args.neighbour_radius,
     };
-    let summary = query_set::write_query_set(&sources, &options, &args.out)?;
+    let summary = query_set::write_query_set_shown(&sources, &options, &args.out, true)?;
     if let Some(n) = summary.neighbour {
         eprintln!(
             "neighbour: {} of {} panoramas have another within {} m; skipped {} without GPS, {} without a \

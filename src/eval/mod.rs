@@ -27,6 +27,7 @@ use crate::encoder::{Encoder, preprocess};
 use crate::gallery::{PanoramaRecord, StoreView};
 use crate::geo::{self, UtmZone};
 use crate::indexer::sources;
+use crate::progress::{Progress, Unit};
 use crate::rerank::{self, Reranked, Reranker};
 use crate::search::{self, SearchParams};
 use crate::windows::Window;
@@ -316,12 +317,18 @@ pub struct EvalOptions {
     /// How answers are ranked; `exact` ranks by brute force only, otherwise ANN ranks and brute
     /// force runs beside it to measure their agreement.
     pub search: SearchParams,
+    /// Show the run's progress on stderr (`panoloc eval`).
+    pub progress: bool,
 }
 
 impl Default for EvalOptions {
     fn default() -> Self {
         let top_n = *RECALL_AT.iter().max().expect("non-empty");
-        Self { positive_dist_m: DEFAULT_POSITIVE_DIST_M, search: SearchParams { top_n, ..Default::default() } }
+        Self {
+            positive_dist_m: DEFAULT_POSITIVE_DIST_M,
+            search: SearchParams { top_n, ..Default::default() },
+            progress: false,
+        }
     }
 }
 
@@ -336,7 +343,8 @@ pub fn evaluate(
     reranker: Option<&Reranker>,
 ) -> anyhow::Result<Vec<QueryOutcome>> {
     let top_n = reranker.map_or(options.search.top_n, |r| r.candidates(options.search.top_n));
-    queries
+    let progress = Progress::new("eval", queries.len() as u64, Unit::Items("queries"), options.progress);
+    let outcomes = queries
         .iter()
         .map(|q| {
             let excluded = q.excluded(snapshot);
@@ -381,7 +389,10 @@ pub fn evaluate(
             timing.rerank = start.elapsed().as_secs_f64() * 1e3;
             Ok(outcome(snapshot, q, ranked, &excluded, options.positive_dist_m, ann_equals_exact, timing))
         })
-        .collect()
+        .inspect(|_| progress.inc(1))
+        .collect();
+    progress.finish();
+    outcomes
 }
 
 fn outcome(

@@ -28,6 +28,7 @@ use super::queries::{HardParams, Protocol, QueryParams, render_hard, render_quer
 use crate::encoder::preprocess;
 use crate::geo;
 use crate::indexer::sources::SourcePanorama;
+use crate::progress::{Progress, Unit};
 use crate::rng::Rng;
 
 #[derive(Debug, Clone, Copy)]
@@ -88,6 +89,16 @@ pub fn write_query_set(
     options: &QuerySetOptions,
     out: &Path,
 ) -> anyhow::Result<QuerySetSummary> {
+    write_query_set_shown(sources, options, out, false)
+}
+
+/// [`write_query_set`], with its progress on stderr when `progress` is set (`make-queries`).
+pub fn write_query_set_shown(
+    sources: &[SourcePanorama],
+    options: &QuerySetOptions,
+    out: &Path,
+    progress: bool,
+) -> anyhow::Result<QuerySetSummary> {
     if sources.is_empty() {
         bail!("no panoramas found");
     }
@@ -100,7 +111,7 @@ pub fn write_query_set(
             warn_unmatched(sources);
             // The draw order of the protocol's first version: panorama by panorama, query by query.
             let groups = draw_groups(0..sources.len(), per, |_| QueryParams::draw(&mut rng));
-            let rows = render_groups(sources, &groups, |pano, i, name, q| {
+            let rows = render_groups(sources, &groups, progress, |pano, i, name, q| {
                 let source = &sources[i];
                 fs::write(out.join(name), render_query(pano, q)?)?;
                 let mut row = vec![name.to_owned(), source.meta.external_id.clone().unwrap_or_default()];
@@ -113,7 +124,7 @@ pub fn write_query_set(
         Protocol::Hard => {
             warn_unmatched(sources);
             let groups = draw_groups(0..sources.len(), per, |i| HardParams::draw(&mut rng, i, sources.len()));
-            let rows = render_groups(sources, &groups, |pano, i, name, h| {
+            let rows = render_groups(sources, &groups, progress, |pano, i, name, h| {
                 let source = &sources[i];
                 // Decoded per query: a cache of other panoramas would hold hundreds of MB.
                 let mut others: HashMap<usize, RgbImage> = HashMap::new();
@@ -179,7 +190,7 @@ pub fn write_query_set(
             }
             neighbour = Some(counts);
             let groups = draw_groups(eligible.iter().copied(), per, |_| QueryParams::draw(&mut rng));
-            let rows = render_groups(sources, &groups, |pano, i, name, q| {
+            let rows = render_groups(sources, &groups, progress, |pano, i, name, q| {
                 let source = &sources[i];
                 fs::write(out.join(name), render_query(pano, q)?)?;
                 let positives: Vec<&str> =
@@ -296,17 +307,27 @@ fn draw_groups<P>(
 fn render_groups<P: Sync>(
     sources: &[SourcePanorama],
     groups: &[(usize, Vec<P>)],
+    progress: bool,
     render: impl Fn(&RgbImage, usize, &str, &P) -> anyhow::Result<Vec<String>> + Sync,
 ) -> anyhow::Result<Vec<Vec<String>>> {
-    Ok(groups
+    let total = groups.iter().map(|(_, p)| p.len() as u64).sum();
+    let shown = Progress::new("rendering queries", total, Unit::Items("queries"), progress);
+    let rows = groups
         .par_iter()
         .map(|(i, params)| -> anyhow::Result<Vec<Vec<String>>> {
             let source = &sources[*i];
             let pano = open(source)?;
-            params.iter().enumerate().map(|(k, p)| render(&pano, *i, &format!("q{i:05}_{k}.jpg"), p)).collect()
+            let one = |(k, p)| {
+                let row = render(&pano, *i, &format!("q{i:05}_{k}.jpg"), p);
+                shown.inc(1);
+                row
+            };
+            params.iter().enumerate().map(one).collect()
         })
         .collect::<anyhow::Result<Vec<_>>>()?
-        .concat())
+        .concat();
+    shown.finish();
+    Ok(rows)
 }
 
 fn open(source: &SourcePanorama) -> anyhow::Result<RgbImage> {

@@ -10,7 +10,6 @@ pub mod fit;
 pub mod sources;
 
 use std::collections::HashSet;
-use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -23,8 +22,9 @@ pub use sources::{SourcePanorama, discover, scan};
 
 use crate::encoder::{Descriptor, Encoder, preprocess};
 use crate::gallery::{AddOutcome, Gallery, IndexedPanorama, Store, StoreView};
+use crate::progress::{Progress, Unit};
 use crate::rerank::store::{LocalMeta, LocalStore};
-use crate::windows::{Window, WindowConfig, WindowKind, crop_wrapped};
+use crate::windows::{Coverage, Window, WindowConfig, WindowKind, crop_wrapped};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IndexOptions {
@@ -150,7 +150,7 @@ pub async fn index(
     });
 
     let mut report = IndexReport::default();
-    let mut progress = Progress::new(total, options.progress);
+    let progress = Progress::new("indexing", total as u64, Unit::Items("panoramas"), options.progress);
     while let Some(work) = rx.recv().await {
         match work {
             Work::Ready(p) => {
@@ -186,7 +186,7 @@ pub async fn index(
                 report.failed.push(failure);
             }
         }
-        progress.tick(&report);
+        show_counts(&progress, &report);
     }
     producer.join().map_err(|_| anyhow::anyhow!("the indexing thread panicked"))?;
     progress.finish();
@@ -322,7 +322,7 @@ pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> a
         ..Default::default()
     };
     let start = Instant::now();
-    let mut shown = Progress::new(todo.len(), progress);
+    let shown = Progress::new("local features", todo.len() as u64, Unit::Items("panoramas"), progress);
     for p in &todo {
         let path = gallery.image_path(p);
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -336,54 +336,22 @@ pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> a
         store.write_file(&p.image_sha256, &bytes.context("no local features encoded")?)?;
         report.written += 1;
         report.windows += windows.len();
-        shown.tick(&IndexReport { added: report.written, ..Default::default() });
+        shown.inc(1);
     }
     shown.finish();
     report.seconds = start.elapsed().as_secs_f64();
     Ok(report)
 }
 
-/// A one-line progress display on stderr, redrawn in place when stderr is a terminal.
-struct Progress {
-    total: usize,
-    done: usize,
-    start: Instant,
-    live: bool,
-}
-
-impl Progress {
-    fn new(total: usize, enabled: bool) -> Self {
-        Self { total, done: 0, start: Instant::now(), live: enabled && std::io::stderr().is_terminal() }
-    }
-
-    fn tick(&mut self, report: &IndexReport) {
-        self.done += 1;
-        let elapsed = self.start.elapsed().as_secs_f64();
-        let rate = self.done as f64 / elapsed.max(1e-9) * 60.0;
-        let eta = (self.total - self.done) as f64 / (self.done as f64 / elapsed.max(1e-9)).max(1e-9);
-        let line = format!(
-            "[{}/{}] {:>3.0}%  added {}  skipped {}  failed {}  {rate:.1} panoramas/min  eta {:.0} s",
-            self.done,
-            self.total,
-            100.0 * self.done as f64 / self.total.max(1) as f64,
-            report.added,
-            report.skipped_duplicates,
-            report.failed.len(),
-            eta
-        );
-        if self.live {
-            eprint!("\r\x1b[2K{line}");
-            let _ = std::io::stderr().flush();
-        } else if self.done == self.total || self.done.is_multiple_of(50) {
-            tracing::info!("{line}");
-        }
-    }
-
-    fn finish(&self) {
-        if self.live {
-            eprintln!();
-        }
-    }
+/// The index's counts after each panorama, shown beside its progress.
+fn show_counts(progress: &Progress, report: &IndexReport) {
+    progress.set_message(format!(
+        "added {}  skipped {}  failed {}",
+        report.added,
+        report.skipped_duplicates,
+        report.failed.len()
+    ));
+    progress.inc(1);
 }
 
 /// One panorama's windows and descriptors, as [`encode_panorama`] gives them.
@@ -395,23 +363,26 @@ pub struct EncodedPanorama {
     pub local_features: Option<Vec<u8>>,
 }
 
-/// Renders and encodes the windows of one decoded panorama: what the service's ingest worker runs
-/// for each upload. `shared_map` as in [`IndexOptions`]. With `local` (the gallery's sidecar), the
-/// windows' local features are encoded too.
+/// Renders and encodes the windows of one decoded panorama (of the declared `coverage`; None: a
+/// full 2:1 one): what the service's ingest worker runs for each upload. `shared_map` as in
+/// [`IndexOptions`], for a panorama that covers 360° (a partial one is rendered window by window).
+/// With `local` (the gallery's sidecar), the windows' local features are encoded too.
 pub fn encode_panorama(
     encoder: &Encoder,
     config: &WindowConfig,
     panorama: &image::RgbImage,
+    coverage: Option<Coverage>,
     shared_map: bool,
     local: Option<&LocalStore>,
 ) -> anyhow::Result<EncodedPanorama> {
     let (width, height) = panorama.dimensions();
-    if shared_map {
-        let windows = config.plan(width, height)?;
+    // The shared map pads the band cyclically, which a partial panorama cannot be.
+    if shared_map && coverage.is_none_or(|c| c.wraps()) {
+        let windows = config.plan_covering(width, height, coverage)?;
         let descriptors = encode_band(encoder, panorama, &windows)?.into_iter().map(|d| d.values).collect();
         return Ok(EncodedPanorama { windows, descriptors, local_features: None });
     }
-    let (windows, crops) = config.render(panorama)?;
+    let (windows, crops) = config.render_covering(panorama, coverage)?;
     let (descriptors, local_features) = encode_windows(encoder, &crops, local)?;
     Ok(EncodedPanorama { windows, descriptors: descriptors.into_iter().map(|d| d.values).collect(), local_features })
 }

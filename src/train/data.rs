@@ -9,7 +9,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use indicatif::{ProgressBar, ProgressStyle};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 use super::mining::PanoramaPlace;
@@ -18,6 +17,7 @@ use crate::eval::query_set::{QuerySetOptions, write_query_set};
 use crate::eval::{self, QueryTruth};
 use crate::indexer::SourcePanorama;
 use crate::indexer::fit::panorama_window_descriptors;
+use crate::progress::{Progress, Unit};
 use crate::windows::WindowConfig;
 
 /// Where training queries come from.
@@ -73,23 +73,20 @@ pub fn prepare(
     let dim = encoder.dim();
     let inputs_key = files_key(sources.iter().map(|s| s.path.as_path()))?;
     let window_key = format!("{}\n{windows:?}\n{inputs_key}", encoder.id());
-    let bar = progress_bar(sources.len() as u64, "encoding windows", progress);
+    let bar = Progress::new("encoding windows", sources.len() as u64, Unit::Items("panoramas"), progress);
     let mut per_panorama = None;
     let windows_flat = cached(&dir.join("windows"), &window_key, dim, || {
         let mut out = Vec::new();
-        for (i, source) in sources.iter().enumerate() {
+        for source in sources {
             let rows = panorama_window_descriptors(encoder, windows, source)
                 .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
             check_window_count(&mut per_panorama, rows.len(), source)?;
             rows.iter().for_each(|r| out.extend_from_slice(r));
             bar.inc(1);
-            if (i + 1) % 25 == 0 || i + 1 == sources.len() {
-                tracing::info!(panorama = i + 1, of = sources.len(), "encoded training windows");
-            }
         }
         Ok(out)
     })?;
-    bar.finish_and_clear();
+    bar.finish();
     if windows_flat.len() % (sources.len() * dim) != 0 {
         bail!("the window cache does not divide into {} panoramas", sources.len());
     }
@@ -113,7 +110,7 @@ pub fn prepare(
         );
     }
     let query_key = format!("{}\n{}", encoder.id(), files_key(queries.iter().map(|q| q.file.as_path()))?);
-    let bar = progress_bar(queries.len() as u64, "encoding queries", progress);
+    let bar = Progress::new("encoding queries", queries.len() as u64, Unit::Items("queries"), progress);
     let query_descriptors = cached(&dir.join("queries"), &query_key, dim, || {
         let mut out = Vec::new();
         for chunk in queries.chunks(8) {
@@ -123,13 +120,10 @@ pub fn prepare(
                 .collect::<anyhow::Result<Vec<_>>>()?;
             encoder.encode_images(&images)?.iter().for_each(|d| out.extend_from_slice(&d.values));
             bar.inc(chunk.len() as u64);
-            if bar.position() % 200 < chunk.len() as u64 || bar.position() == queries.len() as u64 {
-                tracing::info!(query = bar.position(), of = queries.len(), "encoded training queries");
-            }
         }
         Ok(out)
     })?;
-    bar.finish_and_clear();
+    bar.finish();
     let places = sources
         .iter()
         .map(|s| PanoramaPlace { external_id: s.meta.external_id.clone(), position: s.meta.position })
@@ -234,20 +228,6 @@ fn read_cache(bytes: &[u8], key: &str, dim: usize) -> anyhow::Result<Vec<f32>> {
         bail!("not f32 rows of {dim}");
     }
     Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
-}
-
-/// A bar on stderr (drawn only on a terminal), or a hidden one.
-pub fn progress_bar(len: u64, what: &str, enabled: bool) -> ProgressBar {
-    if !enabled {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len);
-    let style = ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}")
-        .expect("a valid template")
-        .progress_chars("=> ");
-    bar.set_style(style);
-    bar.set_message(what.to_string());
-    bar
 }
 
 #[cfg(test)]

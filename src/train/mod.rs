@@ -28,6 +28,7 @@ use self::data::TrainingData;
 use self::head::LinearHead;
 use self::mining::{QueryLabels, Triplet};
 use crate::encoder::whiten::Whitening;
+use crate::progress::{Progress, Unit};
 use crate::rng::Rng;
 
 /// The training run's knobs (`panoloc train`'s flags).
@@ -398,8 +399,8 @@ impl Run<'_> {
         let mut rng = self.rng(epoch, 2);
         shuffle(&mut order, &mut rng);
         let what = if optimiser.is_some() { format!("epoch {epoch}") } else { "untrained loss".to_string() };
-        let bar = data::progress_bar(triplets.len() as u64, &what, self.options.progress);
-        let (mut total, mut active) = (0.0, 0);
+        let bar = Progress::new(what.clone(), triplets.len() as u64, Unit::Items("queries"), self.options.progress);
+        let (mut total, mut active, mut done) = (0.0, 0, 0);
         for batch in order.chunks(self.options.batch) {
             let batch: Vec<&Triplet> = batch.iter().map(|&i| &triplets[i]).collect();
             let loss = self.batch_loss(&batch)?;
@@ -409,10 +410,11 @@ impl Run<'_> {
             if let Some(optimiser) = optimiser.as_deref_mut() {
                 optimiser.backward_step(&mean)?;
             }
+            done += batch.len();
+            bar.set_message(format!("loss {:.4}", total / done.max(1) as f64));
             bar.inc(batch.len() as u64);
-            bar.set_message(format!("{what} loss {:.4}", total / bar.position().max(1) as f64));
         }
-        bar.finish_and_clear();
+        bar.finish();
         Ok((total / triplets.len().max(1) as f64, active))
     }
 

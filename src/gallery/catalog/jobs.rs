@@ -4,13 +4,16 @@ use sqlx::Row;
 
 use super::{Catalog, PanoramaMeta, allocate_panorama_id};
 use crate::gallery::jobs::{IngestJob, JobState};
+use crate::windows::Coverage;
 
 const JOB_COLUMNS: &str = "id, panorama_id, state, external_id, lat, lon, heading_deg, captured_at, image_sha256, \
-     image_path, error, created_at, updated_at";
+     image_path, error, created_at, updated_at, h_coverage_deg, v_coverage_deg";
 
 fn job_from_row(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<IngestJob> {
     let lat: Option<f64> = row.try_get("lat")?;
     let lon: Option<f64> = row.try_get("lon")?;
+    let h_coverage: Option<f64> = row.try_get("h_coverage_deg")?;
+    let v_coverage: Option<f64> = row.try_get("v_coverage_deg")?;
     Ok(IngestJob {
         id: row.try_get("id")?,
         panorama_id: row.try_get("panorama_id")?,
@@ -20,7 +23,7 @@ fn job_from_row(row: &sqlx::sqlite::SqliteRow) -> anyhow::Result<IngestJob> {
             position: lat.zip(lon),
             heading_deg: row.try_get("heading_deg")?,
             captured_at: row.try_get("captured_at")?,
-            coverage: None,
+            coverage: h_coverage.zip(v_coverage).map(|(h, v)| Coverage::new(h, v)).transpose()?,
         },
         image_sha256: row.try_get("image_sha256")?,
         image_path: row.try_get("image_path")?,
@@ -58,8 +61,9 @@ impl Catalog {
     pub(in crate::gallery) async fn record_done_job(&self, panorama_id: i64) -> anyhow::Result<IngestJob> {
         let row = sqlx::query(&format!(
             "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
-             image_sha256, image_path) SELECT id, 'done', external_id, lat, lon, heading_deg, captured_at, \
-             image_sha256, image_path FROM panoramas WHERE id = ? RETURNING {JOB_COLUMNS}"
+             image_sha256, image_path, h_coverage_deg, v_coverage_deg) SELECT id, 'done', external_id, lat, lon, \
+             heading_deg, captured_at, image_sha256, image_path, h_coverage_deg, v_coverage_deg FROM panoramas \
+             WHERE id = ? RETURNING {JOB_COLUMNS}"
         ))
         .bind(panorama_id)
         .fetch_one(&self.pool)
@@ -103,7 +107,8 @@ impl Catalog {
             let (lat, lon) = meta.position.unzip();
             let row = sqlx::query(&format!(
                 "INSERT INTO ingest_jobs (panorama_id, state, external_id, lat, lon, heading_deg, captured_at, \
-                 image_sha256, image_path) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
+                 image_sha256, image_path, h_coverage_deg, v_coverage_deg) \
+                 VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING {JOB_COLUMNS}"
             ))
             .bind(panorama_id)
             .bind(&meta.external_id)
@@ -113,6 +118,8 @@ impl Catalog {
             .bind(&meta.captured_at)
             .bind(image_sha256)
             .bind(image_path)
+            .bind(meta.coverage.map(|c| c.horizontal_deg))
+            .bind(meta.coverage.map(|c| c.vertical_deg))
             .fetch_one(conn)
             .await?;
             anyhow::Ok(row)
