@@ -416,6 +416,7 @@ fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
     }
     for (fields, code) in [
         (vec![("top_n", "0")], "invalid_field"),
+        (vec![("top_n", "51")], "invalid_field"),
         (vec![("top_n", "many")], "invalid_field"),
         (vec![("lat", "10")], "invalid_field"),
         (vec![("lat", "100"), ("lon", "0"), ("radius_m", "5")], "invalid_field"),

@@ -142,21 +142,50 @@ fn index_then_localize_json_and_text_then_verify() {
 }
 
 #[test]
+fn top_n_has_one_bound_for_every_command() {
+    // Refused while parsing the flags, before any gallery is opened, with the bound the API checks.
+    let commands: [&[&str]; 2] = [
+        &["localize", "--gallery", "/nonexistent", "photo.jpg"],
+        &["calibrate", "--gallery", "/nonexistent", "--queries", "q.csv"],
+    ];
+    for argv in commands {
+        for n in ["0", "51", "many"] {
+            let out = panoloc().args(argv).args(["--top-n", n]).output().unwrap();
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{argv:?} --top-n {n}: {stderr}");
+            assert!(stderr.contains("--top-n"), "{argv:?} --top-n {n}: {stderr}");
+            if n != "many" {
+                assert!(stderr.contains("top_n must be in 1..=50"), "{argv:?} --top-n {n}: {stderr}");
+            }
+        }
+    }
+}
+
+#[test]
 fn demo_says_what_its_photos_are_and_what_to_try_next() {
     let dir = tempfile::tempdir().unwrap();
-    let out = panoloc().current_dir(dir.path()).args(["demo", "--no-serve", "--gallery", "g"]).output().unwrap();
+    // The gallery and the address come from the environment, as for `serve`.
+    let out = panoloc()
+        .current_dir(dir.path())
+        .args(["demo", "--no-serve"])
+        .env("PANOLOC_GALLERY", "g")
+        .env("PANOLOC_ADDR", "127.0.0.1:8181")
+        .output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     assert!(dir.path().join("demo-queries/pano1_yaw070.jpg").is_file());
+    assert!(dir.path().join("g").is_dir(), "the gallery PANOLOC_GALLERY names");
     // e1..e5 were taken about 280 km from the demo panoramas: "no match" is the right answer.
     assert!(!stdout.contains("taken at the same place"), "{stdout}");
     assert!(stdout.contains("other places") && stdout.contains("no confident match"), "{stdout}");
     // What to try next: the page, one curl, and where the gallery is.
-    assert!(stdout.contains("http://127.0.0.1:8080/ "), "{stdout}");
+    assert!(stdout.contains("http://127.0.0.1:8181/ "), "{stdout}");
     assert!(
-        stdout.contains("curl -F image=@demo-queries/pano1_yaw070.jpg http://127.0.0.1:8080/v1/localize"),
+        stdout.contains("curl -F image=@demo-queries/pano1_yaw070.jpg http://127.0.0.1:8181/v1/localize"),
         "{stdout}"
     );
+    assert!(stdout.contains("panoloc serve --gallery g --addr 127.0.0.1:8181"), "{stdout}");
     assert!(stdout.contains("gallery: g ("), "{stdout}");
     // And it shows it: its sample photo is found with a high confidence, a photo of another place
     // (e1.jpg) with a low one.

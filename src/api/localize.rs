@@ -17,7 +17,6 @@ use crate::localize::{self, LocalizeResponse};
 use crate::photo_exif::PhotoExif;
 use crate::search::{GpsPrior, SearchParams};
 
-pub const MAX_TOP_N: usize = 50;
 /// The smallest photo side that can be localized (the encoder sees 224 x 224).
 pub const MIN_PHOTO_SIDE: u32 = 32;
 
@@ -64,9 +63,8 @@ pub async fn localize(
 
 fn search_params(upload: &UploadedImage, state: &SharedState) -> ApiResult<SearchParams> {
     let top_n: usize = upload.field("top_n")?.unwrap_or(5);
-    if !(1..=MAX_TOP_N).contains(&top_n) {
-        return Err(ApiError::bad_request("invalid_field", format!("top_n must be in 1..={MAX_TOP_N}")));
-    }
+    let top_n =
+        SearchParams::checked_top_n(top_n).map_err(|e| ApiError::bad_request("invalid_field", e.to_string()))?;
     let prior = match (upload.field::<f64>("lat")?, upload.field::<f64>("lon")?, upload.field::<f64>("radius_m")?) {
         (None, None, None) => None,
         (Some(lat), Some(lon), Some(radius_m)) => {

@@ -15,7 +15,7 @@ use panoloc::progress::{Progress, Unit};
 use panoloc::search::confidence::{self, Calibration, Sample};
 use serde_json::json;
 
-use super::gallery_args::{GalleryDir, SearchArgs, runtime};
+use super::gallery_args::{GalleryDir, SearchArgs, runtime, top_n};
 
 #[derive(Args)]
 pub struct CalibrateArgs {
@@ -24,8 +24,8 @@ pub struct CalibrateArgs {
     /// Query CSV, as for `eval`. Use held-out data: never the split you report results on.
     #[arg(long)]
     queries: PathBuf,
-    /// Results per query, as the API returns by default.
-    #[arg(long, default_value_t = 5)]
+    /// Results per query, as the API returns by default (1 to 50).
+    #[arg(long, default_value_t = 5, value_parser = top_n)]
     top_n: usize,
     /// Metres within which another panorama counts as the same place.
     #[arg(long, default_value_t = DEFAULT_POSITIVE_DIST_M)]

@@ -16,14 +16,14 @@ const SAMPLE_YAWS: [f64; 2] = [70.0, 250.0];
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// The gallery to build (or reuse).
-    #[arg(long, default_value = "gallery")]
+    /// The gallery to build (or reuse); the one `serve` and `localize` then read by default.
+    #[arg(long, default_value = panoloc::gallery::DEFAULT_DIR, env = "PANOLOC_GALLERY")]
     gallery: PathBuf,
     /// Where the sample query photos go.
     #[arg(long, default_value = "demo-queries")]
     queries: PathBuf,
-    /// Address of the web page.
-    #[arg(long, default_value = "127.0.0.1:8080")]
+    /// Address of the web page, as for `serve`.
+    #[arg(long, default_value = "127.0.0.1:8080", env = "PANOLOC_ADDR")]
     addr: String,
     /// Build everything, then exit instead of serving.
     #[arg(long)]

@@ -126,6 +126,12 @@ impl SearchArgs {
 }
 
 /// A runtime for the async gallery from synchronous commands.
+/// `--top-n`, within the bound the API also checks (`SearchParams::checked_top_n`).
+pub fn top_n(text: &str) -> Result<usize, String> {
+    let n: usize = text.parse().map_err(|e| format!("{e}"))?;
+    SearchParams::checked_top_n(n).map_err(|e| e.to_string())
+}
+
 pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_current_thread().enable_all().build()?)
 }

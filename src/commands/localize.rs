@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
@@ -13,7 +13,7 @@ use panoloc::photo_exif::PhotoExif;
 use panoloc::search::{GpsPrior, SearchParams};
 
 use super::embed::HeadArg;
-use super::gallery_args::{GalleryDir, SearchArgs, runtime};
+use super::gallery_args::{GalleryDir, SearchArgs, runtime, top_n};
 
 #[derive(Args)]
 pub struct LocalizeArgs {
@@ -23,7 +23,7 @@ pub struct LocalizeArgs {
     #[arg(required = true)]
     images: Vec<PathBuf>,
     /// Panoramas to list for each photo (1 to 50).
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = top_n)]
     top_n: usize,
     /// Print a JSON array, one `POST /v1/localize` answer per image, in input order.
     #[arg(long)]
@@ -44,9 +44,6 @@ pub struct LocalizeArgs {
 }
 
 pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
-    if !(1..=50).contains(&args.top_n) {
-        bail!("--top-n must be in 1..=50");
-    }
     let prior = match (args.lat, args.lon, args.radius_m) {
         (Some(lat), Some(lon), Some(radius_m)) => Some(GpsPrior { lat, lon, radius_m }),
         _ => None,

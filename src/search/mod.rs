@@ -70,6 +70,18 @@ impl Default for SearchParams {
     }
 }
 
+impl SearchParams {
+    /// The most answers a caller may ask for (`top_n` of the API, `--top-n` of the CLI): the one
+    /// bound both check, through [`SearchParams::checked_top_n`].
+    pub const MAX_TOP_N: usize = 50;
+
+    /// `top_n` if it is in 1..=[`Self::MAX_TOP_N`].
+    pub fn checked_top_n(top_n: usize) -> anyhow::Result<usize> {
+        ensure!((1..=Self::MAX_TOP_N).contains(&top_n), "top_n must be in 1..={}, got {top_n}", Self::MAX_TOP_N);
+        Ok(top_n)
+    }
+}
+
 /// One answer: a panorama, its score, and the window that scored it.
 #[derive(Debug, Clone)]
 pub struct Hit {

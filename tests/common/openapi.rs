@@ -102,7 +102,7 @@ impl Spec {
             .with_draft(jsonschema::Draft::Draft202012)
             .with_registry(&self.registry)
             .with_keyword("type", strict_type)
-            .build(&json!({ "$ref": format!("{BASE}#{pointer}") }))
+            .build(&json!({ "$ref": format!("{BASE}#{}", fragment(pointer)) }))
             .unwrap_or_else(|e| panic!("compiling {pointer}: {e}"))
     }
 
@@ -158,6 +158,19 @@ impl Spec {
         }
         checked
     }
+}
+
+/// A JSON pointer as a URI fragment: `{id}` in a path is not a valid fragment character.
+fn fragment(pointer: &str) -> String {
+    let mut out = String::new();
+    for b in pointer.bytes() {
+        if b.is_ascii_alphanumeric() || b"-._~!$&'()*+,;=:@/".contains(&b) {
+            out.push(char::from(b));
+        } else {
+            out.push_str(&format!("%{b:02X}"));
+        }
+    }
+    out
 }
 
 /// A JSON pointer segment (RFC 6901).
