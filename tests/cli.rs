@@ -142,6 +142,21 @@ fn index_then_localize_json_and_text_then_verify() {
 }
 
 #[test]
+fn models_list_and_fetch_speak_json_too() {
+    // The weights are cached by now (the other tests fetch them), so neither touches the network.
+    for argv in [&["models", "list", "--json"][..], &["models", "fetch", "--json", "--model", "mobilenetv2"]] {
+        let out = panoloc().args(argv).output().unwrap();
+        assert!(out.status.success(), "{argv:?}: {}", String::from_utf8_lossy(&out.stderr));
+        let lines: Vec<serde_json::Value> =
+            String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert!(!lines.is_empty(), "{argv:?}");
+        for line in &lines {
+            assert!(line["model"].is_string() && line["state"].is_string() && line["path"].is_string(), "{line}");
+        }
+    }
+}
+
+#[test]
 fn top_n_has_one_bound_for_every_command() {
     // Refused while parsing the flags, before any gallery is opened, with the bound the API checks.
     let commands: [&[&str]; 2] = [
