@@ -11,10 +11,11 @@ use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
 use panoloc::eval::{self, DEFAULT_POSITIVE_DIST_M};
 use panoloc::gallery::{Access, Gallery};
 use panoloc::localize;
+use panoloc::progress::{Progress, Unit};
 use panoloc::search::confidence::{self, Calibration, Sample};
 use serde_json::json;
 
-use super::gallery_args::{GalleryDir, SearchArgs, runtime};
+use super::gallery_args::{GalleryDir, SearchArgs, runtime, top_n};
 
 #[derive(Args)]
 pub struct CalibrateArgs {
@@ -23,8 +24,8 @@ pub struct CalibrateArgs {
     /// Query CSV, as for `eval`. Use held-out data: never the split you report results on.
     #[arg(long)]
     queries: PathBuf,
-    /// Results per query, as the API returns by default.
-    #[arg(long, default_value_t = 5)]
+    /// Results per query, as the API returns by default (1 to 50).
+    #[arg(long, default_value_t = 5, value_parser = top_n)]
     top_n: usize,
     /// Metres within which another panorama counts as the same place.
     #[arg(long, default_value_t = DEFAULT_POSITIVE_DIST_M)]
@@ -55,6 +56,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let params = args.search.params(args.top_n);
     let mut samples = Vec::new();
     let mut without_positive = 0;
+    let progress = Progress::new("calibrate", queries.len() as u64, Unit::Items("queries"), true);
     for q in &queries {
         let photo = preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS)?;
         // The answers as `localize` ranks them, so the fit reads the features it will be given.
@@ -69,7 +71,9 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
                 correct: positives.contains(&hit.hit.panorama.id),
             });
         }
+        progress.inc(1);
     }
+    progress.finish();
     let current = rt.block_on(localize::calibration(&gallery, reranker.as_ref()))?;
     let report = |c: &Calibration| {
         let predictions: Vec<(f64, bool)> =
