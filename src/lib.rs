@@ -11,6 +11,8 @@ pub mod durable;
 pub mod encoder;
 pub mod eval;
 pub mod fetch;
+#[cfg(test)]
+mod fuzz;
 pub mod gallery;
 pub mod geo;
 pub mod home;
@@ -19,6 +21,7 @@ pub mod imageops;
 pub mod indexer;
 pub mod lens;
 pub mod localize;
+pub mod phase;
 pub mod photo_exif;
 pub mod rerank;
 pub mod rng;

@@ -38,6 +38,7 @@ pub async fn run_worker(service: Arc<Service>, max_pixels: u64, mut stop: tokio:
             }
         };
         if jobs.is_empty() {
+            crate::phase::mark("ingest.idle");
             service.ingest_wakeup.notified().await;
             continue;
         }
@@ -99,6 +100,7 @@ async fn index_job(
     }
     // A retry after a crash or a full disk finds the panorama already added under its id, so a
     // failure to record `done` here is healed by the next attempt.
+    crate::phase::mark("ingest.job_done");
     if !service.gallery.finish_job(job.id, Ok(())).await? {
         // Cancelled while it was being indexed: the delete wins.
         service.gallery.delete(job.panorama_id).await?;
@@ -129,7 +131,10 @@ async fn add_job(
 ) -> anyhow::Result<AddOutcome> {
     let encoded = match retained.take() {
         Some(encoded) if encoded.job_id == job.id => encoded,
-        _ => encode_job(service, job, max_pixels).await?,
+        _ => {
+            crate::phase::mark("ingest.encode");
+            encode_job(service, job, max_pixels).await?
+        }
     };
     let outcome = match (&encoded.local_features, &service.local_features) {
         // A retry after a full disk may find the file stored already (it is named by the image).

@@ -20,6 +20,10 @@ pub enum GalleryCommand {
     Verify {
         #[command(flatten)]
         dir: GalleryDir,
+        /// First repair what is damaged: graphs rebuilt from their segments, segments from the
+        /// stored panoramas (re-encoded), the catalog from the rows SQLite can still read.
+        #[arg(long)]
+        repair: bool,
     },
     /// Rewrite segments without tombstoned rows and purge deleted panoramas.
     Compact {
@@ -41,7 +45,20 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
                 let gallery = Gallery::open(&dir.gallery, Access::ReadOnly, None).await?;
                 println!("{}", serde_json::to_string_pretty(&gallery.stats().await?)?);
             }
-            GalleryCommand::Verify { dir } => {
+            GalleryCommand::Verify { dir, repair } => {
+                if repair {
+                    // Loaded only when a panorama needs re-encoding.
+                    let mut encoder: Option<Encoder> = None;
+                    let report = Gallery::repair(&dir.gallery, &mut |request| {
+                        if encoder.is_none() {
+                            let config = EncoderConfig::from_id(&request.config.encoder)?;
+                            encoder = Some(Encoder::load(config, &Device::Cpu)?);
+                        }
+                        indexer::reencode(encoder.as_ref().expect("loaded above"), request)
+                    })
+                    .await?;
+                    println!("repair: {}", serde_json::to_string(&report)?);
+                }
                 let gallery = Gallery::open(&dir.gallery, Access::ReadOnly, None).await?;
                 let problems = gallery.verify().await?;
                 for p in &problems {

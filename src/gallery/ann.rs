@@ -91,7 +91,14 @@ impl AnnIndex {
         let loader = NonNull::from(Box::leak(loader));
         // SAFETY: the loader lives on the heap until `drop`, which drops the graph first, so the
         // graph's borrow of it never dangles; nothing else touches the loader meanwhile.
-        let loaded = unsafe { (*loader.as_ptr()).load_hnsw::<f32, DistDot>() };
+        // hnsw_rs's loader panics on much of what a damaged dump holds (its checksum is checked
+        // before this, at start-up); a panic is an error here, and the loader is leaked.
+        let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe {
+            (*loader.as_ptr()).load_hnsw::<f32, DistDot>()
+        }));
+        let Ok(loaded) = loaded else {
+            bail!("reloading HNSW graph {}: the dump is damaged (hnsw_rs panicked)", dir.display());
+        };
         match loaded {
             Ok(mut hnsw) => {
                 hnsw.set_searching_mode(true);
@@ -103,6 +110,22 @@ impl AnnIndex {
                 Err(err).with_context(|| format!("reloading HNSW graph {}", dir.display()))
             }
         }
+    }
+
+    /// The sha256 over a dump's two files, in a fixed order, each preceded by its length (so bytes
+    /// moved from one file to the other change it too).
+    pub fn sha256(dir: &Path) -> anyhow::Result<String> {
+        use std::io::{BufReader, Read};
+        let mut parts: Vec<Box<dyn Read>> = Vec::new();
+        for suffix in ["hnsw.graph", "hnsw.data"] {
+            let path = dir.join(format!("{BASENAME}.{suffix}"));
+            let file = fs::File::open(&path).with_context(|| format!("opening {}", path.display()))?;
+            let len = file.metadata()?.len();
+            parts.push(Box::new(std::io::Cursor::new(len.to_le_bytes())));
+            parts.push(Box::new(BufReader::new(file)));
+        }
+        let all = parts.into_iter().reduce(|a, b| Box::new(a.chain(b))).expect("two files");
+        crate::sha256::hex(all).with_context(|| format!("reading HNSW graph {}", dir.display()))
     }
 
     pub fn len(&self) -> usize {

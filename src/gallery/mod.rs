@@ -19,12 +19,16 @@ mod disk;
 mod jobs;
 mod open;
 mod preflight;
+mod repair;
 mod seal;
 mod segment;
 mod snapshot;
 mod store;
 mod verify;
 mod write;
+
+#[cfg(test)]
+pub(crate) mod fuzz_hooks;
 
 use std::fs::{self, File};
 use std::path::{Path, PathBuf};
@@ -38,6 +42,7 @@ pub use catalog::PanoramaMeta;
 pub use compact::CompactReport;
 pub use disk::is_disk_full;
 pub use jobs::{EnqueueError, IngestJob, JobState, Upload};
+pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};
 pub use store::{BBox, SegmentView, Store, StoreView};

@@ -10,9 +10,8 @@ use anyhow::{Context, bail, ensure};
 use arc_swap::ArcSwap;
 use tokio::sync::Mutex;
 
-use super::ann::{AnnIndex, AnnParams};
+use super::ann::AnnParams;
 use super::catalog::{Catalog, PanoramaRow, WindowLocation};
-use super::segment::Segment;
 use super::snapshot::{GalleryConfig, Head, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
 use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGMENTS, remove_quietly};
 use crate::encoder::EncoderId;
@@ -45,7 +44,7 @@ impl Gallery {
             }
             Access::ReadOnly => None,
         };
-        let catalog = Catalog::open(&catalog_path, access == Access::Write).await?;
+        let catalog = super::repair::open_catalog(dir, access == Access::Write).await?;
         // A crash while a new gallery records its settings leaves some of them; finish recording then.
         let built = catalog.meta("encoder").await?.is_some()
             && catalog.meta("windows").await?.is_some()
@@ -74,8 +73,9 @@ impl Gallery {
         }
         if access == Access::Write {
             sweep_leftovers(dir, &catalog).await?;
+            super::repair::record_missing_checksums(dir, &catalog).await?;
         }
-        let snapshot = load_snapshot(dir, &catalog, Arc::new(config)).await?;
+        let snapshot = load_snapshot(dir, &catalog, Arc::new(config)).await.map_err(|e| damaged_catalog(dir, e))?;
         Ok(Self {
             dir: dir.to_path_buf(),
             catalog,
@@ -90,7 +90,7 @@ impl Gallery {
     }
 }
 
-async fn read_config(catalog: &Catalog) -> anyhow::Result<GalleryConfig> {
+pub(super) async fn read_config(catalog: &Catalog) -> anyhow::Result<GalleryConfig> {
     let get = |key: &'static str| async move {
         catalog.meta(key).await?.with_context(|| format!("the gallery catalog has no {key} setting"))
     };
@@ -123,27 +123,28 @@ pub(super) fn record_from_row(row: &PanoramaRow, windows: WindowSpan) -> anyhow:
     })
 }
 
+/// A catalog whose rows contradict each other or its files (a window beyond its segment's rows, a
+/// panorama without windows) is damaged too; a [`super::repair::Damaged`] error passes unchanged.
+fn damaged_catalog(dir: &Path, err: anyhow::Error) -> anyhow::Error {
+    if err.chain().any(|c| c.downcast_ref::<super::repair::Damaged>().is_some())
+        || !(err.chain().any(|c| c.downcast_ref::<Inconsistent>().is_some())
+            || super::repair::is_corrupt_database(&err))
+    {
+        return err;
+    }
+    super::repair::Damaged::new(dir, CATALOG, format!("{err:#}")).into()
+}
+
+/// The catalog contradicts itself.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Inconsistent(String);
+
 /// Builds the in-memory view from the catalog: live panoramas, their rows, segments and graphs.
 async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>) -> anyhow::Result<Snapshot> {
     let mut segments = BTreeMap::new();
     for s in catalog.segments().await? {
-        let data = Segment::open(&dir.join(&s.file))?;
-        EncoderId(config.encoder.0.clone()).ensure_same(data.encoder())?;
-        ensure!(
-            data.len() as i64 == s.row_count,
-            "segment {} has {} rows, catalog says {}",
-            s.file,
-            data.len(),
-            s.row_count
-        );
-        let ann = match &s.ann_dir {
-            Some(ann_dir) => {
-                let ann = AnnIndex::load(&dir.join(ann_dir))?;
-                ensure!(ann.len() == data.len(), "graph {ann_dir} has {} nodes for {} rows", ann.len(), data.len());
-                Some(ann)
-            }
-            None => None,
-        };
+        let (data, ann) = super::repair::check_segment(dir, &s, &config.encoder).map_err(|d| d.error(dir))?;
         let owners = vec![(-1, 0); data.len()];
         let files = std::iter::once(dir.join(&s.file)).chain(s.ann_dir.as_ref().map(|a| dir.join(a))).collect();
         segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files });
@@ -153,8 +154,15 @@ async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>
     for w in catalog.live_windows().await? {
         match w.location {
             WindowLocation::Segment { segment_id, row } => {
-                let segment = segments.get_mut(&segment_id).context("window in an unknown segment")?;
-                let slot = segment.owners.get_mut(row as usize).context("window row beyond its segment")?;
+                let segment = segments.get_mut(&segment_id).ok_or_else(|| {
+                    Inconsistent(format!("a window of panorama {} is in unknown segment {segment_id}", w.panorama_id))
+                })?;
+                let slot = segment.owners.get_mut(row as usize).ok_or_else(|| {
+                    Inconsistent(format!(
+                        "a window of panorama {} is beyond segment {segment_id}'s rows",
+                        w.panorama_id
+                    ))
+                })?;
                 *slot = (w.panorama_id, w.window_index);
                 let span =
                     spans.entry(w.panorama_id).or_insert(WindowSpan::Segment { segment_id, first_row: row, count: 0 });
@@ -164,7 +172,13 @@ async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>
                     {
                         *count += 1
                     }
-                    _ => bail!("windows of panorama {} are not contiguous in one segment", w.panorama_id),
+                    _ => {
+                        return Err(Inconsistent(format!(
+                            "windows of panorama {} are not contiguous in one segment",
+                            w.panorama_id
+                        ))
+                        .into());
+                    }
                 }
             }
             WindowLocation::Head { descriptor } => {
@@ -192,7 +206,7 @@ async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>
         if row.state != "ready" {
             continue;
         }
-        let span = spans.remove(&row.id).with_context(|| format!("panorama {} has no windows", row.id))?;
+        let span = spans.remove(&row.id).ok_or_else(|| Inconsistent(format!("panorama {} has no windows", row.id)))?;
         panoramas.insert(row.id, Arc::new(record_from_row(&row, span)?));
     }
     Ok(Snapshot {

@@ -55,6 +55,7 @@ impl Gallery {
         let encoder: EncoderId = config.encoder.clone();
         let files = [self.dir.join(&seg_rel), self.dir.join(&ann_rel)];
         let written = tokio::task::spawn_blocking(move || -> anyhow::Result<_> {
+            crate::phase::mark("seal.segment_write");
             let mut writer = SegmentWriter::create(&seg_path, &encoder, dim, dtype)?;
             for (_, _, v) in &rows {
                 writer.push(v)?;
@@ -63,14 +64,18 @@ impl Gallery {
             let refs: Vec<&[f32]> = rows.iter().map(|r| r.2.as_slice()).collect();
             let ann = if refs.is_empty() { None } else { Some(AnnIndex::build(&refs, params)?) };
             if let Some(ann) = &ann {
+                crate::phase::mark("seal.graph_write");
                 ann.dump(&ann_path)?;
             }
-            Ok((Segment::open(&seg_path)?, ann, rows))
+            // Read back from disk: what start-up will check the files against.
+            let file_sha = crate::sha256::file(&seg_path)?;
+            let ann_sha = ann.as_ref().map(|_| AnnIndex::sha256(&ann_path)).transpose()?;
+            Ok((Segment::open(&seg_path)?, ann, rows, (file_sha, ann_sha)))
         })
         .await
         .context("the sealing thread panicked")
         .and_then(|written| written);
-        let (segment, ann, rows) = match written {
+        let (segment, ann, rows, (file_sha, ann_sha)) = match written {
             Ok(written) => written,
             Err(err) => {
                 // Nothing names these files yet: left behind, they would hold the space a full disk
@@ -101,8 +106,12 @@ impl Gallery {
             }
         }
         let purged_ids: Vec<i64> = purged.iter().map(|p| p.id).collect();
+        crate::phase::mark("seal.catalog_commit");
         let ann_dir = ann.as_ref().map(|_| ann_rel.as_str());
-        let segment_id = match self.catalog.publish_segment(&seg_rel, ann_dir, &assignments, retired, &purged_ids).await
+        let segment_id = match self
+            .catalog
+            .publish_segment(&seg_rel, ann_dir, (&file_sha, ann_sha.as_deref()), &assignments, retired, &purged_ids)
+            .await
         {
             Ok(id) => id,
             Err(err) => {

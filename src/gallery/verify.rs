@@ -85,6 +85,12 @@ impl Gallery {
                 }
             }
         }
+        // The files may have changed since they were checked at open.
+        for row in self.catalog.segments().await? {
+            if let Err(damage) = super::repair::check_segment(&self.dir, &row, &config.encoder) {
+                problems.push(format!("{:#}", damage.error(&self.dir)));
+            }
+        }
         for entry in fs::read_dir(self.dir.join(SEGMENTS))? {
             let path = entry?.path();
             if !snapshot.segments().any(|s| s.files.contains(&path)) {

@@ -90,6 +90,7 @@ impl Gallery {
             if outcomes[i].is_some() {
                 continue;
             }
+            crate::phase::mark("add.image_write");
             let image = match self.store_image(panorama.image_bytes, &panorama.image_sha256, panorama.image_extension) {
                 Ok(image) => image,
                 Err(err) => {
@@ -118,6 +119,7 @@ impl Gallery {
         }
         let inserts: Vec<_> = news.iter().zip(&windows).map(|(n, w)| (n, w.as_slice())).collect();
         // The snapshot changes only after the commit, so a failed one leaves memory equal to disk.
+        crate::phase::mark("add.catalog_commit");
         let inserted = match self.catalog.insert_panoramas(&inserts).await {
             Ok(inserted) => inserted,
             Err(err) => {

@@ -343,6 +343,22 @@ pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> a
     Ok(report)
 }
 
+/// Re-encodes a stored panorama for [`Gallery::repair`] (whose segment was damaged), decoded, cut
+/// and encoded as indexing did, so its descriptors are the ones it had.
+pub fn reencode(encoder: &Encoder, request: &crate::gallery::Reencode<'_>) -> anyhow::Result<crate::gallery::Encoded> {
+    request.config.encoder.ensure_same(encoder.id())?;
+    let bytes = std::fs::read(request.image).with_context(|| format!("reading {}", request.image.display()))?;
+    // The image was accepted once; its size is not in question now.
+    let panorama = preprocess::decode_image(&bytes, u64::MAX)?;
+    if request.window_encoding == Some("shared-map") {
+        let encoded = encode_panorama(encoder, &request.config.windows, &panorama, true, None)?;
+        return Ok((encoded.windows, encoded.descriptors));
+    }
+    let (windows, crops) = request.config.windows.render_covering(&panorama, request.coverage)?;
+    let (descriptors, _) = encode_windows(encoder, &crops, None)?;
+    Ok((windows, descriptors.into_iter().map(|d| d.values).collect()))
+}
+
 /// A one-line progress display on stderr, redrawn in place when stderr is a terminal.
 struct Progress {
     total: usize,

@@ -100,6 +100,19 @@ pub struct SegmentRow {
     pub file: String,
     pub ann_dir: Option<String>,
     pub row_count: i64,
+    /// sha256 of the segment file; None in a gallery sealed before checksums were recorded.
+    pub file_sha256: Option<String>,
+    /// sha256 over the graph's files (see `ann::AnnIndex::sha256`).
+    pub ann_sha256: Option<String>,
+}
+
+/// A window of a segment, as repair needs it: whose it is and whether that panorama is live.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SegmentWindow {
+    pub panorama_id: i64,
+    pub window_index: u32,
+    pub row: u32,
+    pub live: bool,
 }
 
 /// Where one window goes when a segment is written.
@@ -112,6 +125,9 @@ pub struct RowAssignment {
 
 pub struct Catalog {
     pool: SqlitePool,
+    /// Whether `segments` has the checksum columns (a read-only open of a catalog that no writer of
+    /// this version has migrated yet lacks them).
+    has_checksums: bool,
 }
 
 impl Catalog {
@@ -253,7 +269,11 @@ impl Catalog {
         if writable {
             MIGRATOR.run(&pool).await.context("migrating the gallery catalog")?;
         }
-        Ok(Self { pool })
+        let has_checksums: i64 =
+            sqlx::query_scalar("SELECT count(*) FROM pragma_table_info('segments') WHERE name = 'file_sha256'")
+                .fetch_one(&pool)
+                .await?;
+        Ok(Self { pool, has_checksums: has_checksums == 1 })
     }
 
     pub async fn meta(&self, key: &str) -> anyhow::Result<Option<String>> {
@@ -423,9 +443,115 @@ impl Catalog {
     }
 
     pub async fn segments(&self) -> anyhow::Result<Vec<SegmentRow>> {
-        Ok(sqlx::query_as("SELECT id, file, ann_dir, row_count FROM segments ORDER BY id")
-            .fetch_all(&self.pool)
-            .await?)
+        let sql = if self.has_checksums {
+            "SELECT id, file, ann_dir, row_count, file_sha256, ann_sha256 FROM segments ORDER BY id"
+        } else {
+            "SELECT id, file, ann_dir, row_count, NULL AS file_sha256, NULL AS ann_sha256 FROM segments ORDER BY id"
+        };
+        Ok(sqlx::query_as(sql).fetch_all(&self.pool).await?)
+    }
+
+    /// Records a segment's checksums (after a seal, a repaired graph, or for a gallery sealed
+    /// before they were kept).
+    pub async fn set_segment_checksums(
+        &self,
+        id: i64,
+        file_sha256: &str,
+        ann_sha256: Option<&str>,
+    ) -> anyhow::Result<()> {
+        sqlx::query("UPDATE segments SET file_sha256 = ?, ann_sha256 = ? WHERE id = ?")
+            .bind(file_sha256)
+            .bind(ann_sha256)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Makes the catalog look like one sealed before checksums were kept.
+    #[cfg(test)]
+    pub async fn forget_checksums(&self) -> anyhow::Result<()> {
+        sqlx::query("UPDATE segments SET file_sha256 = NULL, ann_sha256 = NULL").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Every window stored in segment `id`, live or tombstoned.
+    pub async fn segment_windows(&self, id: i64) -> anyhow::Result<Vec<SegmentWindow>> {
+        let rows = sqlx::query(
+            "SELECT w.panorama_id, w.window_index, w.row, p.state = 'ready' FROM windows w \
+             JOIN panoramas p ON p.id = w.panorama_id WHERE w.segment_id = ? ORDER BY w.row",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|r| SegmentWindow {
+                panorama_id: r.get(0),
+                window_index: r.get::<i64, _>(1) as u32,
+                row: r.get::<i64, _>(2) as u32,
+                live: r.get(3),
+            })
+            .collect())
+    }
+
+    /// Replaces every window of a panorama with `windows` in the head (their descriptors inline),
+    /// in one transaction: how repair restores a panorama whose segment was damaged.
+    pub async fn replace_windows_in_head(&self, panorama_id: i64, windows: &[WindowInsert<'_>]) -> anyhow::Result<()> {
+        let mut tx = self.begin_write().await?;
+        let body = async {
+            let conn = tx.conn();
+            sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(panorama_id).execute(&mut *conn).await?;
+            for &(index, yaw, fov, descriptor) in windows {
+                sqlx::query(
+                    "INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, descriptor) VALUES (?, ?, ?, ?, ?)",
+                )
+                .bind(panorama_id)
+                .bind(i64::from(index))
+                .bind(yaw)
+                .bind(fov)
+                .bind(f32s_to_blob(descriptor))
+                .execute(&mut *conn)
+                .await?;
+            }
+            anyhow::Ok(())
+        }
+        .await;
+        tx.finish(body).await
+    }
+
+    /// Drops a damaged segment whose live panoramas have been moved out: the windows still in it
+    /// (of tombstones, and of panoramas that could not be restored, which become tombstones), the
+    /// tombstones left without windows, and its row, in one transaction. Returns the panoramas removed.
+    pub async fn drop_segment(&self, id: i64) -> anyhow::Result<Vec<PanoramaRow>> {
+        let mut tx = self.begin_write().await?;
+        let body = async {
+            let conn = tx.conn();
+            sqlx::query(
+                "UPDATE panoramas SET state = 'deleted', updated_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
+                 WHERE state = 'ready' AND id IN (SELECT panorama_id FROM windows WHERE segment_id = ?)",
+            )
+            .bind(id)
+            .execute(&mut *conn)
+            .await?;
+            sqlx::query("DELETE FROM windows WHERE segment_id = ?").bind(id).execute(&mut *conn).await?;
+            let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
+                "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
+                 (SELECT 1 FROM windows w WHERE w.panorama_id = p.id)"
+            ))
+            .fetch_all(&mut *conn)
+            .await?;
+            purge(conn, &gone.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
+            sqlx::query("DELETE FROM segments WHERE id = ?").bind(id).execute(&mut *conn).await?;
+            anyhow::Ok(gone)
+        }
+        .await;
+        tx.finish(body).await
+    }
+
+    /// Tombstones a live panorama that cannot be restored (its stored image is gone or damaged).
+    pub async fn tombstone_lost(&self, id: i64) -> anyhow::Result<()> {
+        self.tombstone(id).await.map(|_| ())
     }
 
     /// Publishes a written segment: registers it, points its windows at their rows, and drops their
@@ -435,6 +561,7 @@ impl Catalog {
         &self,
         file: &str,
         ann_dir: Option<&str>,
+        checksums: (&str, Option<&str>),
         rows: &[RowAssignment],
         retired: &[i64],
         purged_panoramas: &[i64],
@@ -442,14 +569,18 @@ impl Catalog {
         let mut tx = self.begin_write().await?;
         let body = async {
             let conn = tx.conn();
-            let segment_id: i64 =
-                sqlx::query("INSERT INTO segments (file, ann_dir, row_count) VALUES (?, ?, ?) RETURNING id")
-                    .bind(file)
-                    .bind(ann_dir)
-                    .bind(rows.len() as i64)
-                    .fetch_one(&mut *conn)
-                    .await?
-                    .get(0);
+            let segment_id: i64 = sqlx::query(
+                "INSERT INTO segments (file, ann_dir, row_count, file_sha256, ann_sha256) VALUES (?, ?, ?, ?, ?) \
+                     RETURNING id",
+            )
+            .bind(file)
+            .bind(ann_dir)
+            .bind(rows.len() as i64)
+            .bind(checksums.0)
+            .bind(checksums.1)
+            .fetch_one(&mut *conn)
+            .await?
+            .get(0);
             for a in rows {
                 let done = sqlx::query(
                     "UPDATE windows SET segment_id = ?, row = ?, descriptor = NULL \
@@ -510,6 +641,99 @@ impl Catalog {
     /// Runs SQLite's own consistency check.
     pub async fn integrity_check(&self) -> anyhow::Result<Vec<String>> {
         let rows = sqlx::query("PRAGMA integrity_check").fetch_all(&self.pool).await?;
+        Ok(rows.into_iter().map(|r| r.get::<String, _>(0)).filter(|s| s != "ok").collect())
+    }
+
+    /// Copies every row of the damaged catalog at `damaged` that SQLite can still read into this
+    /// (fresh, migrated) one, table by table in rowid ranges; a range that fails is halved until
+    /// the unreadable rows are single ones, which are counted and skipped. Windows whose panorama
+    /// was lost are dropped. Returns the rows lost per table.
+    pub async fn salvage_from(&self, damaged: &Path) -> anyhow::Result<Vec<(String, u64)>> {
+        let mut conn = self.pool.acquire().await?;
+        // Rows are copied before the rows they refer to may be; orphans are removed at the end.
+        sqlx::query("PRAGMA foreign_keys = OFF").execute(&mut *conn).await?;
+        sqlx::query("ATTACH DATABASE ? AS old")
+            .bind(damaged.to_string_lossy().into_owned())
+            .execute(&mut *conn)
+            .await
+            .context("the damaged catalog's schema cannot be read, so none of its rows can be copied")?;
+        let mut lost = Vec::new();
+        for table in ["gallery_meta", "panoramas", "segments", "windows", "ingest_jobs"] {
+            let old_columns: Vec<String> =
+                match sqlx::query_scalar(&format!("SELECT name FROM pragma_table_info('{table}', 'old')"))
+                    .fetch_all(&mut *conn)
+                    .await
+                {
+                    Ok(columns) => columns,
+                    Err(err) => {
+                        tracing::warn!(table, %err, "the damaged catalog's table cannot be read at all");
+                        Vec::new()
+                    }
+                };
+            let new_columns: Vec<String> =
+                sqlx::query_scalar(&format!("SELECT name FROM pragma_table_info('{table}', 'main')"))
+                    .fetch_all(&mut *conn)
+                    .await?;
+            let columns: Vec<&String> = new_columns.iter().filter(|c| old_columns.contains(c)).collect();
+            if columns.is_empty() {
+                lost.push((table.to_string(), 0));
+                continue;
+            }
+            let list = columns.iter().map(|c| format!("\"{c}\"")).collect::<Vec<_>>().join(", ");
+            let sql = format!(
+                "INSERT OR IGNORE INTO main.{table} ({list}) SELECT {list} FROM old.{table} WHERE rowid BETWEEN ? AND ?"
+            );
+            // Past a damaged last page the maximum may be unreadable: fall back to a generous bound.
+            let max: i64 = match sqlx::query_scalar::<_, Option<i64>>(&format!("SELECT max(rowid) FROM old.{table}"))
+                .fetch_one(&mut *conn)
+                .await
+            {
+                Ok(max) => max.unwrap_or(0),
+                Err(_) => 1 << 16,
+            };
+            let mut ranges = vec![(1i64, max)];
+            let mut table_lost = 0u64;
+            // Single-row reads of a damaged region are bounded, so a lost tail cannot take forever.
+            let mut single_reads = 0u32;
+            while let Some((lo, hi)) = ranges.pop() {
+                if lo > hi {
+                    continue;
+                }
+                match sqlx::query(&sql).bind(lo).bind(hi).execute(&mut *conn).await {
+                    Ok(_) => {}
+                    Err(_) if lo == hi => {
+                        table_lost += 1;
+                        single_reads += 1;
+                    }
+                    Err(_) => {
+                        if single_reads > 100_000 {
+                            table_lost += (hi - lo + 1) as u64;
+                            continue;
+                        }
+                        let mid = lo + (hi - lo) / 2;
+                        ranges.push((mid + 1, hi));
+                        ranges.push((lo, mid));
+                    }
+                }
+            }
+            lost.push((table.to_string(), table_lost));
+        }
+        sqlx::query("DELETE FROM main.windows WHERE panorama_id NOT IN (SELECT id FROM main.panoramas)")
+            .execute(&mut *conn)
+            .await?;
+        sqlx::query("DETACH DATABASE old").execute(&mut *conn).await?;
+        sqlx::query("PRAGMA foreign_keys = ON").execute(&mut *conn).await?;
+        let settings: i64 =
+            sqlx::query_scalar("SELECT count(*) FROM gallery_meta WHERE key = 'encoder'").fetch_one(&mut *conn).await?;
+        if settings == 0 {
+            bail!("the damaged catalog's build settings (encoder, windows) cannot be read");
+        }
+        Ok(lost)
+    }
+
+    /// SQLite's quicker check (every page and b-tree, not the indexes' contents), run at open.
+    pub async fn quick_check(&self) -> anyhow::Result<Vec<String>> {
+        let rows = sqlx::query("PRAGMA quick_check").fetch_all(&self.pool).await?;
         Ok(rows.into_iter().map(|r| r.get::<String, _>(0)).filter(|s| s != "ok").collect())
     }
 }

@@ -1,0 +1,99 @@
+//! The gallery's file readers, reachable by the fuzz targets (`crate::fuzz`), which live outside it.
+
+use std::path::Path;
+
+use super::ann::{AnnIndex, AnnParams};
+use super::catalog::SegmentRow;
+use super::segment::{Dtype, Segment, SegmentWriter};
+use crate::encoder::EncoderId;
+
+fn encoder() -> EncoderId {
+    EncoderId("mobilenetv2/mean/224x224/bilinear".into())
+}
+
+fn rows(n: usize, dim: usize) -> Vec<Vec<f32>> {
+    (0..n)
+        .map(|i| {
+            let v: Vec<f32> = (0..dim).map(|j| ((i * 31 + j * 17) % 23) as f32 - 11.0).collect();
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.into_iter().map(|x| x / norm).collect()
+        })
+        .collect()
+}
+
+/// Valid segments (f32 and f16) as bytes.
+pub fn segment_seeds(dir: &Path) -> Vec<Vec<u8>> {
+    [Dtype::F32, Dtype::F16]
+        .into_iter()
+        .map(|dtype| {
+            let path = dir.join(format!("seed-{dtype:?}.seg"));
+            let mut writer = SegmentWriter::create(&path, &encoder(), 8, dtype).unwrap();
+            rows(6, 8).iter().for_each(|r| writer.push(r).unwrap());
+            std::fs::read(writer.finish().unwrap()).unwrap()
+        })
+        .collect()
+}
+
+/// Opens a segment as start-up does and reads every row of it.
+pub fn read_segment(path: &Path) -> anyhow::Result<usize> {
+    let segment = Segment::open(path)?;
+    let query = vec![0.25f32; segment.dim()];
+    for row in 0..segment.len() {
+        let _ = (segment.row(row), segment.dot(row, &query));
+    }
+    Ok(segment.len())
+}
+
+/// A valid segment with its graph, as seeds (the graph's two files, length-prefixed), and the
+/// start-up reader over a damaged copy of them: the segment row's checksums are the intact ones.
+#[allow(clippy::type_complexity)]
+pub fn graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>) {
+    graph_target(dir, true)
+}
+
+/// As [`graph_seeds`], but the reader is hnsw_rs's loader alone, without the checksum.
+#[allow(clippy::type_complexity)]
+pub fn raw_graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>) {
+    graph_target(dir, false)
+}
+
+#[allow(clippy::type_complexity)]
+fn graph_target(dir: &Path, verified: bool) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>) {
+    let data = rows(24, 8);
+    let seg = dir.join("segments/seg-000001.seg");
+    std::fs::create_dir_all(seg.parent().unwrap()).unwrap();
+    let mut writer = SegmentWriter::create(&seg, &encoder(), 8, Dtype::F32).unwrap();
+    data.iter().for_each(|r| writer.push(r).unwrap());
+    writer.finish().unwrap();
+    let refs: Vec<&[f32]> = data.iter().map(Vec::as_slice).collect();
+    let ann_dir = dir.join("segments/seg-000001.ann");
+    AnnIndex::build(&refs, AnnParams::default()).unwrap().dump(&ann_dir).unwrap();
+    let row = SegmentRow {
+        id: 1,
+        file: "segments/seg-000001.seg".into(),
+        ann_dir: Some("segments/seg-000001.ann".into()),
+        row_count: 24,
+        file_sha256: Some(crate::sha256::file(&seg).unwrap()),
+        ann_sha256: Some(AnnIndex::sha256(&ann_dir).unwrap()),
+    };
+    let graph = std::fs::read(ann_dir.join("ann.hnsw.graph")).unwrap();
+    let vectors = std::fs::read(ann_dir.join("ann.hnsw.data")).unwrap();
+    let seed = [(graph.len() as u64).to_le_bytes().to_vec(), graph, vectors].concat();
+    let dir = dir.to_path_buf();
+    let check = move |bytes: &[u8]| -> anyhow::Result<usize> {
+        // The first 8 bytes say where the graph file ends and the data file begins.
+        let split = bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().unwrap()) as usize).unwrap_or(0);
+        let rest = bytes.get(8..).unwrap_or_default();
+        let split = split.min(rest.len());
+        std::fs::write(ann_dir.join("ann.hnsw.graph"), &rest[..split])?;
+        std::fs::write(ann_dir.join("ann.hnsw.data"), &rest[split..])?;
+        if !verified {
+            return AnnIndex::load(&ann_dir).map(|a| a.len());
+        }
+        match super::repair::check_segment(&dir, &row, &encoder()) {
+            Ok((_, ann)) => Ok(ann.map(|a| a.len()).unwrap_or(0)),
+            Err(damage) => Err(damage.error(&dir)),
+        }
+    };
+    (vec![seed], Box::new(check))
+}
