@@ -73,7 +73,16 @@ fn assert_refused(text: &str, file: &str) {
 /// Damages a copy of the gallery with `damage`, checks that it is refused naming `file`, repairs
 /// it and checks the answers. Returns the repair's report.
 fn damage_and_repair(file: &str, named: &str, damage: impl FnOnce(&Path)) -> serde_json::Value {
-    let (_dir, gallery) = base_gallery_copy();
+    damage_and_repair_in(file, named, damage).2
+}
+
+/// [`damage_and_repair`], handing back the repaired gallery (and the folder that holds it).
+fn damage_and_repair_in(
+    file: &str,
+    named: &str,
+    damage: impl FnOnce(&Path),
+) -> (tempfile::TempDir, std::path::PathBuf, serde_json::Value) {
+    let (dir, gallery) = base_gallery_copy();
     let before = answers(&gallery).unwrap();
     assert!(run(&["gallery", "verify"], &gallery).status.success());
     damage(&gallery.join(file));
@@ -91,7 +100,8 @@ fn damage_and_repair(file: &str, named: &str, damage: impl FnOnce(&Path)) -> ser
     let verify = run(&["gallery", "verify"], &gallery);
     assert!(verify.status.success(), "verify passes after the repair: {}", String::from_utf8_lossy(&verify.stdout));
     assert_eq!(answers(&gallery).unwrap(), before, "localize answers as before the damage");
-    serde_json::from_str(report).unwrap()
+    let report = serde_json::from_str(report).unwrap();
+    (dir, gallery, report)
 }
 
 fn truncate(path: &Path, keep: f64) {
@@ -124,9 +134,21 @@ fn flipped_bytes_in_a_graph_are_refused_and_the_graph_rebuilt_from_its_segment()
 #[test]
 fn a_truncated_catalog_is_refused_and_rebuilt_from_its_readable_rows() {
     // Its last quarter lost: free and overflow pages, which SQLite still refuses to open past.
-    let report = damage_and_repair("catalog.sqlite", "catalog.sqlite", |path| truncate(path, 0.75));
+    // And a stored image whose row the damage took (planted: which rows a truncation loses depends
+    // on SQLite's page layout). The sweep of leftovers at open must not delete the only copy of it.
+    let lost_image = "ff/ff00000000000000000000000000000000000000000000000000000000000000.jpg";
+    let (_dir, gallery, report) = damage_and_repair_in("catalog.sqlite", "catalog.sqlite", |path| {
+        let image = path.parent().unwrap().join("images").join(lost_image);
+        std::fs::create_dir_all(image.parent().unwrap()).unwrap();
+        std::fs::write(&image, b"an image whose catalog row was lost").unwrap();
+        truncate(path, 0.75)
+    });
     assert!(report["catalog_rebuilt"].as_str().unwrap().starts_with("catalog.sqlite.damaged-"), "{report}");
     assert!(report["panoramas_lost"].as_array().unwrap().is_empty(), "{report}");
+    let (folder, count) = (report["images_set_aside"][0].as_str().unwrap(), report["images_set_aside"][1].as_u64());
+    assert!(folder.starts_with("images.unnamed-") && count == Some(1), "{report}");
+    assert_eq!(std::fs::read(gallery.join(folder).join(lost_image)).unwrap(), b"an image whose catalog row was lost");
+    assert!(!gallery.join("images").join(lost_image).exists());
 }
 
 #[test]

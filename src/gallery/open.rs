@@ -220,6 +220,24 @@ async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>
 /// Removes files under `segments/` and `images/` that the catalog does not name: the leftovers of
 /// a crash between writing a file and committing the transaction that names it.
 async fn sweep_leftovers(dir: &Path, catalog: &Catalog) -> anyhow::Result<()> {
+    let unnamed = unnamed_files(dir, catalog).await?;
+    let removed = unnamed.segments.len() + unnamed.images.len();
+    for path in unnamed.segments.iter().chain(&unnamed.images) {
+        remove_quietly(path);
+    }
+    if removed > 0 {
+        tracing::warn!(removed, gallery = %dir.display(), "removed files left by an interrupted write");
+    }
+    Ok(())
+}
+
+/// The files under `segments/` and under `images/`' shards that no catalog row names.
+pub(super) struct UnnamedFiles {
+    pub segments: Vec<PathBuf>,
+    pub images: Vec<PathBuf>,
+}
+
+pub(super) async fn unnamed_files(dir: &Path, catalog: &Catalog) -> anyhow::Result<UnnamedFiles> {
     let mut known: HashSet<PathBuf> = HashSet::new();
     for s in catalog.segments().await? {
         known.insert(dir.join(&s.file));
@@ -233,12 +251,11 @@ async fn sweep_leftovers(dir: &Path, catalog: &Catalog) -> anyhow::Result<()> {
     for image_path in catalog.queued_images().await? {
         known.insert(dir.join(image_path));
     }
-    let mut removed = 0;
+    let mut unnamed = UnnamedFiles { segments: Vec::new(), images: Vec::new() };
     for entry in fs::read_dir(dir.join(SEGMENTS))? {
         let path = entry?.path();
         if !known.contains(&path) {
-            remove_quietly(&path);
-            removed += 1;
+            unnamed.segments.push(path);
         }
     }
     for shard in fs::read_dir(dir.join(IMAGES))? {
@@ -249,13 +266,9 @@ async fn sweep_leftovers(dir: &Path, catalog: &Catalog) -> anyhow::Result<()> {
         for entry in fs::read_dir(&shard)? {
             let path = entry?.path();
             if !known.contains(&path) {
-                remove_quietly(&path);
-                removed += 1;
+                unnamed.images.push(path);
             }
         }
     }
-    if removed > 0 {
-        tracing::warn!(removed, gallery = %dir.display(), "removed files left by an interrupted write");
-    }
-    Ok(())
+    Ok(unnamed)
 }

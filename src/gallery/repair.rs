@@ -22,7 +22,7 @@ use super::ann::{AnnIndex, AnnParams};
 use super::catalog::{Catalog, SegmentRow, WindowLocation};
 use super::segment::Segment;
 use super::snapshot::GalleryConfig;
-use super::{Access, CATALOG, Gallery, LOCK, WINDOW_ENCODING, remove_quietly};
+use super::{Access, CATALOG, Gallery, IMAGES, LOCK, WINDOW_ENCODING, remove_quietly};
 use crate::encoder::EncoderId;
 use crate::windows::{Coverage, Window};
 
@@ -185,6 +185,10 @@ pub struct RepairReport {
     pub catalog_rebuilt: Option<String>,
     /// Rows the catalog copy could not read, per table.
     pub catalog_rows_lost: BTreeMap<String, u64>,
+    /// Stored images that no row of the rebuilt catalog names (their rows were lost), moved to
+    /// this folder of the gallery with their count, so that the open's sweep of leftovers does
+    /// not delete the only copy a person could re-ingest.
+    pub images_set_aside: Option<(String, usize)>,
     /// Graphs rebuilt from their segments' rows: the file and what was wrong.
     pub graphs_rebuilt: Vec<String>,
     /// Segments dropped because their rows were damaged: the file and what was wrong.
@@ -223,7 +227,9 @@ impl Gallery {
             Err(err) if err.chain().any(|c| c.downcast_ref::<Damaged>().is_some()) => {
                 tracing::warn!(error = %format!("{err:#}"), "rebuilding the catalog from its readable rows");
                 salvage_catalog(dir, &mut report).await?;
-                open_catalog(dir, true).await.context("the rebuilt catalog")?
+                let catalog = open_catalog(dir, true).await.context("the rebuilt catalog")?;
+                report.images_set_aside = set_aside_unnamed_images(dir, &catalog).await?;
+                catalog
             }
             Err(err) => return Err(err),
         };
@@ -407,6 +413,36 @@ async fn salvage_catalog(dir: &Path, report: &mut RepairReport) -> anyhow::Resul
     report.catalog_rebuilt = Some(kept);
     report.catalog_rows_lost = lost.into_iter().filter(|(_, n)| *n > 0).collect();
     Ok(())
+}
+
+/// Moves the stored images that the rebuilt catalog does not name into `images.unnamed-SECONDS/`
+/// (beside `images/`, which the sweep at open does not enter), keeping their shard and name.
+async fn set_aside_unnamed_images(dir: &Path, catalog: &Catalog) -> anyhow::Result<Option<(String, usize)>> {
+    let images = super::open::unnamed_files(dir, catalog).await?.images;
+    if images.is_empty() {
+        return Ok(None);
+    }
+    let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let folder = format!("{IMAGES}.unnamed-{seconds}");
+    let mut touched: BTreeSet<PathBuf> = BTreeSet::new();
+    for image in &images {
+        let relative = image.strip_prefix(dir.join(IMAGES)).unwrap_or(image);
+        let target = dir.join(&folder).join(relative);
+        if let Some(parent) = target.parent() {
+            fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        }
+        fs::rename(image, &target).with_context(|| format!("setting {} aside", image.display()))?;
+        touched.extend(image.parent().map(Path::to_path_buf));
+        touched.extend(target.parent().map(Path::to_path_buf));
+    }
+    // The renames last only once every directory they changed is synced.
+    touched.insert(dir.join(&folder));
+    touched.insert(dir.to_path_buf());
+    for changed in &touched {
+        crate::durable::sync_dir(changed)?;
+    }
+    tracing::warn!(count = images.len(), folder, "stored images whose catalog rows were lost were set aside");
+    Ok(Some((folder, images.len())))
 }
 
 /// A copy of the damaged catalog (and its WAL) to read from, grown back with zeros to the length

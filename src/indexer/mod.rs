@@ -350,13 +350,9 @@ pub fn reencode(encoder: &Encoder, request: &crate::gallery::Reencode<'_>) -> an
     let bytes = std::fs::read(request.image).with_context(|| format!("reading {}", request.image.display()))?;
     // The image was accepted once; its size is not in question now.
     let panorama = preprocess::decode_image(&bytes, u64::MAX)?;
-    if request.window_encoding == Some("shared-map") {
-        let encoded = encode_panorama(encoder, &request.config.windows, &panorama, true, None)?;
-        return Ok((encoded.windows, encoded.descriptors));
-    }
-    let (windows, crops) = request.config.windows.render_covering(&panorama, request.coverage)?;
-    let (descriptors, _) = encode_windows(encoder, &crops, None)?;
-    Ok((windows, descriptors.into_iter().map(|d| d.values).collect()))
+    let shared_map = request.window_encoding == Some("shared-map");
+    let encoded = encode_panorama(encoder, &request.config.windows, &panorama, request.coverage, shared_map, None)?;
+    Ok((encoded.windows, encoded.descriptors))
 }
 
 /// The index's counts after each panorama, shown beside its progress.
