@@ -74,6 +74,8 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
         let discarded = created && report.added == 0;
         if discarded {
             gallery.discard_empty().await?;
+        } else {
+            gallery.close().await;
         }
         if args.json {
             println!("{}", serde_json::to_string(&report)?);

@@ -170,6 +170,13 @@ impl Gallery {
         Ok(())
     }
 
+    /// Closes the catalog's connections, which checkpoints its WAL into the main file: a command
+    /// that ends cleanly leaves one catalog file, not a WAL the next open must replay (dropping the
+    /// pool as the runtime shuts down does not reliably do this).
+    pub async fn close(self) {
+        self.catalog.close().await;
+    }
+
     fn ensure_writable(&self) -> anyhow::Result<()> {
         ensure!(self.access == Access::Write, "gallery {} is open read-only", self.dir.display());
         Ok(())
