@@ -30,17 +30,7 @@ impl Gallery {
                     let path = dir.join(sub);
                     fs::create_dir_all(&path).map_err(|e| super::preflight::denied(&path, "creating", e))?;
                 }
-                let lock = dir.join(LOCK);
-                let file = File::options()
-                    .create(true)
-                    .truncate(false)
-                    .write(true)
-                    .open(&lock)
-                    .map_err(|e| super::preflight::denied(&lock, "writing", e))?;
-                if file.try_lock().is_err() {
-                    bail!("gallery {} is open for writing by another process", dir.display());
-                }
-                Some(file)
+                Some(take_lock(dir)?)
             }
             Access::ReadOnly => None,
         };
@@ -271,4 +261,19 @@ pub(super) async fn unnamed_files(dir: &Path, catalog: &Catalog) -> anyhow::Resu
         }
     }
     Ok(unnamed)
+}
+
+/// The gallery's exclusive write lock, held for as long as the file stays open.
+pub(super) fn take_lock(dir: &Path) -> anyhow::Result<File> {
+    let lock = dir.join(LOCK);
+    let file = File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock)
+        .map_err(|e| super::preflight::denied(&lock, "writing", e))?;
+    if file.try_lock().is_err() {
+        bail!("gallery {} is open for writing by another process", dir.display());
+    }
+    Ok(file)
 }

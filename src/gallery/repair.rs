@@ -12,7 +12,7 @@
 //! so a repair that is interrupted is simply run again.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs::{self, File};
+use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail, ensure};
@@ -22,7 +22,7 @@ use super::ann::{AnnIndex, AnnParams};
 use super::catalog::{Catalog, SegmentRow, WindowLocation};
 use super::segment::Segment;
 use super::snapshot::GalleryConfig;
-use super::{Access, CATALOG, Gallery, IMAGES, LOCK, WINDOW_ENCODING, remove_quietly};
+use super::{Access, CATALOG, Gallery, IMAGES, WINDOW_ENCODING, remove_quietly};
 use crate::encoder::EncoderId;
 use crate::windows::{Coverage, Window};
 
@@ -221,7 +221,7 @@ impl Gallery {
     ) -> anyhow::Result<RepairReport> {
         Self::preflight(dir, Access::Write)?;
         let mut report = RepairReport::default();
-        let lock = take_lock(dir)?;
+        let lock = super::open::take_lock(dir)?;
         let catalog = match open_catalog(dir, true).await {
             Ok(catalog) => catalog,
             Err(err) if err.chain().any(|c| c.downcast_ref::<Damaged>().is_some()) => {
@@ -348,21 +348,6 @@ impl Gallery {
     }
 }
 
-/// The gallery's exclusive write lock (as [`Gallery::open`] takes it).
-fn take_lock(dir: &Path) -> anyhow::Result<File> {
-    let lock = dir.join(LOCK);
-    let file = File::options()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&lock)
-        .map_err(|e| super::preflight::denied(&lock, "writing", e))?;
-    if file.try_lock().is_err() {
-        bail!("gallery {} is open for writing by another process", dir.display());
-    }
-    Ok(file)
-}
-
 /// Rebuilds a segment's graph from its rows, in place of the damaged one, and records its checksum.
 async fn rebuild_graph(dir: &Path, catalog: &Catalog, s: &SegmentRow, data: &Segment) -> anyhow::Result<()> {
     let ann_dir = s.ann_dir.as_ref().context("no graph to rebuild")?;
@@ -400,7 +385,7 @@ async fn salvage_catalog(dir: &Path, report: &mut RepairReport) -> anyhow::Resul
         }
     };
     fs::File::open(&part)?.sync_all()?;
-    let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let seconds = unix_seconds();
     let kept = format!("{CATALOG}.damaged-{seconds}");
     fs::rename(&damaged, dir.join(&kept)).context("moving the damaged catalog aside")?;
     for suffix in ["-wal", "-shm"] {
@@ -422,7 +407,7 @@ async fn set_aside_unnamed_images(dir: &Path, catalog: &Catalog) -> anyhow::Resu
     if images.is_empty() {
         return Ok(None);
     }
-    let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let seconds = unix_seconds();
     let folder = format!("{IMAGES}.unnamed-{seconds}");
     let mut touched: BTreeSet<PathBuf> = BTreeSet::new();
     for image in &images {
@@ -485,6 +470,11 @@ fn remove_sqlite_files(db: &Path) {
             remove_quietly(&path);
         }
     }
+}
+
+/// Seconds since the epoch, naming what a repair keeps aside (0 on a clock before 1970).
+fn unix_seconds() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
 }
 
 #[cfg(test)]
