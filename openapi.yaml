@@ -62,7 +62,7 @@ paths:
               example: {status: ok}
   /readyz:
     get:
-      summary: Readiness. Ready once the gallery and the encoder are loaded.
+      summary: Readiness. Ready once the gallery and the encoder are loaded and the store answers (503 store_unavailable while a PostgreSQL gallery's database cannot be reached).
       operationId: readyz
       responses:
         "200":
@@ -139,7 +139,7 @@ paths:
                     rank_score: 0.83
                     confidence: 0.97
                     yaw_deg: 131.2
-                    window: {index: 5, yaw_deg: 127.5, fov_deg: 60.0, heading_deg: 311.2, bbox: {x: 1109, y: 341, width: 422, height: 342}}
+                    window: {index: 5, yaw_deg: 127.5, fov_deg: 60.0, pitch_deg: 0.0, heading_deg: 311.2, bbox: {x: 1109, y: 341, width: 422, height: 342}}
                   - rank: 2
                     panorama_id: 9
                     external_id: null
@@ -150,7 +150,7 @@ paths:
                     rank_score: 0.61
                     confidence: null
                     yaw_deg: 350.0
-                    window: {index: 15, yaw_deg: 352.5, fov_deg: 60.0, heading_deg: null, bbox: {x: 1900, y: 341, width: 422, height: 342}}
+                    window: {index: 15, yaw_deg: 352.5, fov_deg: 60.0, pitch_deg: 0.0, heading_deg: null, bbox: {x: 1900, y: 341, width: 422, height: 342}}
                 photo: {width: 4000, height: 3000, orientation: 1, focal_length_mm: 5.4, focal_length_35mm: 26.0, horizontal_fov_deg: 67.3}
                 timing_ms: {decode: 3.1, encode: 9.8, search: 1.2, rerank: 0.0, total: 14.1}
                 encoder: mobilenetv2/mean/224x224+crop/bilinear
@@ -384,7 +384,7 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: internal, message: internal error; see the server log}}
     NotReady:
-      description: The gallery is still loading.
+      description: The gallery is still loading (not_ready), or, served over PostgreSQL, its database cannot be reached (store_unavailable).
       headers:
         Retry-After: {schema: {type: integer}}
       content:
@@ -392,7 +392,7 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: not_ready, message: the gallery is still loading}}
     Unavailable:
-      description: "Overloaded (the encode queue is full, or a photo's expected wait is over the wait budget: overloaded, answered before the body is read), still loading (not_ready), too slow (timeout), or past the connection limit (too_many_connections). Retry after the Retry-After seconds."
+      description: "Overloaded (the encode queue is full, or a photo's expected wait is over the wait budget: overloaded, answered before the body is read), still loading (not_ready), too slow (timeout), or past the connection limit (too_many_connections), or, served over PostgreSQL, the database cannot be reached (store_unavailable). Retry after the Retry-After seconds."
       headers:
         Retry-After: {schema: {type: integer}}
       content:
@@ -460,12 +460,13 @@ components:
         height: {type: integer, minimum: 1}
     Window:
       type: object
-      required: [index, yaw_deg, fov_deg, heading_deg, bbox]
+      required: [index, yaw_deg, fov_deg, pitch_deg, heading_deg, bbox]
       additionalProperties: false
       properties:
-        index: {type: integer, minimum: 0}
+        index: {type: integer, minimum: 0, description: "bank * N + i for the i-th window of its bank's ring of N (one bank: 0..N)."}
         yaw_deg: {type: number, minimum: 0, maximum: 360, description: The window's centre yaw from the panorama's left edge.}
         fov_deg: {type: number}
+        pitch_deg: {type: number, minimum: -60, maximum: 60, description: "Tilt of the window's view above the horizon, degrees."}
         heading_deg: {type: [number, "null"], minimum: 0, maximum: 360, description: "Compass bearing the photo looks along: the panorama's heading + (yaw - 180) mod 360, from the refined yaw. Null when the panorama's heading is unknown."}
         bbox: {$ref: "#/components/schemas/PixelBox"}
     LocalizeResult:

@@ -4,6 +4,7 @@
 # A finding fails its target and leaves the input in target/fuzz-findings/. The last target runs
 # hnsw_rs's loader without panoloc's checksum in front; it is expected to die, and how it ended
 # is printed (start-up never hands it an unverified dump).
+# The same targets, coverage-guided with cargo-fuzz (nightly): scripts/cargo_fuzz.sh.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 export PANOLOC_FUZZ_SECONDS="${1:-60}"

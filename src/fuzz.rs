@@ -145,91 +145,28 @@ fn mutate(rng: &mut Rng, corpus: &[Vec<u8>]) -> Vec<u8> {
     data
 }
 
-/// The first words of an error, as the kind of answer.
-pub fn kind<T>(result: &anyhow::Result<T>) -> String {
-    match result {
-        Ok(_) => "ok".into(),
-        Err(err) => {
-            let text = err.to_string();
-            // Numbers would make every answer distinct.
-            text.split_whitespace()
-                .filter(|w| !w.chars().any(|c| c.is_ascii_digit()))
-                .take(6)
-                .collect::<Vec<_>>()
-                .join(" ")
-        }
-    }
-}
-
 mod targets {
     use super::*;
-    use crate::encoder::preprocess;
+    use crate::fuzzing;
 
-    fn encoded(image: &image::RgbImage, format: image::ImageFormat) -> Vec<u8> {
-        let mut out = std::io::Cursor::new(Vec::new());
-        image.write_to(&mut out, format).unwrap();
-        out.into_inner()
-    }
-
-    fn gradient(width: u32, height: u32) -> image::RgbImage {
-        image::RgbImage::from_fn(width, height, |x, y| image::Rgb([(x * 7) as u8, (y * 11) as u8, ((x + y) * 3) as u8]))
-    }
-
-    /// A JPEG with an EXIF APP1 segment that declares an orientation (6: rotated 90°).
-    fn jpeg_with_exif(image: &image::RgbImage) -> Vec<u8> {
-        let jpeg = encoded(image, image::ImageFormat::Jpeg);
-        let mut tiff = b"II*\0\x08\0\0\0".to_vec();
-        tiff.extend_from_slice(&1u16.to_le_bytes());
-        tiff.extend_from_slice(&0x0112u16.to_le_bytes());
-        tiff.extend_from_slice(&3u16.to_le_bytes());
-        tiff.extend_from_slice(&1u32.to_le_bytes());
-        tiff.extend_from_slice(&6u32.to_le_bytes());
-        tiff.extend_from_slice(&0u32.to_le_bytes());
-        let mut app1 = b"Exif\0\0".to_vec();
-        app1.extend_from_slice(&tiff);
-        let mut out = jpeg[..2].to_vec();
-        out.extend_from_slice(&[0xFF, 0xE1]);
-        out.extend_from_slice(&((app1.len() + 2) as u16).to_be_bytes());
-        out.extend_from_slice(&app1);
-        out.extend_from_slice(&jpeg[2..]);
-        out
+    /// Runs `fuzzing`'s entry point for `target` from its seeds.
+    fn fuzz(target: &'static str, check: fn(&[u8]) -> String) {
+        run(target, fuzzing::seeds(target), check);
     }
 
     #[test]
     fn fuzz_image_decoding_with_limits() {
-        let image = gradient(48, 24);
-        let seeds = vec![
-            encoded(&image, image::ImageFormat::Jpeg),
-            encoded(&image, image::ImageFormat::Png),
-            encoded(&image, image::ImageFormat::WebP),
-            jpeg_with_exif(&image),
-        ];
-        // A small budget, so a mutated header that declares a huge image is refused, not decoded.
-        run("image_decode", seeds, |bytes| {
-            let decoded = preprocess::decode_image(bytes, 1 << 16);
-            if let Ok(image) = &decoded {
-                assert!(u64::from(image.width()) * u64::from(image.height()) <= 1 << 16, "past the pixel budget");
-            }
-            kind(&decoded)
-        });
+        fuzz("image_decode", fuzzing::image_decode);
     }
 
     #[test]
     fn fuzz_segment_reader() {
-        let dir = tempfile::tempdir().unwrap();
-        let seeds = crate::gallery::fuzz_hooks::segment_seeds(dir.path());
-        let path = dir.path().join("input.seg");
-        run("segment_reader", seeds, |bytes| {
-            std::fs::write(&path, bytes).unwrap();
-            kind(&crate::gallery::fuzz_hooks::read_segment(&path))
-        });
+        fuzz("segment_reader", fuzzing::segment_reader);
     }
 
     #[test]
     fn fuzz_graph_reader_at_start_up() {
-        let dir = tempfile::tempdir().unwrap();
-        let (seeds, checked) = crate::gallery::fuzz_hooks::graph_seeds(dir.path());
-        run("graph_reader", seeds, |bytes| kind(&checked(bytes)));
+        fuzz("graph_reader", fuzzing::graph_reader);
     }
 
     /// hnsw_rs's own loader on damaged dumps, without panoloc's checksum in front. Not a test:
@@ -238,47 +175,36 @@ mod targets {
     #[test]
     #[ignore]
     fn fuzz_hnsw_rs_loader_unverified() {
-        let dir = tempfile::tempdir().unwrap();
-        let (seeds, load) = crate::gallery::fuzz_hooks::raw_graph_seeds(dir.path());
-        run("hnsw_rs_loader", seeds, |bytes| kind(&load(bytes)));
+        run("hnsw_rs_loader", fuzzing::seeds("graph_reader"), fuzzing::hnsw_rs_loader_unverified);
     }
 
     #[test]
     fn fuzz_the_upload_reader() {
-        let image = encoded(&gradient(16, 8), image::ImageFormat::Jpeg);
-        let boundary = "fuzz-boundary";
-        let mut form = Vec::new();
-        for (name, value) in [("lat", "48.1"), ("lon", "2.3"), ("external_id", "a/b")] {
-            form.extend_from_slice(
-                format!("--{boundary}\r\ncontent-disposition: form-data; name=\"{name}\"\r\n\r\n{value}\r\n")
-                    .as_bytes(),
-            );
-        }
-        form.extend_from_slice(
-            format!(
-                "--{boundary}\r\ncontent-disposition: form-data; name=\"image\"; filename=\"p.jpg\"\r\ncontent-type: \
-                 image/jpeg\r\n\r\n"
-            )
-            .as_bytes(),
-        );
-        form.extend_from_slice(&image);
-        form.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
-        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
-        run("upload_reader", vec![form], |bytes| {
-            let request = axum::http::Request::builder()
-                .method("POST")
-                .uri("/v1/admin/panoramas")
-                .header("content-type", format!("multipart/form-data; boundary={boundary}"))
-                .body(axum::body::Body::from(bytes.to_vec()))
-                .unwrap();
-            let read = runtime.block_on(crate::api::upload::read_upload(request, 1 << 16, Default::default()));
-            match read {
-                Ok(upload) => {
-                    assert!(upload.bytes.len() <= 1 << 16, "past the byte limit");
-                    "ok".into()
-                }
-                Err(err) => format!("{} {}", err.status, err.code),
+        fuzz("upload_reader", fuzzing::upload_reader);
+    }
+
+    /// The graph seeds are the same bytes in every process, so a corpus written by one run (for
+    /// cargo-fuzz) still matches the checksums another run's reader holds.
+    #[test]
+    fn graph_seeds_are_reproducible() {
+        let dir = tempfile::tempdir().unwrap();
+        let (again, check) = crate::gallery::fuzz_hooks::graph_seeds(dir.path());
+        assert_eq!(again, fuzzing::seeds("graph_reader"));
+        assert_eq!(check(&again[0]).unwrap(), 24, "the seed is a valid graph");
+    }
+
+    /// Writes every target's seeds to `$PANOLOC_FUZZ_CORPUS/<target>/` (cargo-fuzz's corpus;
+    /// `scripts/cargo_fuzz.sh` runs it), so both fuzzers start from the same inputs.
+    #[test]
+    #[ignore]
+    fn write_seed_corpus() {
+        let root = PathBuf::from(std::env::var("PANOLOC_FUZZ_CORPUS").expect("PANOLOC_FUZZ_CORPUS"));
+        for target in fuzzing::TARGETS {
+            let dir = root.join(target);
+            std::fs::create_dir_all(&dir).unwrap();
+            for (i, seed) in fuzzing::seeds(target).iter().enumerate() {
+                std::fs::write(dir.join(format!("seed-{i}")), seed).unwrap();
             }
-        });
+        }
     }
 }

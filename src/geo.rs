@@ -4,6 +4,11 @@ use anyhow::{Context, bail};
 
 const EARTH_RADIUS_M: f64 = 6_371_008.8;
 
+/// Whether `(lat, lon)` is a WGS84 position: latitude in [-90, 90], longitude in [-180, 180].
+pub fn is_wgs84((lat, lon): (f64, f64)) -> bool {
+    (-90.0..=90.0).contains(&lat) && (-180.0..=180.0).contains(&lon)
+}
+
 /// The haversine distance in metres between two WGS84 points given in degrees.
 pub fn haversine_m((lat1, lon1): (f64, f64), (lat2, lon2): (f64, f64)) -> f64 {
     let (p1, p2) = (lat1.to_radians(), lat2.to_radians());

@@ -6,6 +6,7 @@
 
 pub mod api;
 pub mod capture_time;
+pub(crate) mod csv_table;
 pub mod demo_data;
 pub mod durable;
 pub mod encoder;
@@ -13,14 +14,20 @@ pub mod eval;
 pub mod fetch;
 #[cfg(test)]
 mod fuzz;
+#[cfg(any(test, feature = "fuzzing"))]
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod gallery;
 pub mod geo;
 pub mod home;
 pub mod image_kind;
 pub mod imageops;
 pub mod indexer;
+pub(crate) mod kernels;
 pub mod lens;
 pub mod localize;
+pub mod migrate;
+pub mod pgstore;
 pub mod phase;
 pub mod photo_exif;
 pub mod progress;

@@ -56,6 +56,8 @@ pub struct WindowAnswer {
     /// Centre yaw from the panorama's left edge, degrees.
     pub yaw_deg: f64,
     pub fov_deg: f64,
+    /// Tilt of the window's view above the horizon, degrees (its bank's).
+    pub pitch_deg: f64,
     /// Compass bearing the photo looks along (from the refined yaw); null when the panorama's
     /// heading is unknown.
     pub heading_deg: Option<f64>,
@@ -187,6 +189,7 @@ fn answer(rank: usize, reranked: &Reranked, confidence: Option<f64>) -> Localize
             index: hit.window.index,
             yaw_deg: hit.window.yaw_deg,
             fov_deg: hit.window.fov_deg,
+            pitch_deg: hit.window.pitch_deg,
             heading_deg: search::compass_heading(
                 p.heading_deg,
                 p.coverage.map_or(360.0, |c| c.horizontal_deg),

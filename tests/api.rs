@@ -5,17 +5,15 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::server::{ADMIN_TOKEN, Part, Server, base_gallery_copy, multipart, multipart_parts, rendered_view};
+use common::server::{
+    ADMIN_TOKEN, Part, Server, base_gallery_copy, error_code, multipart, multipart_parts, rendered_view,
+};
 use serde_json::Value;
 
 fn localize(server: &Server, photo: &[u8], fields: &[(&str, &str)]) -> (u16, Value) {
     let (ct, body) = multipart(fields, Some((photo, "image/jpeg")));
     let (status, _, body) = server.request("POST", "/v1/localize", Some(&ct), None, &body);
     (status, serde_json::from_slice(&body).unwrap_or_else(|_| panic!("not JSON: {}", String::from_utf8_lossy(&body))))
-}
-
-fn error_code(body: &Value) -> &str {
-    body["error"]["code"].as_str().unwrap_or_else(|| panic!("not an error body: {body}"))
 }
 
 /// The panorama id the gallery gave each of geovisio 1-4 (in index order).
@@ -262,11 +260,15 @@ fn a_partial_panorama_upload_declares_its_coverage() {
     let (status, p) = server.json(&format!("/v1/panoramas/{id}"));
     assert_eq!(status, 200);
     assert_eq!((p["width"].as_i64(), p["height"].as_i64()), (Some(2880), Some(960)));
-    // 60° windows at 22.5° strides fit six times in 180° (a full panorama has 16).
-    assert_eq!(p["window_count"], 6, "{p}");
+    // At 22.5° strides, 180° holds six 60° windows in each of the two 60° banks (level and tilted),
+    // seven 45° ones and five 90° ones (a full panorama has 16 a bank).
+    assert_eq!(p["window_count"], 6 + 6 + 7 + 5, "{p}");
 
+    // The crop's source panorama is in the gallery too, with the same pixels, and may win on them (a
+    // 45° window of it did once the plan had banks): a GPS prior at the crop's place asks for it.
+    let prior = [("top_n", "1"), ("lat", "48.8583"), ("lon", "2.2945"), ("radius_m", "10")];
     for yaw in [75.0, 110.0] {
-        let (status, answer) = localize(&server, &rendered_view(path, yaw), &[("top_n", "1")]);
+        let (status, answer) = localize(&server, &rendered_view(path, yaw), &prior);
         assert_eq!(status, 200, "{answer}");
         let best = &answer["results"][0];
         assert_eq!(best["panorama_id"].as_i64(), Some(id), "a view at yaw {yaw}: {answer}");
@@ -350,7 +352,7 @@ fn a_kill_during_ingest_loses_no_acknowledged_upload() {
         loop {
             let (status, p) = server.json(&format!("/v1/panoramas/{id}"));
             if status == 200 {
-                assert_eq!(p["window_count"], 16);
+                assert_eq!(p["window_count"], 4 * 16, "four banks of 16");
                 break;
             }
             assert!(start.elapsed() < Duration::from_secs(180), "panorama {id} never became searchable");
@@ -617,7 +619,7 @@ fn the_openapi_validator_rejects_a_response_that_breaks_its_schema() {
     assert_eq!(spec.check_response("/v1/localize", "post", 400, &error), Ok(()));
     let nested = json!({"error": {"code": "invalid_image"}});
     assert!(spec.check_response("/v1/localize", "post", 400, &nested).is_err());
-    let window = json!({"index": 0, "yaw_deg": 10.0, "fov_deg": 60.0, "heading_deg": null,
+    let window = json!({"index": 0, "yaw_deg": 10.0, "fov_deg": 60.0, "pitch_deg": 0.0, "heading_deg": null,
                         "bbox": {"x": 0, "y": 0, "width": 10, "height": 10}});
     assert_eq!(spec.check("/components/schemas/Window", &window), Ok(()));
     let mut far = window.clone();

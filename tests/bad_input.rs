@@ -149,6 +149,108 @@ fn other_formats_pixel_formats_and_shapes_get_clean_answers() {
     assert_eq!(server.json("/healthz").0, 200);
 }
 
+/// `rgb` as CMYK (K from the brightest channel), the naive inverse of decoding's
+/// R = (255 - C)(255 - K) / 255.
+fn cmyk_of(rgb: &image::RgbImage) -> Vec<u8> {
+    rgb.pixels()
+        .flat_map(|p| {
+            let max = *p.0.iter().max().unwrap() as u32;
+            if max == 0 {
+                return [0, 0, 0, 255];
+            }
+            let ink = |v: u8| (255 - (v as u32 * 255 + max / 2) / max) as u8;
+            [ink(p.0[0]), ink(p.0[1]), ink(p.0[2]), (255 - max) as u8]
+        })
+        .collect()
+}
+
+/// `rgb` as a CMYK JPEG (Adobe APP14, transform 0) or an Adobe YCCK one (transform 2).
+fn cmyk_jpeg(rgb: &image::RgbImage, color: jpeg_encoder::ColorType) -> Vec<u8> {
+    let mut out = Vec::new();
+    let (w, h) = (rgb.width() as u16, rgb.height() as u16);
+    jpeg_encoder::Encoder::new(&mut out, 95).encode(&cmyk_of(rgb), w, h, color).unwrap();
+    assert_eq!(&out[..2], [0xFF, 0xD8]);
+    out
+}
+
+/// Mean absolute difference per channel of two images of one size.
+fn mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage) -> f64 {
+    assert_eq!(a.dimensions(), b.dimensions());
+    let sum: u64 = a.as_raw().iter().zip(b.as_raw()).map(|(x, y)| u64::from(x.abs_diff(*y))).sum();
+    sum as f64 / a.as_raw().len() as f64
+}
+
+const CMYK_KINDS: [(&str, jpeg_encoder::ColorType); 2] =
+    [("CMYK", jpeg_encoder::ColorType::Cmyk), ("Adobe YCCK", jpeg_encoder::ColorType::CmykAsYcck)];
+
+/// CMYK and Adobe YCCK JPEGs (print workflows, some scanners) decode to their RGB colours, both as
+/// a localize photo and as a panorama upload; none is refused.
+#[test]
+fn cmyk_and_ycck_jpegs_decode_to_their_colours() {
+    use panoloc::encoder::preprocess::decode_image;
+    // A known colour: C 0, M 110, Y 190, K 25 is RGB (230, 131, 59).
+    let orange = image::RgbImage::from_pixel(64, 48, image::Rgb([230, 131, 59]));
+    for (name, color) in CMYK_KINDS {
+        let jpeg = cmyk_jpeg(&orange, color);
+        assert_eq!(&cmyk_of(&orange)[..4], [0, 110, 190, 25]);
+        let decoded = decode_image(&jpeg, 1 << 24).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        assert_eq!(decoded.dimensions(), (64, 48), "{name}");
+        for p in decoded.pixels() {
+            let off = p.0.iter().zip([230u8, 131, 59]).map(|(a, b)| a.abs_diff(b)).max().unwrap();
+            assert!(off <= 4, "{name}: decoded {p:?}, not (230, 131, 59)");
+        }
+    }
+
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+    let good = rendered_view(&common::geovisio_panoramas()[0], 30.0);
+    let photo = image::load_from_memory(&good).unwrap().to_rgb8();
+    let (status, rgb_answer) = localize_raw(&server, "image/jpeg", &good);
+    assert_eq!(status, 200, "{rgb_answer}");
+    let top = |answer: &Value| answer["results"][0]["panorama_id"].as_i64();
+    for (name, color) in CMYK_KINDS {
+        let jpeg = cmyk_jpeg(&photo, color);
+        let decoded = decode_image(&jpeg, 1 << 24).unwrap();
+        let diff = mean_abs_diff(&decoded, &photo);
+        assert!(diff < 3.0, "{name} photo decodes {diff:.1} levels off its RGB");
+        let (status, answer) = localize_raw(&server, "image/jpeg", &jpeg);
+        assert_eq!(status, 200, "{name}: {answer}");
+        assert_eq!(top(&answer), top(&rgb_answer), "{name}: {answer}");
+        let (ct, form) = multipart(&[], Some((&jpeg, "image/jpeg")));
+        let (status, _, body) = server.request("POST", "/v1/localize", Some(&ct), None, &form);
+        assert_eq!(status, 200, "{name} in a form: {}", String::from_utf8_lossy(&body));
+    }
+
+    // A CMYK panorama upload is indexed, served back in its colours, and found by a view of it.
+    let pano5 = common::geovisio_panoramas()[4].clone();
+    let rgb_pano = panoloc::encoder::preprocess::open_image(&pano5, 1 << 30).unwrap();
+    let jpeg = cmyk_jpeg(&rgb_pano, jpeg_encoder::ColorType::Cmyk);
+    let (ct, body) = multipart(&[("lat", "48.8583"), ("lon", "2.2945")], Some((&jpeg, "image/jpeg")));
+    let (status, _, reply) = server.request("POST", "/v1/admin/panoramas", Some(&ct), Some(ADMIN_TOKEN), &body);
+    let job = json(&reply);
+    assert_eq!(status, 202, "{job}");
+    let id = job["panorama_id"].as_i64().unwrap();
+    let start = std::time::Instant::now();
+    let done = loop {
+        let (status, _, body) = server.request("GET", job["job_url"].as_str().unwrap(), None, Some(ADMIN_TOKEN), b"");
+        let state = json(&body);
+        if status != 200 || state["state"] != "queued" {
+            break state;
+        }
+        assert!(start.elapsed().as_secs() < 300, "CMYK panorama {id} not indexed: {state}");
+        std::thread::sleep(std::time::Duration::from_millis(250));
+    };
+    assert_eq!(done["state"], "done", "{done}");
+    let (status, _, served) = server.get(&format!("/v1/panoramas/{id}/image?max_width=512")).unwrap();
+    assert_eq!(status, 200);
+    let served = image::load_from_memory(&served).unwrap().to_rgb8();
+    let expected = image::imageops::resize(&rgb_pano, served.width(), served.height(), image::imageops::Triangle);
+    let diff = mean_abs_diff(&served, &expected);
+    assert!(diff < 6.0, "the CMYK panorama is served {diff:.1} levels off its RGB");
+    let (status, answer) = localize_raw(&server, "image/jpeg", &rendered_view(&pano5, 30.0));
+    assert_eq!((status, top(&answer)), (200, Some(id)), "{answer}");
+}
+
 #[test]
 fn bad_numbers_huge_forms_and_odd_ids_get_clean_errors() {
     let (_dir, gallery) = base_gallery_copy();

@@ -101,7 +101,15 @@ fn index_then_localize_json_and_text_then_verify() {
             assert_eq!(r["rank"], rank + 1);
             assert!(r["panorama_id"].is_i64() && r["lat"].is_f64() && r["lon"].is_f64() && r["score"].is_f64());
             let w = &r["window"];
-            assert!(w["index"].is_u64() && w["yaw_deg"].is_f64() && w["fov_deg"] == 60.0);
+            assert!(w["index"].is_u64() && w["yaw_deg"].is_f64());
+            // A window of one of the default plan's banks: 60° level or tilted 20°, 45°, 90°.
+            let bank = (w["fov_deg"].as_f64().unwrap(), w["pitch_deg"].as_f64().unwrap());
+            assert!([(60.0, 0.0), (60.0, 20.0), (45.0, 0.0), (90.0, 0.0)].contains(&bank), "{w}");
+            assert_eq!(
+                w["index"].as_u64().unwrap() / 16,
+                [(60.0, 0.0), (60.0, 20.0), (45.0, 0.0), (90.0, 0.0)].iter().position(|b| *b == bank).unwrap() as u64,
+                "index = bank * 16 + i: {w}"
+            );
             assert!(w["heading_deg"].is_f64(), "geovisio panoramas have a heading");
             assert!(w["bbox"]["width"].as_u64().unwrap() > 0);
         }
@@ -126,19 +134,75 @@ fn index_then_localize_json_and_text_then_verify() {
 
     let out = panoloc().args(["gallery", "verify", "--gallery"]).arg(&gallery).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
-    // A gallery refuses to be extended with other settings.
-    let out = panoloc()
-        .args(["index", "--window-count", "8", "--gallery"])
-        .arg(&gallery)
-        .arg(geovisio("1.jpg"))
-        .output()
-        .unwrap();
+    let out = panoloc().args(["gallery", "verify", "--json", "--gallery"]).arg(&gallery).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let verified: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(verified, serde_json::json!({"ok": true, "panoramas": 5, "problems": [], "repair": null}));
+    refuses_other_window_settings(&["--gallery".as_ref(), gallery.as_os_str()]);
+}
+
+/// A gallery (the `store` flags) refuses to be extended with other window settings.
+fn refuses_other_window_settings(store: &[&std::ffi::OsStr]) {
+    let out = panoloc().args(["index", "--window-count", "8"]).args(store).arg(geovisio("1.jpg")).output().unwrap();
     assert!(!out.status.success());
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("was built with"),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// `index` and `localize` over PostgreSQL (`--database-url`) answer as they do over a directory:
+/// the same panoramas, windows and scores (re-ranking off in both: its local features live beside a
+/// directory only).
+#[test]
+fn index_and_localize_through_postgres_answer_as_a_directory_does() {
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let Some(url) = rt.block_on(common::postgres::fresh_database("index_and_localize_through_postgres")) else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("g");
+    let panoramas = common::geovisio_panoramas();
+    let out = panoloc().arg("index").arg("--gallery").arg(&gallery).args(&panoramas).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = panoloc().args(["index", "--database-url", &url]).args(&panoramas).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("indexed 5 panoramas"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let photos = [geovisio("e1.jpg"), geovisio("e2.jpg"), geovisio("b1.jpg")];
+    let localize = |store: &[&std::ffi::OsStr]| {
+        let out = panoloc()
+            .args(["localize", "--json", "--top-n", "3", "--rerank", "0"])
+            .args(store)
+            .args(&photos)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let answers: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        answers.as_array().unwrap().iter().map(common::server::ranked_results).collect::<Vec<_>>()
+    };
+    let from_dir = localize(&["--gallery".as_ref(), gallery.as_os_str()]);
+    let from_pg = localize(&["--database-url".as_ref(), url.as_ref()]);
+    assert_eq!(from_pg.len(), 3);
+    for (a, b) in from_dir.iter().zip(&from_pg) {
+        assert_eq!(a.len(), 3);
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!((x.0, x.1), (y.0, y.1), "the same panorama and window: {a:?} vs {b:?}");
+            assert!((x.2 - y.2).abs() < 1e-4, "the same score: {a:?} vs {b:?}");
+        }
+    }
+    // Indexing again adds nothing; other window settings are refused.
+    let out = panoloc().args(["index", "--database-url", &url]).arg(geovisio("1.jpg")).output().unwrap();
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("1 already there"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    refuses_other_window_settings(&["--database-url".as_ref(), url.as_ref()]);
 }
 
 #[test]
@@ -252,6 +316,11 @@ fn health_reports_an_unreachable_server() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("GET http://127.0.0.1:9/healthz"), "{stderr}");
+    let out =
+        panoloc().args(["health", "--json", "--timeout-s", "2"]).env("PANOLOC_ADDR", "0.0.0.0:9").output().unwrap();
+    assert!(!out.status.success());
+    let answer: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(answer, serde_json::json!({"ok": false, "url": "http://127.0.0.1:9/healthz", "status": null}));
 }
 
 /// The items of a `--help` page (arguments, options, subcommands) that have no text of their own:

@@ -154,7 +154,13 @@ fn a_truncated_catalog_is_refused_and_rebuilt_from_its_readable_rows() {
 #[test]
 fn a_catalog_whose_schema_is_lost_is_refused_and_kept_for_a_person() {
     let (_dir, gallery) = base_gallery_copy();
-    truncate(&gallery.join("catalog.sqlite"), 0.4);
+    // Page 1 holds the file header and the schema table's root; zeroed, no table can be found (a
+    // cut at a fraction of the file may or may not reach them, depending on the catalog's size).
+    let catalog = gallery.join("catalog.sqlite");
+    let mut bytes = std::fs::read(&catalog).unwrap();
+    let page = bytes.len().min(4096);
+    bytes[..page].fill(0);
+    std::fs::write(&catalog, &bytes).unwrap();
     let damaged = std::fs::read(gallery.join("catalog.sqlite")).unwrap();
     assert_refused(&serve_refuses(&gallery), "catalog.sqlite");
     let repair = run(&["gallery", "verify", "--repair"], &gallery);

@@ -31,9 +31,10 @@ async fn check_consistent(dir: &Path) -> usize {
     let problems = gallery.verify().await.unwrap();
     assert!(problems.is_empty(), "{problems:?}");
     let snapshot = gallery.snapshot();
+    let planned = config.windows.count as usize * config.windows.bank_count();
     for p in snapshot.panoramas() {
-        assert_eq!(p.windows.count(), 16, "panorama {} is fully indexed", p.id);
-        assert_eq!(snapshot.window_scores(&[p], &vec![0.0; encoder.dim()])[0].len(), 16);
+        assert_eq!(p.windows.count() as usize, planned, "panorama {} is fully indexed", p.id);
+        assert_eq!(snapshot.window_scores(&[p], &vec![0.0; encoder.dim()]).unwrap()[0].len(), planned);
     }
     let leftovers: Vec<_> = std::fs::read_dir(dir.join("segments"))
         .unwrap()
@@ -245,10 +246,10 @@ async fn killing_the_server_mid_ingest_loses_no_acknowledged_upload() {
     use std::sync::{Arc, Mutex};
     let dir = tempfile::tempdir().unwrap();
     let gallery = dir.path().join("g");
-    // A gallery of its own with 8 windows a panorama and a seal after every panorama, so an
-    // upload's life is short and a kill meets every step: image, job, encode, commit, seal.
+    // A gallery of its own with 8 windows a panorama (one bank) and a seal after every panorama,
+    // so an upload's life is short and a kill meets every step: image, job, encode, commit, seal.
     let status = Command::new(env!("CARGO_BIN_EXE_panoloc"))
-        .args(["index", "--window-count", "8", "--seal-threshold", "8", "--gallery"])
+        .args(["index", "--window-count", "8", "--banks", "none", "--seal-threshold", "8", "--gallery"])
         .arg(&gallery)
         .arg(common::geovisio("1.jpg"))
         .stdout(Stdio::null())

@@ -191,7 +191,9 @@ fn full_disk_scenario() {
     let root = tempfile::tempdir().unwrap();
     let gallery_bytes: u64 =
         walk(&base_gallery).iter().filter_map(|p| std::fs::metadata(p).ok()).map(|m| m.len()).sum();
-    let fs = Tmpfs::mount(&root.path().join("fs"), gallery_bytes + (24 << 20));
+    // Room for the gallery twice over once the filler is gone: a seal rewrites the head's windows
+    // into a segment and a graph (four banks of 12,288-d rows).
+    let fs = Tmpfs::mount(&root.path().join("fs"), 2 * gallery_bytes + (24 << 20));
     let gallery = fs.0.join("gallery");
     let status = Command::new("cp").arg("-a").arg(&base_gallery).arg(&gallery).status().unwrap();
     assert!(status.success());
@@ -232,12 +234,14 @@ fn full_disk_scenario() {
     assert!(part_files(&gallery).is_empty(), "{:?}", part_files(&gallery));
     println!("while full: {cpu_used:.2} CPU s in 4 s");
 
-    // 3. Room for the commit (the panorama's local features, 16 x 16 KiB, and its 16 head rows
+    // 3. Room for the commit (the panorama's local features, 16 KiB a window, and its head rows
     // inline in the catalog, written twice through the WAL), not for a seal on top: the panorama
     // is added and its job done, and no segment leftovers hold the space.
-    let head_bytes = 16 * common::default_encoder_config().dim() as u64 * 4;
-    fs.leave_free(16 * (16 << 10) + 3 * head_bytes);
-    wait_until("the queued job is indexed once space is back", Duration::from_secs(60), || {
+    let encoder = common::default_encoder_config();
+    let windows = common::default_gallery_config(&encoder).windows.plan(2048, 1024).unwrap().len() as u64;
+    let head_bytes = windows * encoder.dim() as u64 * 4;
+    fs.leave_free(windows * (16 << 10) + 3 * head_bytes);
+    wait_until("the queued job is indexed once space is back", Duration::from_secs(180), || {
         job_state(&server, job) != "queued"
     });
     assert_eq!(job_state(&server, job), "done");

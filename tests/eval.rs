@@ -68,8 +68,9 @@ fn eval_writes_summary_predictions_and_a_self_contained_report() {
         let answers = line["answers"].as_array().unwrap();
         assert_eq!(answers.len(), 3);
         assert_eq!(answers.iter().map(|a| a["rank"].as_u64().unwrap()).collect::<Vec<_>>(), vec![1, 2, 3]);
-        let scores: Vec<f64> = answers.iter().map(|a| a["score"].as_f64().unwrap()).collect();
-        assert!(scores.windows(2).all(|w| w[0] >= w[1]), "ranked by score: {scores:?}");
+        // The order follows the rank score (the cosine plus the verified share, when re-ranked).
+        let scores: Vec<f64> = answers.iter().map(|a| a["rank_score"].as_f64().unwrap()).collect();
+        assert!(scores.windows(2).all(|w| w[0] >= w[1]), "ranked by rank score: {scores:?}");
         let owns: Vec<&serde_json::Value> = answers.iter().filter(|a| a["own"] == true).collect();
         assert_eq!(owns.len(), 1);
         assert_eq!(owns[0]["external_id"], own);
@@ -192,7 +193,9 @@ fn neighbour_queries_exclude_their_source_from_the_ranking() {
     let predictions = dir.path().join("p.jsonl");
     let out = run_ok(
         panoloc()
-            .args(["eval", "--json", "--gallery"])
+            // Every panorama scored (the graphs' top windows may all be the excluded source's and one
+            // other's among 3 x 64 windows), so the two that are left both rank.
+            .args(["eval", "--json", "--exact", "--gallery"])
             .arg(&gallery)
             .arg("--queries")
             .arg(q.join("queries.csv"))

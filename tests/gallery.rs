@@ -5,6 +5,7 @@ mod common;
 use std::path::Path;
 use std::sync::Arc;
 
+use common::synthetic::SyntheticPanorama;
 use common::{Lcg, cpu, default_encoder_config, default_gallery_config, geovisio, geovisio_panoramas};
 use panoloc::encoder::{Descriptor, Encoder, preprocess};
 use panoloc::gallery::{Access, Gallery, Snapshot, StoreView};
@@ -33,7 +34,8 @@ async fn build(dir: &Path, encoder: &Arc<Encoder>, seal_threshold: usize) -> Gal
 fn observe(snapshot: &Snapshot, queries: &[Descriptor]) -> Vec<String> {
     let mut seen = Vec::new();
     for p in snapshot.panoramas() {
-        let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(&[p], &q.values).remove(0)).collect();
+        let scores: Vec<Vec<f32>> =
+            queries.iter().map(|q| snapshot.window_scores(&[p], &q.values).unwrap().remove(0)).collect();
         let mut p = (**p).clone();
         p.windows = panoloc::gallery::WindowSpan::Head { count: p.windows.count() };
         seen.push(format!("{p:?} {scores:?}"));
@@ -55,9 +57,11 @@ async fn a_gallery_reopens_identical_and_deletes_and_compacts_cleanly() {
     let dir = tempfile::tempdir().unwrap();
     let queries = photos(&encoder);
     // Sealing every two panoramas gives several segments, so compaction has work to do.
-    let gallery = build(dir.path(), &encoder, 32).await;
+    let gallery = build(dir.path(), &encoder, 128).await;
     let stats = gallery.stats().await.unwrap();
-    assert_eq!((stats.panoramas, stats.windows, stats.head_windows), (5, 80, 0), "{stats:?}");
+    let per_panorama = default_gallery_config(encoder.config()).windows.plan(5760, 2880).unwrap().len();
+    assert_eq!(per_panorama, 64, "four banks of 16");
+    assert_eq!((stats.panoramas, stats.windows, stats.head_windows), (5, 5 * per_panorama, 0), "{stats:?}");
     assert_eq!(stats.segments, 3, "{stats:?}");
     let before = observe(&gallery.snapshot(), &queries);
     let hits_before: Vec<_> = queries
@@ -87,12 +91,16 @@ async fn a_gallery_reopens_identical_and_deletes_and_compacts_cleanly() {
         assert_eq!(hits.len(), 4);
     }
     let stats = gallery.stats().await.unwrap();
-    assert_eq!((stats.panoramas, stats.tombstones, stats.dead_rows), (4, 1, 16), "{stats:?}");
+    assert_eq!((stats.panoramas, stats.tombstones, stats.dead_rows), (4, 1, per_panorama), "{stats:?}");
 
     let report = gallery.compact().await.unwrap();
     assert_eq!((report.segments_before, report.segments_after, report.purged_panoramas), (3, 1, 1), "{report:?}");
     let stats = gallery.stats().await.unwrap();
-    assert_eq!((stats.panoramas, stats.tombstones, stats.dead_rows, stats.sealed_rows), (4, 0, 0, 64), "{stats:?}");
+    assert_eq!(
+        (stats.panoramas, stats.tombstones, stats.dead_rows, stats.sealed_rows),
+        (4, 0, 0, 4 * per_panorama),
+        "{stats:?}"
+    );
     assert!(gallery.verify().await.unwrap().is_empty(), "{:?}", gallery.verify().await);
     assert!(!victim_image.exists(), "compaction removed the deleted panorama's image");
     let survivors: Vec<String> =
@@ -209,14 +217,7 @@ async fn an_image_deleted_and_ingested_again_survives_compaction() {
 }
 
 /// A synthetic panorama for the batch tests: 16 band windows of 8-d unit vectors.
-struct Synthetic {
-    bytes: Vec<u8>,
-    sha256: String,
-    external_id: Option<String>,
-    descriptors: Vec<Vec<f32>>,
-}
-
-fn synthetic_panorama(seed: u64, image: u8, external_id: Option<&str>) -> Synthetic {
+fn synthetic_panorama(seed: u64, image: u8, external_id: Option<&str>) -> SyntheticPanorama {
     let mut rng = Lcg(seed);
     let descriptors = (0..16)
         .map(|_| {
@@ -225,23 +226,7 @@ fn synthetic_panorama(seed: u64, image: u8, external_id: Option<&str>) -> Synthe
             v.iter().map(|x| x / norm).collect()
         })
         .collect();
-    let bytes = vec![image; 4];
-    let sha256 = panoloc::sha256::hex(&bytes[..]).unwrap();
-    Synthetic { bytes, sha256, external_id: external_id.map(str::to_owned), descriptors }
-}
-
-fn indexed<'a>(p: &'a Synthetic, plan: &'a [panoloc::windows::Window]) -> panoloc::gallery::IndexedPanorama<'a> {
-    panoloc::gallery::IndexedPanorama {
-        meta: panoloc::gallery::PanoramaMeta { external_id: p.external_id.clone(), ..Default::default() },
-        width: 2048,
-        height: 1024,
-        image_bytes: &p.bytes,
-        image_extension: "bin",
-        image_sha256: p.sha256.clone(),
-        windows: plan,
-        descriptors: &p.descriptors,
-        reserved_id: None,
-    }
+    SyntheticPanorama::new(vec![image; 4], external_id, None, descriptors)
 }
 
 /// Records (without timestamps or row placement) and every window's score for a few queries.
@@ -250,7 +235,8 @@ fn observe_synthetic(snapshot: &Snapshot) -> Vec<String> {
     snapshot
         .panoramas()
         .map(|p| {
-            let scores: Vec<Vec<f32>> = queries.iter().map(|q| snapshot.window_scores(&[p], q).remove(0)).collect();
+            let scores: Vec<Vec<f32>> =
+                queries.iter().map(|q| snapshot.window_scores(&[p], q).unwrap().remove(0)).collect();
             format!("{} {:?} {} {} {} {scores:?}", p.id, p.external_id, p.image_sha256, p.image_path, p.windows.count())
         })
         .collect()
@@ -275,7 +261,7 @@ async fn a_batch_add_stores_what_one_by_one_adds_store() {
         synthetic_panorama(9, 7, None),
     ];
     let short = plan[..15].to_vec();
-    let input = |i: usize| indexed(&ps[i], if i == 4 { &short } else { &plan });
+    let input = |i: usize| ps[i].indexed(if i == 4 { &short } else { &plan }, None);
     let describe = |r: &anyhow::Result<panoloc::gallery::AddOutcome>| match r {
         Ok(o) => format!("{o:?}"),
         Err(e) => format!("error: {e:#}"),
@@ -328,7 +314,9 @@ async fn a_partial_panorama_with_declared_coverage_is_indexed_and_localized() {
     let declared = dir.path().join("declared.csv");
     std::fs::write(&declared, "file,heading_deg,h_coverage_deg,v_coverage_deg\nhalf.jpg,100,180,60\n").unwrap();
 
-    let config = default_gallery_config(encoder.config());
+    // One bank of the default's 60° windows: the checks below follow their geometry.
+    let mut config = default_gallery_config(encoder.config());
+    config.windows.extra_banks.clear();
     let gallery = Gallery::open(&dir.path().join("g"), Access::Write, Some(&config)).await.unwrap();
     let options = IndexOptions { progress: false, ..Default::default() };
     let sources = indexer::discover(std::slice::from_ref(&bare), None).unwrap();

@@ -12,7 +12,7 @@ use panoloc::windows::{WindowConfig, WindowKind, crop_wrapped};
 #[test]
 fn shared_map_windows_agree_with_per_window_encoding() {
     let pano = preprocess::open_image(&geovisio("1.jpg"), preprocess::DEFAULT_MAX_PIXELS).unwrap();
-    let plan = WindowConfig { kind: WindowKind::Band, count: 16, cyclic: true, width: 224, height: 224 };
+    let plan = WindowConfig::ring(WindowKind::Band, 16, 224, 224);
     let (windows, crops) = plan.render(&pano).unwrap();
     let band_box = windows[0].bbox;
     let band = crop_wrapped(&pano, 0, band_box.y, pano.width(), band_box.height);

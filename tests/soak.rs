@@ -105,7 +105,8 @@ fn rss_and_descriptors_stay_flat_under_mixed_localize_and_ingest() {
     let start = Instant::now();
     let mut samples = Vec::new();
     while start.elapsed() < Duration::from_secs(seconds) {
-        std::thread::sleep(Duration::from_secs(2));
+        // Often enough to catch each tooth's peak and trough (an ingest takes seconds).
+        std::thread::sleep(Duration::from_millis(500));
         let (rss, fds) = footprint(pid);
         samples.push((start.elapsed().as_secs_f64(), rss, fds));
     }
@@ -120,8 +121,18 @@ fn rss_and_descriptors_stay_flat_under_mixed_localize_and_ingest() {
         deleted.load(Ordering::SeqCst),
     );
 
-    // After a warm-up (the first quarter: the first ingest's and search's allocations), flat.
+    // After a warm-up (the first quarter: the first ingest's and search's allocations), flat. Each
+    // ingest encodes a whole plan (64 windows) and frees it, so RSS is a sawtooth; a leak raises
+    // every tooth, so compare the later half's peak with the earlier half's. Troughs are printed
+    // but not bounded: glibc raises its mmap threshold after a large free, so later encoding
+    // buffers come from the heap and stay mapped, and the trough climbs to a plateau (CI: 245 ->
+    // 304 MB, peaks 533 -> 533) without any leak.
     let warm: Vec<&(f64, f64, usize)> = samples.iter().filter(|s| s.0 >= seconds as f64 / 4.0).collect();
+    let (early, late) = warm.split_at(warm.len() / 2);
+    let peak = |half: &[&(f64, f64, usize)]| half.iter().map(|s| s.1).fold(0.0, f64::max);
+    let trough = |half: &[&(f64, f64, usize)]| half.iter().map(|s| s.1).fold(f64::INFINITY, f64::min);
+    let (early_peak, late_peak) = (peak(early), peak(late));
+    let (early_trough, late_trough) = (trough(early), trough(late));
     let (base_rss, base_fds) = (warm[0].1, warm[0].2);
     let max_rss = warm.iter().map(|s| s.1).fold(0.0, f64::max);
     let max_fds = warm.iter().map(|s| s.2).max().unwrap();
@@ -129,14 +140,15 @@ fn rss_and_descriptors_stay_flat_under_mixed_localize_and_ingest() {
     let fd_slope = slope(&warm.iter().map(|s| (s.0 / 60.0, s.2 as f64)).collect::<Vec<_>>());
     println!(
         "soak {seconds} s: {served} localized, {refused} refused (503), {uploaded} uploaded, {deleted} deleted; \
-         RSS {base_rss:.0} -> max {max_rss:.0} MB ({rss_slope:+.1} MB/min after warm-up), \
+         RSS {base_rss:.0} -> max {max_rss:.0} MB ({rss_slope:+.1} MB/min after warm-up; peak {early_peak:.0} -> \
+         {late_peak:.0}, trough {early_trough:.0} -> {late_trough:.0} MB, earlier half -> later half), \
          descriptors {base_fds} -> max {max_fds} ({fd_slope:+.2}/min)"
     );
-    for (t, rss, fds) in &samples {
+    for (t, rss, fds) in samples.iter().step_by(4) {
         println!("  {t:6.1} s  {rss:7.1} MB  {fds} fds");
     }
     assert!(served > 0 && uploaded > 0, "the soak did nothing");
-    assert!(max_rss < base_rss * 1.5 + 100.0, "RSS grew from {base_rss:.0} to {max_rss:.0} MB");
+    assert!(late_peak < early_peak * 1.1 + 30.0, "RSS peaks grew from {early_peak:.0} to {late_peak:.0} MB");
     assert!(max_fds <= base_fds + 30, "descriptors grew from {base_fds} to {max_fds}");
     assert_eq!(server.json("/healthz").0, 200);
 }

@@ -18,7 +18,7 @@ use super::error::{ApiError, ApiResult};
 use super::localize::{check_min_size, image_error, pool_error};
 use super::upload::read_upload;
 use crate::encoder::preprocess;
-use crate::gallery::{EnqueueError, IngestJob, JobState, PanoramaMeta, Upload};
+use crate::gallery::{EnqueueError, IngestJob, JobState, PanoramaMeta, Store, Upload};
 use crate::windows::Coverage;
 
 /// The narrowest panorama accepted (and half that high): at 16 windows of 60°, a narrower one gives
@@ -158,12 +158,13 @@ pub async fn ingest(
     };
 
     // Decode it all now, so a truncated or oversized upload is a 4xx here rather than a failed job.
-    let windows = service.gallery.config().windows;
+    let windows = service.store.config().windows;
     let limit = state.config.max_panorama_pixels;
     let bytes = upload.bytes.clone();
-    state
+    // On the pool, as the decoding is: hashing 128 MiB takes a tenth of a second.
+    let sha256 = state
         .pool
-        .run_admitted(admission, move || -> ApiResult<()> {
+        .run_admitted(admission, move || -> ApiResult<String> {
             let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
             check_min_size(
                 panorama.width(),
@@ -185,14 +186,13 @@ pub async fn ingest(
                     "the declared coverage is narrower than one window of the gallery's plan",
                 ));
             }
-            Ok(())
+            crate::sha256::hex(&bytes[..]).map_err(|e| ApiError::internal(&e.into()))
         })
         .await
         .map_err(pool_error)??;
 
-    let sha256 = crate::sha256::hex(&upload.bytes[..]).map_err(|e| ApiError::internal(&e.into()))?;
     let (job, _new) = service
-        .gallery
+        .store
         .enqueue(Upload { meta, image_bytes: &upload.bytes, image_extension: upload.extension, image_sha256: sha256 })
         .await
         .map_err(|e| match e {
@@ -207,7 +207,7 @@ pub async fn ingest(
     let mut finished = service.job_finished.subscribe();
     let deadline = Instant::now() + state.config.request_timeout.mul_f64(0.8);
     loop {
-        let current = service.gallery.job(job.id).await?.unwrap_or(job.clone());
+        let current = service.store.job(job.id).await?.unwrap_or(job.clone());
         if current.state != JobState::Queued {
             return Ok(job_response(&current));
         }
@@ -224,7 +224,7 @@ pub async fn job(State(state): State<SharedState>, headers: HeaderMap, Path(id):
     authorize(&state, &headers)?;
     let service = state.service()?;
     let id: i64 = id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{id:?} is not a job id")))?;
-    let job = service.gallery.job(id).await?.ok_or_else(|| ApiError::not_found(format!("no job {id}")))?;
+    let job = service.store.job(id).await?.ok_or_else(|| ApiError::not_found(format!("no job {id}")))?;
     Ok((StatusCode::OK, Json(JobView::from(&job))).into_response())
 }
 
@@ -244,7 +244,7 @@ pub async fn delete(
     let service = state.service()?;
     let id: i64 =
         id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{id:?} is not a panorama id")))?;
-    if service.gallery.delete(id).await? || service.gallery.cancel_queued(id).await? {
+    if service.store.delete(id).await? || service.store.cancel_queued(id).await? {
         return Ok(Json(Deleted { panorama_id: id, deleted: true }));
     }
     Err(ApiError::not_found(format!("no panorama {id}")))

@@ -56,6 +56,25 @@ impl ApiError {
         }
     }
 
+    /// The store (a database) is out of reach: the client may retry shortly.
+    pub fn store_unavailable(err: &anyhow::Error) -> Self {
+        tracing::warn!(error = %format!("{err:#}"), "the gallery store is unavailable");
+        Self::store_unreachable()
+    }
+
+    /// [`ApiError::store_unavailable`] without a log line, for a cause logged once elsewhere (a
+    /// node that started while its database was down logs each attempt to reach it, not each request).
+    pub fn store_unreachable() -> Self {
+        Self {
+            retry_after: Some(STORE_UNAVAILABLE_RETRY_S),
+            ..Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "store_unavailable",
+                "the gallery's database cannot be reached; retry shortly",
+            )
+        }
+    }
+
     /// Logs the cause and tells the client only that it was our fault.
     pub fn internal(err: &anyhow::Error) -> Self {
         tracing::error!(error = %format!("{err:#}"), "internal error");
@@ -69,9 +88,15 @@ impl From<anyhow::Error> for ApiError {
             tracing::warn!(error = %format!("{err:#}"), "disk full");
             return Self::insufficient_storage(DISK_FULL_RETRY_S);
         }
+        if crate::pgstore::is_unavailable(&err) {
+            return Self::store_unavailable(&err);
+        }
         Self::internal(&err)
     }
 }
+
+/// What a client is told to wait while the database is out of reach: a restart or failover takes seconds.
+const STORE_UNAVAILABLE_RETRY_S: u64 = 2;
 
 /// What a client is told to wait after a full disk: space usually comes back by an operator's hand.
 const DISK_FULL_RETRY_S: u64 = 30;

@@ -1,11 +1,13 @@
 //! The background ingest worker: indexes queued uploads one at a time, oldest first.
 //!
-//! It reads each job's stored image, decodes, renders and encodes its windows on a blocking thread,
-//! and adds the panorama under the id the job reserved. A job cancelled (deleted) while it was being
-//! indexed is deleted again right after. Failures are recorded on the job; they never stop the
-//! worker. A full disk is not a failure of the job: it stays queued, and the worker waits (with a
-//! growing pause, never a busy loop) until a write succeeds again. On shutdown it finishes the
-//! current job; the rest stay queued for the next start.
+//! It claims each job from the store (`Store::claim_job`, under a lease, so nodes that share a
+//! database never index the same job at once), reads its stored image through the store, decodes,
+//! renders and encodes its windows on a blocking thread, and adds the panorama under the id the job
+//! reserved. A job cancelled (deleted) while it was being indexed is deleted again right after.
+//! Failures are recorded on the job; they never stop the worker. A full disk, or a database out of
+//! reach, is not a failure of the job: this worker keeps it and retries it (with a growing pause,
+//! never a busy loop) until a write succeeds again. On shutdown it finishes the current job; the
+//! rest stay queued for the next start (or another node).
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -14,73 +16,156 @@ use anyhow::Context;
 
 use super::Service;
 use crate::encoder::preprocess;
-use crate::gallery::{AddOutcome, IndexedPanorama, IngestJob, is_disk_full};
+use crate::gallery::{AddOutcome, IndexedPanorama, IngestJob, JobState, Store, is_disk_full};
 use crate::indexer;
+use crate::pgstore::is_unavailable;
 
 /// The first pause after a full disk; it doubles up to [`MAX_FULL_DISK_PAUSE`].
 const FULL_DISK_PAUSE: Duration = Duration::from_millis(250);
 /// Short, so indexing resumes within seconds of space coming back.
 const MAX_FULL_DISK_PAUSE: Duration = Duration::from_secs(4);
+/// How long a claimed job is held against other nodes by default (`serve --job-lease-s`): the
+/// worker renews it while it indexes (every third of it), so it only bounds how long a dead node's
+/// job waits before another node takes it, and how long a live node may go without reaching the
+/// database before its job may be indexed twice (harmlessly: see `Store::renew_job`).
+pub const JOB_LEASE: Duration = Duration::from_secs(300);
+/// How often an idle worker over a shared store looks for jobs other nodes queued (or left behind
+/// when they died); its own node's uploads wake it at once.
+const SHARED_POLL: Duration = Duration::from_secs(2);
 
-pub async fn run_worker(service: Arc<Service>, max_pixels: u64, mut stop: tokio::sync::watch::Receiver<bool>) {
+pub async fn run_worker(
+    service: Arc<Service>,
+    max_pixels: u64,
+    lease: Duration,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
     let mut pause = FULL_DISK_PAUSE;
     let mut retained = None;
+    // A job this worker holds (claimed, its lease ours) and retries after a transient failure.
+    let mut held: Option<IngestJob> = None;
     loop {
         if *stop.borrow() {
             return;
         }
-        let jobs = match service.gallery.queued_jobs().await {
-            Ok(jobs) => jobs,
-            Err(err) => {
-                tracing::error!(error = %format!("{err:#}"), "reading the ingest queue");
-                tokio::time::sleep(Duration::from_secs(1)).await;
-                continue;
-            }
-        };
-        if jobs.is_empty() {
-            crate::phase::mark("ingest.idle");
-            service.ingest_wakeup.notified().await;
-            continue;
-        }
-        for job in jobs {
-            if *stop.borrow() {
-                return;
-            }
-            let id = job.id;
-            match index_job(&service, job, max_pixels, &mut retained).await {
-                Ok(()) => pause = FULL_DISK_PAUSE,
-                Err(JobError::DiskFull(err)) => {
-                    tracing::warn!(job = id, error = %format!("{err:#}"), pause_ms = pause.as_millis() as u64,
-                        "disk full; the job stays queued");
-                    tokio::select! {
-                        _ = tokio::time::sleep(pause) => {}
-                        _ = stop.changed() => {}
+        let claimed = match held.take() {
+            // Held again, and re-read: it may have been cancelled (or, over a shared store whose
+            // lease lapsed while the database was away, finished by another node) meanwhile.
+            Some(job) => match renew_and_read(&service, job.id, lease).await {
+                Ok(current) => current,
+                Err(err) => {
+                    tracing::warn!(job = job.id, error = %format!("{err:#}"), "re-reading a held job");
+                    held = Some(job);
+                    pause_for(&mut stop, Duration::from_secs(1)).await;
+                    continue;
+                }
+            },
+            None => match service.store.claim_job(lease).await {
+                Ok(Some(job)) => Some(job),
+                Ok(None) => {
+                    crate::phase::mark("ingest.idle");
+                    if service.store.is_shared() {
+                        tokio::select! {
+                            _ = service.ingest_wakeup.notified() => {}
+                            _ = tokio::time::sleep(SHARED_POLL) => {}
+                            _ = stop.changed() => {}
+                        }
+                    } else {
+                        service.ingest_wakeup.notified().await;
                     }
-                    pause = (pause * 2).min(MAX_FULL_DISK_PAUSE);
-                    // Re-read the queue: the job may have been cancelled meanwhile.
-                    break;
+                    continue;
                 }
-                Err(JobError::Failed(err)) => {
-                    pause = FULL_DISK_PAUSE;
-                    tracing::warn!(job = id, error = %format!("{err:#}"), "ingest failed");
+                Err(err) => {
+                    tracing::error!(error = %format!("{err:#}"), "reading the ingest queue");
+                    pause_for(&mut stop, Duration::from_secs(1)).await;
+                    continue;
+                }
+            },
+        };
+        let Some(job) = claimed else { continue };
+        let id = job.id;
+        let keeper = LeaseKeeper::start(&service, id, lease);
+        let indexed = index_job(&service, job.clone(), max_pixels, &mut retained).await;
+        drop(keeper);
+        match indexed {
+            Ok(()) => pause = FULL_DISK_PAUSE,
+            Err(JobError::Transient(err)) => {
+                tracing::warn!(job = id, error = %format!("{err:#}"), pause_ms = pause.as_millis() as u64,
+                    "disk full or store unavailable; the job stays queued");
+                held = Some(job);
+                pause_for(&mut stop, pause).await;
+                pause = (pause * 2).min(MAX_FULL_DISK_PAUSE);
+            }
+            Err(JobError::Failed(err)) => {
+                pause = FULL_DISK_PAUSE;
+                tracing::warn!(job = id, error = %format!("{err:#}"), "ingest failed");
+            }
+        }
+        let _ = service.job_finished.send(id);
+    }
+}
+
+/// A held job's lease renewed, then the job as it is now; None when it is no longer queued.
+async fn renew_and_read(service: &Service, id: i64, lease: Duration) -> anyhow::Result<Option<IngestJob>> {
+    if !service.store.renew_job(id, lease).await? {
+        return Ok(None);
+    }
+    Ok(service.store.job(id).await?.filter(|j| j.state == JobState::Queued))
+}
+
+/// Renews a claimed job's lease every third of it while the job is indexed, so a job slower than
+/// its lease (a large panorama, a busy host) stays with the node indexing it; stops when dropped.
+/// A renewal that fails (the database away) is retried at the next tick: the job is only taken by
+/// another node if this one cannot reach the database for a whole lease.
+struct LeaseKeeper(tokio::task::JoinHandle<()>);
+
+impl LeaseKeeper {
+    fn start(service: &Arc<Service>, id: i64, lease: Duration) -> Self {
+        let service = Arc::clone(service);
+        Self(tokio::spawn(async move {
+            let every = lease / 3;
+            loop {
+                tokio::time::sleep(every).await;
+                match service.store.renew_job(id, lease).await {
+                    Ok(true) => tracing::debug!(job = id, lease_s = lease.as_secs_f64(), "lease renewed"),
+                    // Cancelled, or finished by another node: the worker learns which when it finishes.
+                    Ok(false) => return,
+                    Err(err) => tracing::warn!(job = id, error = %format!("{err:#}"), "renewing the job's lease"),
                 }
             }
-            let _ = service.job_finished.send(id);
-        }
+        }))
+    }
+}
+
+impl Drop for LeaseKeeper {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Sleeps `pause`, or less when the server stops.
+async fn pause_for(stop: &mut tokio::sync::watch::Receiver<bool>, pause: Duration) {
+    tokio::select! {
+        _ = tokio::time::sleep(pause) => {}
+        _ = stop.changed() => {}
     }
 }
 
 /// How indexing a job went wrong.
 enum JobError {
-    /// Nothing was recorded; the job stays queued and is retried.
-    DiskFull(anyhow::Error),
+    /// A full disk or a database out of reach: nothing was recorded; the job stays queued and this
+    /// worker retries it.
+    Transient(anyhow::Error),
     /// Recorded on the job (or, if recording failed too, the job stays queued).
     Failed(anyhow::Error),
 }
 
+fn is_transient(err: &anyhow::Error) -> bool {
+    is_disk_full(err) || is_unavailable(err)
+}
+
 impl From<anyhow::Error> for JobError {
     fn from(err: anyhow::Error) -> Self {
-        if is_disk_full(&err) { Self::DiskFull(err) } else { Self::Failed(err) }
+        if is_transient(&err) { Self::Transient(err) } else { Self::Failed(err) }
     }
 }
 
@@ -92,18 +177,23 @@ async fn index_job(
 ) -> Result<(), JobError> {
     let result = add_job(service, &job, max_pixels, retained).await;
     if let Err(err) = result {
-        if is_disk_full(&err) {
-            return Err(JobError::DiskFull(err));
+        if is_transient(&err) {
+            return Err(JobError::Transient(err));
         }
-        service.gallery.finish_job(job.id, Err(format!("{err:#}"))).await?;
+        service.store.finish_job(job.id, Err(format!("{err:#}"))).await?;
         return Err(JobError::Failed(err));
     }
     // A retry after a crash or a full disk finds the panorama already added under its id, so a
     // failure to record `done` here is healed by the next attempt.
     crate::phase::mark("ingest.job_done");
-    if !service.gallery.finish_job(job.id, Ok(())).await? {
-        // Cancelled while it was being indexed: the delete wins.
-        service.gallery.delete(job.panorama_id).await?;
+    if !service.store.finish_job(job.id, Ok(())).await? {
+        // No longer queued: cancelled while it was being indexed (the delete wins), or, over a
+        // shared store, finished by another node that took the job after its lease lapsed: the
+        // panorama it added is this one (the id is the job's), so it stays.
+        let state = service.store.job(job.id).await?.map(|j| j.state);
+        if matches!(state, Some(JobState::Cancelled) | None) {
+            service.store.delete(job.panorama_id).await?;
+        }
     }
     Ok(())
 }
@@ -149,7 +239,7 @@ async fn add_job(
     let outcome = match outcome {
         Ok(()) => {
             service
-                .gallery
+                .store
                 .add(IndexedPanorama {
                     meta: job.meta.clone(),
                     width: encoded.width,
@@ -166,7 +256,7 @@ async fn add_job(
         Err(err) => Err(err),
     };
     let outcome = match outcome {
-        Err(err) if is_disk_full(&err) => {
+        Err(err) if is_transient(&err) => {
             *retained = Some(encoded);
             return Err(err);
         }
@@ -182,10 +272,10 @@ async fn add_job(
 }
 
 async fn encode_job(service: &Service, job: &IngestJob, max_pixels: u64) -> anyhow::Result<EncodedJob> {
-    let path = service.gallery.dir().join(&job.image_path);
-    let bytes = tokio::fs::read(&path).await.with_context(|| format!("reading {}", path.display()))?;
+    // Through the store: over a shared database the upload may have come in on another node.
+    let bytes = service.store.read_image(&job.image_path, &job.image_sha256).await?;
     let encoder = Arc::clone(&service.encoder);
-    let windows = service.gallery.config().windows;
+    let windows = service.store.config().windows;
     let shared_map = service.shared_map;
     let coverage = job.meta.coverage;
     // A gallery that stores local features (for re-ranking) gets them for uploads too.
@@ -197,7 +287,8 @@ async fn encode_job(service: &Service, job: &IngestJob, max_pixels: u64) -> anyh
     })
     .await
     .context("the indexing thread panicked")??;
-    let extension = path.extension().and_then(|e| e.to_str()).unwrap_or("jpg").to_string();
+    let extension =
+        std::path::Path::new(&job.image_path).extension().and_then(|e| e.to_str()).unwrap_or("jpg").to_string();
     Ok(EncodedJob {
         job_id: job.id,
         bytes,

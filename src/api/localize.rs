@@ -13,6 +13,7 @@ use super::error::{ApiError, ApiResult};
 use super::pool::PoolError;
 use super::upload::{UploadedImage, read_upload};
 use crate::encoder::preprocess::{self, TooManyPixels};
+use crate::gallery::Store;
 use crate::localize::{self, LocalizeResponse};
 use crate::photo_exif::PhotoExif;
 use crate::search::{GpsPrior, SearchParams};
@@ -48,7 +49,7 @@ pub async fn localize(
     let upload = read_upload(request, state.config.max_query_bytes, query).await?;
     let params = search_params(&upload, &state)?;
     let max_pixels = state.config.max_query_pixels;
-    let snapshot = service.gallery.snapshot();
+    let snapshot = service.store.snapshot();
     let (answer, took) = state
         .pool
         .run_admitted(admission, move || {

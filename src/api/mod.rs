@@ -11,17 +11,20 @@ pub mod conn;
 mod drain;
 pub mod error;
 pub mod ingest;
+mod loader;
 pub mod localize;
 pub mod metrics;
 pub mod ops;
 pub mod panoramas;
 pub mod pool;
 pub mod rate_limit;
+pub mod store;
 pub mod upload;
 pub mod web;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
@@ -32,21 +35,22 @@ use axum::http::{HeaderValue, Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{MethodRouter, delete, get, post};
-use candle_core::Device;
 use tokio::sync::Notify;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::limit::RequestBodyLimitLayer;
 
 pub use error::{ApiError, ApiResult};
 
-use crate::encoder::{Encoder, EncoderConfig, preprocess};
-use crate::gallery::{Access, Gallery};
+use crate::encoder::{Encoder, preprocess};
+use crate::gallery::{Access, Gallery, Store, StoreView};
 use crate::search::confidence::Calibration;
 
 /// Everything `panoloc serve` is configured with (flags and `PANOLOC_*` variables).
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
     pub gallery_dir: PathBuf,
+    /// A PostgreSQL + pgvector gallery (`postgres://...`) to serve instead of `gallery_dir`.
+    pub database_url: Option<String>,
     pub addr: SocketAddr,
     /// Bearer token of the admin routes; None disables them.
     pub admin_token: Option<String>,
@@ -85,6 +89,9 @@ pub struct ServeConfig {
     /// Hits re-ranked by local matches (0: off; also off for a gallery without local features).
     pub rerank: usize,
     pub seal_threshold: usize,
+    /// How long a claimed ingest job is held against other nodes sharing the database before it
+    /// may pass to another; renewed every third of it while the job is indexed.
+    pub job_lease: Duration,
     /// The trained head (`serve --head`) the gallery must have been built with; the server
     /// refuses to start on a gallery that names none or another.
     pub head: Option<crate::encoder::WhitenRef>,
@@ -94,6 +101,7 @@ impl ServeConfig {
     pub fn new(gallery_dir: PathBuf, addr: SocketAddr) -> Self {
         Self {
             gallery_dir,
+            database_url: None,
             addr,
             admin_token: None,
             read_only: false,
@@ -117,6 +125,7 @@ impl ServeConfig {
             ann_k: crate::search::SearchParams::default().ann_k,
             rerank: crate::rerank::RerankParams::DEFAULT_K,
             seal_threshold: crate::gallery::DEFAULT_SEAL_THRESHOLD,
+            job_lease: ingest::JOB_LEASE,
             head: None,
         }
     }
@@ -124,12 +133,13 @@ impl ServeConfig {
 
 /// What exists once loading has finished.
 pub struct Service {
-    pub gallery: Gallery,
+    pub store: store::ServedStore,
     pub encoder: Arc<Encoder>,
     pub calibration: Option<Calibration>,
     /// Re-ranking by local matches, when on and the gallery stores them.
     pub reranker: Option<crate::rerank::Reranker>,
-    /// The gallery's local-features sidecar, when it has one at start: uploads get theirs too.
+    /// The gallery's local-features sidecar, when it has one at start: uploads get theirs too
+    /// (a directory's only: it lives beside the gallery).
     pub local_features: Option<crate::rerank::store::LocalStore>,
     /// The gallery encodes band windows from one shared feature map.
     pub shared_map: bool,
@@ -145,6 +155,9 @@ pub struct AppState {
     pub metrics: metrics::Metrics,
     pub rate_limit: Option<rate_limit::ClientLimiter>,
     service: OnceLock<Arc<Service>>,
+    /// Loading waits for the database (down when the node started): requests are answered 503
+    /// `store_unavailable`, as a loaded node's are while its database is away.
+    waiting_for_store: AtomicBool,
 }
 
 impl AppState {
@@ -152,12 +165,23 @@ impl AppState {
         let budget = config.max_wait.map_or(pool::WaitBudget::Auto, pool::WaitBudget::Fixed);
         let pool = pool::EncodePool::with_budget(config.encode_workers, config.queue_depth, budget);
         let rate_limit = rate_limit::ClientLimiter::new(config.rate_limit_per_minute, config.rate_limit_burst);
-        Self { config, pool, metrics: metrics::Metrics::default(), rate_limit, service: OnceLock::new() }
+        Self {
+            config,
+            pool,
+            metrics: metrics::Metrics::default(),
+            rate_limit,
+            service: OnceLock::new(),
+            waiting_for_store: AtomicBool::new(false),
+        }
     }
 
-    /// The loaded service, or 503 while loading.
+    /// The loaded service, or 503 while loading (`store_unavailable` while loading waits for the
+    /// database).
     pub fn service(&self) -> ApiResult<Arc<Service>> {
         self.service.get().cloned().ok_or_else(|| {
+            if self.waiting_for_store.load(Ordering::Relaxed) {
+                return ApiError::store_unreachable();
+            }
             let mut e = ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "not_ready", "the gallery is still loading");
             e.retry_after = Some(1);
             e
@@ -345,51 +369,25 @@ fn body_timeout_response(timeout: Duration) -> Response {
     response
 }
 
-/// Opens the gallery and loads its encoder (the slow part of starting).
-async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
-    let access = if config.read_only { Access::ReadOnly } else { Access::Write };
-    let mut gallery = Gallery::open(&config.gallery_dir, access, None).await?;
-    gallery.set_seal_threshold(config.seal_threshold);
-    let encoder_config = EncoderConfig::from_id(&gallery.config().encoder)?;
-    if let Some(head) = config.head {
-        encoder_config.ensure_head(head)?;
-    }
-    let encoder = tokio::task::spawn_blocking(move || Encoder::load(encoder_config, &Device::Cpu))
-        .await
-        .context("loading the encoder")??;
-    let reranker = crate::rerank::Reranker::open(
-        gallery.dir(),
-        &gallery.config().encoder,
-        crate::rerank::RerankParams::with_k(config.rerank),
-    )?;
-    let calibration = crate::localize::calibration(&gallery, reranker.as_ref()).await?;
-    let shared_map = gallery.window_encoding().await?.as_deref() == Some("shared-map");
-    let local_features = crate::rerank::store::LocalStore::open(gallery.dir(), encoder.id())?;
-    Ok(Service {
-        gallery,
-        encoder: Arc::new(encoder),
-        calibration,
-        reranker,
-        local_features,
-        shared_map,
-        ingest_wakeup: Notify::new(),
-        job_finished: tokio::sync::broadcast::channel(64).0,
-    })
-}
-
 /// Serves until SIGTERM or Ctrl-C, then drains in-flight requests and stops the ingest worker
 /// after its current job (queued jobs resume at the next start).
 pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     // Before "listening": a missing or unreadable gallery is an error that says what to do, not
     // a load failure after the port opened.
-    let access = if config.read_only { Access::ReadOnly } else { Access::Write };
-    Gallery::preflight(&config.gallery_dir, access).context("loading the gallery")?;
+    if config.database_url.is_none() {
+        let access = if config.read_only { Access::ReadOnly } else { Access::Write };
+        Gallery::preflight(&config.gallery_dir, access).context("loading the gallery")?;
+    }
     let listener =
         tokio::net::TcpListener::bind(config.addr).await.with_context(|| format!("binding {}", config.addr))?;
     let local = listener.local_addr()?;
     let state = Arc::new(AppState::new(config));
     let app = router(Arc::clone(&state));
-    tracing::info!(addr = %local, gallery = %state.config.gallery_dir.display(), "listening; loading the gallery");
+    let gallery = match &state.config.database_url {
+        Some(url) => crate::pgstore::redacted(url),
+        None => state.config.gallery_dir.display().to_string(),
+    };
+    tracing::info!(addr = %local, %gallery, "listening; loading the gallery");
     // Printed on stdout for scripts and tests that asked for port 0.
     println!("listening on http://{local}");
 
@@ -399,9 +397,14 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
         let stop_rx = stop_rx.clone();
         tokio::spawn(async move {
             let start = Instant::now();
-            let service = Arc::new(load(&state.config).await?);
-            let snapshot = service.gallery.snapshot();
+            let mut stop_wait = stop_rx.clone();
+            let Some(service) = loader::load_when_reachable(&state, &mut stop_wait).await? else {
+                return anyhow::Ok(());
+            };
+            let service = Arc::new(service);
+            let snapshot = service.store.snapshot();
             tracing::info!(
+                store = service.store.kind(),
                 panoramas = snapshot.panorama_count(),
                 windows = snapshot.live_window_count(),
                 encoder = %service.encoder.id(),
@@ -414,7 +417,7 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
                 let mut stop_rx = stop_rx;
                 let _ = stop_rx.wait_for(|stop| *stop).await;
             } else {
-                ingest::run_worker(service, state.config.max_panorama_pixels, stop_rx).await;
+                ingest::run_worker(service, state.config.max_panorama_pixels, state.config.job_lease, stop_rx).await;
             }
             anyhow::Ok(())
         })

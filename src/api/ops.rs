@@ -1,5 +1,7 @@
 //! Operations: liveness, readiness and Prometheus metrics.
 
+use std::time::Duration;
+
 use axum::Json;
 use axum::extract::State;
 use axum::http::header;
@@ -7,17 +9,31 @@ use axum::response::IntoResponse;
 use serde_json::{Value, json};
 
 use super::metrics::Gauges;
-use super::{ApiResult, SharedState};
+use super::{ApiError, ApiResult, SharedState};
+use crate::gallery::{Store, StoreView};
 
 /// Alive: the process answers. Says nothing of the gallery.
 pub async fn healthz() -> Json<Value> {
     Json(json!({"status": "ok"}))
 }
 
-/// Ready: the gallery and the encoder are loaded, so searches will be answered.
+/// How long `/readyz` waits for the store to answer: a probe must answer quickly, and a store slower
+/// than this is as good as down for searches.
+const PING_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Ready: the gallery and the encoder are loaded and the store answers (a database may go away and
+/// come back; each probe asks it again), so searches will be answered.
 pub async fn readyz(State(state): State<SharedState>) -> ApiResult<Json<Value>> {
     let service = state.service()?;
-    let snapshot = service.gallery.snapshot();
+    match tokio::time::timeout(PING_TIMEOUT, service.store.ping()).await {
+        Ok(Ok(())) => {}
+        Ok(Err(err)) => return Err(ApiError::store_unavailable(&err)),
+        Err(_) => {
+            let err = anyhow::anyhow!("the store did not answer within {} s", PING_TIMEOUT.as_secs());
+            return Err(ApiError::store_unavailable(&err));
+        }
+    }
+    let snapshot = service.store.snapshot();
     Ok(Json(json!({
         "status": "ready",
         "panoramas": snapshot.panorama_count(),
@@ -39,13 +55,13 @@ pub async fn metrics(State(state): State<SharedState>) -> impl IntoResponse {
         ready: false,
     };
     if let Ok(service) = state.service() {
-        let snapshot = service.gallery.snapshot();
+        let snapshot = service.store.snapshot();
         gauges.ready = true;
         gauges.panoramas = snapshot.panorama_count();
         gauges.windows = snapshot.live_window_count();
         gauges.segments = snapshot.segment_count();
         if !state.config.read_only {
-            gauges.indexing_backlog = service.gallery.queued_job_count().await.unwrap_or(-1);
+            gauges.indexing_backlog = service.store.queued_job_count().await.unwrap_or(-1);
         }
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], state.metrics.render(&gauges))

@@ -16,7 +16,7 @@ use super::SharedState;
 use super::error::{ApiError, ApiResult};
 use super::localize::{image_error, pool_error};
 use crate::encoder::preprocess;
-use crate::gallery::{BBox, PanoramaRecord, StoreView};
+use crate::gallery::{BBox, PanoramaRecord, Store, StoreView};
 use crate::imageops::{self, ResizeFilter};
 
 #[derive(Debug, Serialize)]
@@ -76,7 +76,7 @@ pub async fn list(
         };
     let bbox = query.get("bbox").map(|text| parse_bbox(text)).transpose()?;
     let bbox = bbox.map(|[min_lon, min_lat, max_lon, max_lat]| BBox { min_lat, min_lon, max_lat, max_lon });
-    let snapshot = service.gallery.snapshot();
+    let snapshot = service.store.snapshot();
     // One more than the limit tells whether the list was cut.
     let matched = snapshot.panoramas_in(bbox, limit + 1);
     let panoramas: Vec<PanoramaView> = matched.iter().take(limit).map(|p| PanoramaView::from(&***p)).collect();
@@ -110,7 +110,7 @@ fn record(
     let service = state.service()?;
     let id = parse_id(id)?;
     let record = service
-        .gallery
+        .store
         .snapshot()
         .panorama(id)
         .cloned()
@@ -144,15 +144,18 @@ pub async fn image(
                 .ok_or_else(|| ApiError::bad_request("invalid_field", "max_width must be in 16..=8192"))
         })
         .transpose()?;
-    if let Some(k) = window
-        && k >= record.windows.count()
-    {
-        return Err(ApiError::not_found(format!("panorama {} has {} windows", record.id, record.windows.count())));
+    let windows = service.store.config().windows;
+    let coverage = record.coverage;
+    // Planning is cheap and decoding is not: an unknown window is refused before the image is read
+    // (`render_window` plans again from the decoded size, which the record's size matches).
+    if let Some(k) = window {
+        let planned = windows.plan_covering(record.width, record.height, coverage).map_err(ApiError::from)?;
+        if !planned.iter().any(|w| w.index == k) {
+            return Err(ApiError::not_found(format!("panorama {} has no window {k}", record.id)));
+        }
     }
-    let path = service.gallery.image_path(&record);
-    let bytes = tokio::fs::read(&path)
-        .await
-        .map_err(|e| ApiError::internal(&anyhow::anyhow!("reading {}: {e}", path.display())))?;
+    // Through the store: a file of a gallery directory, or the database's row that every node reads.
+    let bytes = service.store.read_image(&record.image_path, &record.image_sha256).await?;
     if window.is_none() && max_width.is_none_or(|w| w >= record.width) {
         let content_type = match crate::image_kind::ImageKind::sniff(&bytes) {
             Some(crate::image_kind::ImageKind::Png) => "image/png",
@@ -161,8 +164,6 @@ pub async fn image(
         };
         return Ok(cached((content_type, bytes)));
     }
-    let windows = service.gallery.config().windows;
-    let coverage = record.coverage;
     let limit = state.config.max_panorama_pixels;
     let jpeg = state
         .pool
@@ -170,8 +171,11 @@ pub async fn image(
             let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
             let view = match window {
                 Some(k) => {
-                    let (_, mut views) = windows.render_covering(&panorama, coverage).map_err(ApiError::from)?;
-                    views.swap_remove(k as usize)
+                    windows
+                        .render_window(&panorama, coverage, k)
+                        .map_err(ApiError::from)?
+                        .ok_or_else(|| ApiError::not_found(format!("no window {k}")))?
+                        .1
                 }
                 None => panorama,
             };

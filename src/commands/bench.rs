@@ -9,12 +9,17 @@ use panoloc::encoder::{Encoder, EncoderConfig};
 use panoloc::weights::ModelKind;
 use serde::Serialize;
 
+use super::embed::{Readout, parse_readout};
+
 #[derive(Subcommand)]
 pub enum BenchCommand {
     /// Time the encoders' forward pass (backbone + aggregation) on a fixed random batch.
     Encoder(EncoderBenchArgs),
     /// Query latency and bytes per window on synthetic galleries of 10^4.. windows.
     Search(super::bench_search::SearchBenchArgs),
+    /// The embedded store and PostgreSQL + pgvector on the same synthetic gallery and queries:
+    /// load rate, ANN latency p50/p99, top-10 agreement with exact search.
+    Stores(super::bench_stores::StoresBenchArgs),
     /// Load on `POST /v1/localize` of a running (or self-started) server: closed-loop QPS and
     /// p50/p99, then the shedding at a multiple of the sustained rate, and the recovery.
     Http(super::bench_http::HttpBenchArgs),
@@ -29,7 +34,7 @@ pub struct EncoderBenchArgs {
     #[arg(long, default_values_t = [1usize, 24])]
     batch: Vec<usize>,
     /// Transformers only: the readout block, 1..=12, or `final`; default the model's default (8).
-    #[arg(long, value_parser = parse_block)]
+    #[arg(long, value_parser = parse_readout)]
     block: Option<Readout>,
     /// Square input side in pixels.
     #[arg(long, default_value_t = 224)]
@@ -55,6 +60,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Encoder(args) => args,
         BenchCommand::Search(args) => return super::bench_search::run(args),
         BenchCommand::Http(args) => return super::bench_http::run(args),
+        BenchCommand::Stores(args) => return super::bench_stores::run(args),
     };
     let models = if args.model.is_empty() {
         ModelKind::ALL.to_vec()
@@ -87,17 +93,6 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// A transformer readout: `Some(k)` after block k, `None` after the final layer.
-#[derive(Clone, Copy)]
-struct Readout(Option<usize>);
-
-fn parse_block(value: &str) -> Result<Readout, String> {
-    match value {
-        "final" => Ok(Readout(None)),
-        k => k.parse().map(|k| Readout(Some(k))).map_err(|_| format!("expected a block number or `final`, got {k:?}")),
-    }
 }
 
 /// Mean time of one forward pass: one warm-up, then passes until `budget` is spent (at least 3).

@@ -10,7 +10,7 @@ use std::time::Instant;
 use clap::Args;
 use panoloc::encoder::Descriptor;
 use panoloc::eval::synthetic::{self, ClusteredVectors, WINDOWS_PER_PANORAMA};
-use panoloc::gallery::{Access, Dtype, Gallery};
+use panoloc::gallery::{Access, Dtype, Gallery, GraphCodes};
 use panoloc::search::{self, SearchParams};
 use serde_json::json;
 
@@ -18,11 +18,12 @@ use super::gallery_args::runtime;
 
 #[derive(Args)]
 pub struct SearchBenchArgs {
-    /// Gallery sizes in windows.
+    /// Gallery sizes in windows, e.g. `100000,1000000`.
     #[arg(long, value_delimiter = ',', default_values_t = [10_000usize, 100_000])]
     windows: Vec<usize>,
-    /// Descriptor dimension of the synthetic vectors.
-    #[arg(long, default_value_t = 1280)]
+    /// Descriptor dimension of the synthetic vectors: 512 is the default encoder's whitened
+    /// `+pca512` descriptor, 12288 its raw VLAD.
+    #[arg(long, default_value_t = 512)]
     dim: usize,
     /// Queries timed per gallery.
     #[arg(long, default_value_t = 200)]
@@ -42,6 +43,12 @@ pub struct SearchBenchArgs {
     /// Panoramas per catalog transaction (`Gallery::add_many`); 1 is one `add` per panorama.
     #[arg(long, default_value_t = synthetic::BATCH)]
     batch: usize,
+    /// Graphs keep f32 copies of the rows instead of int8 codes (the format before int8 codes).
+    #[arg(long)]
+    graph_f32: bool,
+    /// Also print, as the last line per gallery size, one JSON object with the figures.
+    #[arg(long)]
+    json: bool,
 }
 
 fn rss_bytes() -> u64 {
@@ -51,26 +58,60 @@ fn rss_bytes() -> u64 {
         .map_or(0, |pages| pages * 4096)
 }
 
+/// The `q`-quantile (0..=1) of `values` by the nearest-rank method; 0 when empty.
+fn quantile(values: &[f64], q: f64) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
+    sorted[rank - 1]
+}
+
+/// Per-query times in milliseconds of one way of searching.
+#[derive(Default)]
+struct Latencies(Vec<f64>);
+
+impl Latencies {
+    fn p50(&self) -> f64 {
+        quantile(&self.0, 0.5)
+    }
+    fn p99(&self) -> f64 {
+        quantile(&self.0, 0.99)
+    }
+    fn mean(&self) -> f64 {
+        self.0.iter().sum::<f64>() / self.0.len().max(1) as f64
+    }
+}
+
 pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
     let tmp = tempfile::tempdir()?;
     let root = args.dir.clone().unwrap_or_else(|| tmp.path().to_path_buf());
     println!(
-        "# search over synthetic clustered unit vectors, dim {}, {} queries, ef {}",
-        args.dim, args.queries, args.ef
+        "# search over synthetic clustered unit vectors, dim {}, {} queries, ef {}, {} threads",
+        args.dim,
+        args.queries,
+        args.ef,
+        rayon::current_num_threads()
     );
     println!(
-        "{:>9} {:>9} {:>9} {:>9} {:>9} {:>10} {:>10} {:>9} {:>10} {:>10} {:>10}",
+        "{:>9} {:>4} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9} {:>8} {:>8} {:>7} {:>9} {:>9} {:>8}",
         "windows",
+        "segs",
         "build s",
-        "add s",
+        "win/s",
         "seal s",
-        "ann ms",
-        "rescore ms",
-        "exact ms",
+        "reopen s",
+        "ann p50",
+        "+resc p50",
+        "+resc p99",
+        "exact50",
+        "exact99",
         "top10=",
-        "disk B/win",
-        "ram B/win",
-        "inserts/s"
+        "disk B/w",
+        "ram B/w",
+        "ins/s"
     );
     for &total in &args.windows {
         let dir = root.join(format!("bench-{total}"));
@@ -83,6 +124,7 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
             let mut gallery = Gallery::open(&dir, Access::Write, Some(&config)).await?;
             // The fill seals itself, so that seals are timed apart from adds.
             gallery.set_seal_threshold(usize::MAX);
+            gallery.set_graph_codes(if args.graph_f32 { GraphCodes::F32 } else { GraphCodes::Int8 });
             let start = Instant::now();
             let seal_every = args.seal_threshold.unwrap_or(usize::MAX);
             let filled = synthetic::fill_gallery_timed(
@@ -94,54 +136,94 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
                 Some(seal_every),
             )
             .await?;
-            anyhow::Ok((start.elapsed().as_secs_f64(), filled))
+            let build_s = start.elapsed().as_secs_f64();
+            // A clean close checkpoints the catalog's WAL, so the reopen below reads one file.
+            gallery.close().await;
+            anyhow::Ok((build_s, filled))
         })?;
+        drop(vectors);
         let query_rows = filled.queries;
         // Reopen, as a server would, and measure what the loaded gallery costs in RAM.
         let rss_before = rss_bytes();
+        let start = Instant::now();
         let gallery = runtime()?.block_on(Gallery::open(&dir, Access::ReadOnly, None))?;
+        let reopen_s = start.elapsed().as_secs_f64();
         let snapshot = gallery.snapshot();
         let stats = runtime()?.block_on(gallery.stats())?;
-        let (mut ann_ms, mut rescore_ms, mut exact_ms, mut agree) = (0.0, 0.0, 0.0, 0);
+        let (mut ann, mut ann_rescore, mut exact, mut agree) =
+            (Latencies::default(), Latencies::default(), Latencies::default(), 0);
         let params = SearchParams { top_n: 10, ef: args.ef, ..Default::default() };
         for q in &query_rows {
             let d = Descriptor { encoder: encoder.clone(), values: q.clone() };
-            let (ann, timing) = search::search(&snapshot, &d, &params)?;
-            ann_ms += timing.ann;
-            rescore_ms += timing.rescore;
             let start = Instant::now();
-            let (exact, _) = search::search(&snapshot, &d, &SearchParams { exact: true, ..params })?;
-            exact_ms += start.elapsed().as_secs_f64() * 1e3;
+            let (ann_hits, timing) = search::search(&snapshot, &d, &params)?;
+            ann_rescore.0.push(start.elapsed().as_secs_f64() * 1e3);
+            ann.0.push(timing.ann);
+            let start = Instant::now();
+            let (exact_hits, _) = search::search(&snapshot, &d, &SearchParams { exact: true, ..params })?;
+            exact.0.push(start.elapsed().as_secs_f64() * 1e3);
             let ids = |h: &[search::Hit]| h.iter().map(|h| h.panorama.id).collect::<Vec<_>>();
-            agree += usize::from(ids(&ann) == ids(&exact));
+            agree += usize::from(ids(&ann_hits) == ids(&exact_hits));
         }
         let ram = rss_bytes().saturating_sub(rss_before);
         let n = query_rows.len().max(1) as f64;
         let rows = stats.sealed_rows.max(1) as f64;
+        // Everything the gallery needs on disk but the (synthetic, 8-byte) images.
+        let disk = stats.bytes.catalog + stats.bytes.segments + stats.bytes.ann;
+        let disk_per_window = disk as f64 / rows;
         println!(
-            "{:>9} {:>9.1} {:>9.1} {:>9.1} {:>9.2} {:>10.2} {:>10.2} {:>8.1}% {:>10.0} {:>10.0} {:>10.0}",
+            "{:>9} {:>4} {:>8.1} {:>8.0} {:>8.1} {:>8.2} {:>8.2} {:>9.2} {:>9.2} {:>8.2} {:>8.2} {:>6.1}% {:>9.0} {:>9.0} {:>8.0}",
             stats.sealed_rows,
+            stats.segments,
             build_s,
-            filled.add_s,
+            rows / build_s,
             filled.seal_s,
-            ann_ms / n,
-            rescore_ms / n,
-            exact_ms / n,
+            reopen_s,
+            ann.p50(),
+            ann_rescore.p50(),
+            ann_rescore.p99(),
+            exact.p50(),
+            exact.p99(),
             100.0 * agree as f64 / n,
-            stats.bytes_per_window,
+            disk_per_window,
             ram as f64 / rows,
             rows / filled.seal_s
         );
-        println!(
-            "{}",
-            json!({"windows": stats.sealed_rows, "dim": args.dim, "dtype": stats.dtype, "ef": args.ef, "build_s": build_s, "batch": args.batch, "add_s": filled.add_s, "seal_s": filled.seal_s, "segments": stats.segments,
-                "ann_ms": ann_ms / n, "rescore_ms": rescore_ms / n, "exact_ms": exact_ms / n,
-                "ann_top10_equals_exact": agree as f64 / n, "disk_bytes_per_window": stats.bytes_per_window,
-                "ram_bytes_per_window": ram as f64 / rows, "bytes": stats.bytes})
-        );
+        if args.json {
+            println!(
+                "{}",
+                json!({
+                    "windows": stats.sealed_rows, "dim": args.dim,
+                    "ann_rescore_ms_p50": ann_rescore.p50(), "ann_rescore_ms_p99": ann_rescore.p99(),
+                    "exact_ms_p50": exact.p50(), "top10_equals_exact": agree as f64 / n,
+                    "disk_bytes_per_window": disk_per_window, "build_windows_per_s": rows / build_s,
+                    "reopen_s": reopen_s,
+                    "dtype": stats.dtype, "graph": if args.graph_f32 { "f32" } else { "int8" }, "ef": args.ef, "segments": stats.segments, "queries": query_rows.len(),
+                    "ann_ms_p50": ann.p50(), "ann_ms_mean": ann.mean(), "ann_rescore_ms_mean": ann_rescore.mean(),
+                    "exact_ms_p99": exact.p99(), "exact_ms_mean": exact.mean(),
+                    "build_s": build_s, "add_s": filled.add_s, "seal_s": filled.seal_s,
+                    "seal_windows_per_s": rows / filled.seal_s, "batch": args.batch,
+                    "ram_bytes_per_window": ram as f64 / rows, "bytes": stats.bytes,
+                })
+            );
+        }
         drop(snapshot);
         drop(gallery);
         let _ = std::fs::remove_dir_all(&dir);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::quantile;
+
+    #[test]
+    fn quantiles_are_nearest_rank() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(quantile(&v, 0.5), 50.0);
+        assert_eq!(quantile(&v, 0.99), 99.0);
+        assert_eq!(quantile(&[3.0, 1.0, 2.0], 0.5), 2.0);
+        assert_eq!(quantile(&[], 0.5), 0.0);
+    }
 }

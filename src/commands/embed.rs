@@ -39,10 +39,10 @@ pub struct EncoderArgs {
     /// default: the model's best (vlad for DINOv2, mean for the CNNs).
     #[arg(long)]
     pub aggregator: Option<String>,
-    /// Transformer block to read from (1-12); default 7 for VLAD, 8 for DINOv2's other aggregators.
-    /// 0 means the final layer.
-    #[arg(long)]
-    pub block: Option<usize>,
+    /// Transformer block to read from (1-12), or `final` (after the last block and its norm);
+    /// default 7 for VLAD, 8 for DINOv2's other aggregators.
+    #[arg(long, value_parser = parse_readout)]
+    pub block: Option<Readout>,
     /// Transformers: `token` (the block's output tokens) or `value` (the attention's value
     /// projection inside the block, AnyLoc's value facet); default value for VLAD, else token.
     #[arg(long)]
@@ -66,6 +66,18 @@ pub struct EncoderArgs {
     pub center_crop: bool,
 }
 
+/// A transformer readout: `Some(k)` after block k, `None` after the final layer.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Readout(pub Option<usize>);
+
+/// `--block K` or `--block final`; `0` stays as the old spelling of `final`.
+pub fn parse_readout(value: &str) -> Result<Readout, String> {
+    match value {
+        "final" | "0" => Ok(Readout(None)),
+        k => k.parse().map(|k| Readout(Some(k))).map_err(|_| format!("expected a block number or `final`, got {k:?}")),
+    }
+}
+
 impl EncoderArgs {
     pub fn config(&self) -> anyhow::Result<EncoderConfig> {
         let model = match &self.model {
@@ -83,8 +95,8 @@ impl EncoderArgs {
             config.block = Some(EncoderConfig::VLAD_BLOCK);
             config.facet = Facet::Value;
         }
-        if let Some(block) = self.block {
-            config.block = (block != 0).then_some(block);
+        if let Some(Readout(block)) = self.block {
+            config.block = block;
         }
         if let Some(facet) = &self.facet {
             config.facet = Facet::parse(facet)?;
@@ -223,5 +235,18 @@ mod tests {
             config(&["--block", "8", "--aggregator", "vlad"]).id().0,
             "dinov2-s14.b8v/vlad32-4a1a9a15/224x224+crop/bilinear"
         );
+    }
+
+    #[test]
+    fn block_final_reads_after_the_last_layer() {
+        let final_cls = config(&["--model", "dinov2-s14", "--block", "final", "--aggregator", "cls"]);
+        assert_eq!(final_cls.block, None);
+        assert_eq!(final_cls.id().0, "dinov2-s14/cls/224x224+crop/bilinear");
+        assert_eq!(
+            config(&["--model", "dinov2-s14", "--block", "0", "--aggregator", "cls"]),
+            final_cls,
+            "the old spelling"
+        );
+        assert!(Flags::try_parse_from(["panoloc", "--block", "last"]).is_err());
     }
 }

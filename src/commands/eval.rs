@@ -1,5 +1,6 @@
-//! `panoloc eval --gallery DIR --queries Q`: Recall@N, yaw errors, timings, ANN agreement, and
-//! optionally every query's answers (`--predictions`) and an HTML report (`--report`).
+//! `panoloc eval --gallery DIR --queries Q` (or `--database-url postgres://...`): Recall@N, yaw
+//! errors, timings, ANN agreement, and optionally every query's answers (`--predictions`) and an
+//! HTML report (`--report`, from a directory's stored images).
 
 use std::path::PathBuf;
 
@@ -8,18 +9,20 @@ use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::{Encoder, EncoderConfig};
 use panoloc::eval::report::{self, ReportOptions};
-use panoloc::eval::{self, DEFAULT_POSITIVE_DIST_M, EvalOptions, RECALL_AT, predictions};
-use panoloc::gallery::{Access, Gallery};
+use panoloc::eval::{self, DEFAULT_POSITIVE_DIST_M, EvalOptions, QueryTruth, RECALL_AT, predictions};
+use panoloc::gallery::{Access, Gallery, PanoramaRecord, Store, StoreView};
 use panoloc::geo::UtmZone;
+use panoloc::pgstore::{PgOptions, PgStore};
+use panoloc::rerank::Reranker;
 use serde_json::json;
 
 use super::embed::HeadArg;
-use super::gallery_args::{GalleryDir, SearchArgs, runtime};
+use super::gallery_args::{SearchArgs, StoreArgs, postgres_runtime, runtime};
 
 #[derive(Args)]
 pub struct EvalArgs {
     #[command(flatten)]
-    dir: GalleryDir,
+    store: StoreArgs,
     /// A query CSV (`file` plus panorama_id, positives, external_id or lat/lon; optional yaw_deg,
     /// exclude, protocol), or a Pitts250k-P2E split folder (`queries_split/@utm_e@utm_n@...@.jpg`).
     #[arg(long)]
@@ -41,6 +44,10 @@ pub struct EvalArgs {
     /// Write every query's top 20 to FILE (.csv: a row per answer; .jsonl: an object per query).
     #[arg(long)]
     predictions: Option<PathBuf>,
+    /// Answers kept per query (at least 20, what Recall@20 needs). A replay that fuses two
+    /// galleries' scores wants every panorama's: `--exact --predictions-top 100000`.
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(20..))]
+    predictions_top: u64,
     /// Write a self-contained HTML report (sample matches, recall curve, yaw histogram).
     #[arg(long)]
     report: Option<PathBuf>,
@@ -55,15 +62,37 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if queries.is_empty() {
         bail!("{} lists no queries", args.queries.display());
     }
-    let gallery = runtime()?.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
-    let snapshot = gallery.snapshot();
+    if let Some(url) = &args.store.database_url {
+        if args.report.is_some() {
+            bail!("--report shows the stored images of a gallery directory; a Postgres gallery has none on disk");
+        }
+        // The searches wait on this runtime's workers from this thread (see `panoloc::pgstore::PgView`).
+        let rt = postgres_runtime()?;
+        let store = rt.block_on(PgStore::open(url, None, &PgOptions::default()))?;
+        // Local features live beside a gallery directory; a Postgres gallery is not re-ranked.
+        return evaluate(&args, &queries, &*store.snapshot(), None, None);
+    }
+    let gallery = runtime()?.block_on(Gallery::open(&args.store.dir.gallery, Access::ReadOnly, None))?;
+    let reranker = args.search.reranker(&gallery)?;
+    let image_path = |p: &PanoramaRecord| gallery.image_path(p);
+    evaluate(&args, &queries, &*Store::snapshot(&gallery), reranker.as_ref(), Some(&image_path))
+}
+
+/// Evaluates `queries` against one view of the gallery and prints the summary; `image_path` finds
+/// a panorama's stored image for `--report`.
+fn evaluate(
+    args: &EvalArgs,
+    queries: &[QueryTruth],
+    snapshot: &dyn StoreView,
+    reranker: Option<&Reranker>,
+    image_path: Option<&dyn Fn(&PanoramaRecord) -> PathBuf>,
+) -> anyhow::Result<()> {
     args.head.check_gallery(&snapshot.config().encoder)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
-    let top_n = *RECALL_AT.iter().max().expect("non-empty");
+    let top_n = (*RECALL_AT.iter().max().expect("non-empty")).max(args.predictions_top as usize);
     let options =
         EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n), progress: true };
-    let reranker = args.search.reranker(&gallery)?;
-    let outcomes = eval::evaluate(&snapshot, &encoder, &queries, &options, reranker.as_ref())?;
+    let outcomes = eval::evaluate(snapshot, &encoder, queries, &options, reranker)?;
     let s = eval::summarize(&outcomes);
     if let Some(path) = &args.predictions {
         predictions::write_predictions(path, &outcomes)?;
@@ -72,9 +101,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         RECALL_AT.iter().zip(r).map(|(k, r)| (format!("r@{k}"), json!(100.0 * r))).collect::<serde_json::Map<_, _>>()
     };
     let search = if args.search.exact { "exact" } else { "ann" };
-    if let Some(path) = &args.report {
+    if let (Some(path), Some(image_path)) = (&args.report, image_path) {
         let context = vec![
-            ("gallery".to_owned(), args.dir.gallery.display().to_string()),
+            ("gallery".to_owned(), args.store.describe()),
             ("encoder".to_owned(), snapshot.config().encoder.to_string()),
             ("windows".to_owned(), serde_json::to_string(&snapshot.config().windows)?),
             ("panoramas".to_owned(), snapshot.panorama_count().to_string()),
@@ -82,20 +111,19 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             ("positive distance".to_owned(), format!("{} m", args.positive_dist)),
             ("search".to_owned(), search.to_owned()),
         ];
-        let image_path = |p: &panoloc::gallery::PanoramaRecord| gallery.image_path(p);
         report::write_report(
             path,
             &outcomes,
             &s,
-            &snapshot,
-            &image_path,
+            snapshot,
+            image_path,
             &ReportOptions { sample: args.report_sample, context },
         )?;
     }
     // One name when the queries agree (a `make-queries` set), null when the file does not say.
     let protocol = (!s.protocols.is_empty()).then(|| s.protocols.join("+"));
     let summary = json!({
-        "gallery": args.dir.gallery,
+        "gallery": args.store.describe(),
         "protocol": protocol,
         "encoder": snapshot.config().encoder,
         "windows": snapshot.config().windows,
@@ -125,7 +153,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             "rescore": s.mean_ms.rescore,
             "rerank": s.mean_ms.rerank,
         },
-        "rerank": reranker.as_ref().map(|r| json!({"k": r.params.k, "weight": r.params.weight})),
+        "rerank": reranker.map(|r| json!({"k": r.params.k, "weight": r.params.weight})),
         "ann_top10_equals_exact": s.ann_top10_equals_exact,
         "ef": args.search.ef,
         "ann_k": args.search.ann_k,

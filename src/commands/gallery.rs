@@ -1,4 +1,5 @@
-//! `panoloc gallery stats|verify|compact --gallery DIR`.
+//! `panoloc gallery stats|verify|compact|local-features --gallery DIR`, and `panoloc gallery migrate
+//! --from SRC --to DST` between a directory and PostgreSQL.
 
 use anyhow::bail;
 use candle_core::Device;
@@ -7,7 +8,7 @@ use panoloc::encoder::{Encoder, EncoderConfig};
 use panoloc::gallery::{Access, Gallery};
 use panoloc::indexer;
 
-use super::gallery_args::{GalleryDir, runtime};
+use super::gallery_args::{GalleryDir, postgres_runtime, runtime};
 
 #[derive(Subcommand)]
 pub enum GalleryCommand {
@@ -24,6 +25,10 @@ pub enum GalleryCommand {
         /// stored panoramas (re-encoded), the catalog from the rows SQLite can still read.
         #[arg(long)]
         repair: bool,
+        /// Print one JSON object (`ok`, `panoramas`, `problems`, and `repair` when asked) instead of
+        /// text; the exit status is the same.
+        #[arg(long)]
+        json: bool,
     },
     /// Rewrite segments without tombstoned rows and purge deleted panoramas.
     Compact {
@@ -36,16 +41,26 @@ pub enum GalleryCommand {
         #[command(flatten)]
         dir: GalleryDir,
     },
+    /// Copy a gallery between a directory and a postgres:// database, either way (settings,
+    /// calibration, panoramas, images, windows, descriptors) into an empty destination; prints a
+    /// JSON report.
+    Migrate(super::migrate::MigrateArgs),
 }
 
 pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
-    runtime()?.block_on(async {
+    // A Postgres view's reads wait on a runtime with worker threads (see `panoloc::pgstore::PgView`).
+    let rt = match command {
+        GalleryCommand::Migrate(_) => postgres_runtime()?,
+        _ => runtime()?,
+    };
+    rt.block_on(async {
         match command {
             GalleryCommand::Stats { dir } => {
                 let gallery = Gallery::open(&dir.gallery, Access::ReadOnly, None).await?;
                 println!("{}", serde_json::to_string_pretty(&gallery.stats().await?)?);
             }
-            GalleryCommand::Verify { dir, repair } => {
+            GalleryCommand::Verify { dir, repair, json } => {
+                let mut repaired = None;
                 if repair {
                     // Loaded only when a panorama needs re-encoding.
                     let mut encoder: Option<Encoder> = None;
@@ -57,17 +72,33 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
                         indexer::reencode(encoder.as_ref().expect("loaded above"), request)
                     })
                     .await?;
-                    println!("repair: {}", serde_json::to_string(&report)?);
+                    if !json {
+                        println!("repair: {}", serde_json::to_string(&report)?);
+                    }
+                    repaired = Some(report);
                 }
                 let gallery = Gallery::open(&dir.gallery, Access::ReadOnly, None).await?;
                 let problems = gallery.verify().await?;
-                for p in &problems {
-                    println!("problem: {p}");
+                let panoramas = gallery.snapshot().panorama_count();
+                if json {
+                    let answer = serde_json::json!({
+                        "ok": problems.is_empty(),
+                        "panoramas": panoramas,
+                        "problems": problems,
+                        "repair": repaired,
+                    });
+                    println!("{answer}");
+                } else {
+                    for p in &problems {
+                        println!("problem: {p}");
+                    }
                 }
                 if !problems.is_empty() {
                     bail!("{} problems in {}", problems.len(), dir.gallery.display());
                 }
-                println!("ok: {} panoramas verified", gallery.snapshot().panorama_count());
+                if !json {
+                    println!("ok: {panoramas} panoramas verified");
+                }
             }
             GalleryCommand::Compact { dir } => {
                 let gallery = Gallery::open(&dir.gallery, Access::Write, None).await?;
@@ -81,6 +112,7 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
                 let report = indexer::local_features(&gallery, &encoder, true)?;
                 println!("{}", serde_json::to_string(&report)?);
             }
+            GalleryCommand::Migrate(args) => super::migrate::run(args).await?,
         }
         Ok(())
     })

@@ -20,6 +20,9 @@ pub struct HealthArgs {
     /// Seconds to wait for the answer.
     #[arg(long, default_value_t = 3)]
     timeout_s: u64,
+    /// Print `{"ok", "url", "status"}` instead of text; the exit status is the same.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(args: HealthArgs) -> anyhow::Result<()> {
@@ -30,11 +33,18 @@ pub fn run(args: HealthArgs) -> anyhow::Result<()> {
         .http_status_as_error(false)
         .build()
         .into();
-    let response = agent.get(&url).call().with_context(|| format!("GET {url}"))?;
-    if response.status() != 200 {
-        bail!("GET {url}: status {}", response.status());
+    let response = agent.get(&url).call().with_context(|| format!("GET {url}"));
+    let status = response.as_ref().ok().map(|r| r.status().as_u16());
+    if args.json {
+        println!("{}", serde_json::json!({"ok": status == Some(200), "url": url, "status": status}));
     }
-    println!("ok: {url}");
+    let status = response?.status();
+    if status != 200 {
+        bail!("GET {url}: status {status}");
+    }
+    if !args.json {
+        println!("ok: {url}");
+    }
     Ok(())
 }
 

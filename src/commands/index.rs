@@ -1,4 +1,5 @@
-//! `panoloc index --gallery DIR INPUT...`: add panoramas to a gallery (creating it if needed).
+//! `panoloc index --gallery DIR INPUT...` (or `--database-url postgres://...`): add panoramas to a
+//! gallery (creating it if needed).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -9,10 +10,11 @@ use clap::Args;
 use panoloc::encoder::Encoder;
 use panoloc::gallery::{Access, Gallery};
 use panoloc::geo::UtmZone;
-use panoloc::indexer::{self, IndexFailure, IndexOptions};
+use panoloc::indexer::{self, IndexFailure, IndexOptions, IndexReport};
+use panoloc::pgstore::{PgOptions, PgStore};
 
 use super::embed::EncoderArgs;
-use super::gallery_args::{GalleryDir, WindowArgs, runtime};
+use super::gallery_args::{StoreArgs, WindowArgs, postgres_runtime, runtime};
 
 /// 65,536 windows: 4,096 panoramas of 16 windows, about 330 MB of head at 1280-d.
 const BULK_SEAL_THRESHOLD: usize = 1 << 16;
@@ -20,7 +22,7 @@ const BULK_SEAL_THRESHOLD: usize = 1 << 16;
 #[derive(Args)]
 pub struct IndexArgs {
     #[command(flatten)]
-    dir: GalleryDir,
+    store: StoreArgs,
     /// Panorama files, folders of them, folders with manifest.csv, or Pitts250k-P2E split folders.
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
@@ -59,14 +61,25 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
     }
     let sources = scan.panoramas;
     let encoder = Arc::new(Encoder::load(encoder_config, &Device::Cpu)?);
-    let gallery_dir = &args.dir.gallery;
+    let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
+    if let Some(url) = &args.store.database_url {
+        if args.local_features && indexer::has_local_features(&encoder) {
+            tracing::warn!("local features are kept beside a gallery directory; a Postgres gallery is not re-ranked");
+        }
+        return postgres_runtime()?.block_on(async {
+            let store = PgStore::open(url, Some(&config), &PgOptions::default()).await?;
+            let mut report = indexer::index(&store, encoder, sources, options, None).await?;
+            report.failed.extend(rejected);
+            print_report(&args, &report)
+        });
+    }
+    let gallery_dir = &args.store.dir.gallery;
     let created = !Gallery::exists(gallery_dir);
     runtime()?.block_on(async {
         let mut gallery = Gallery::open(gallery_dir, Access::Write, Some(&config)).await?;
         gallery.set_seal_threshold(args.seal_threshold);
-        let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
         let local = match args.local_features && indexer::has_local_features(&encoder) {
-            true => Some(indexer::local_store(&args.dir.gallery, &encoder)?),
+            true => Some(indexer::local_store(gallery_dir, &encoder)?),
             false => None,
         };
         let mut report = indexer::index(&gallery, encoder, sources, options, local).await?;
@@ -77,28 +90,34 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
         } else {
             gallery.close().await;
         }
-        if args.json {
-            println!("{}", serde_json::to_string(&report)?);
-        }
-        eprintln!(
-            "indexed {} panoramas ({} windows) into {} in {:.1} s ({:.1} panoramas/min); {} already there, {} failed",
-            report.added,
-            report.windows,
-            args.dir.gallery.display(),
-            report.seconds,
-            report.added as f64 / report.seconds.max(1e-9) * 60.0,
-            report.skipped_duplicates,
-            report.failed.len()
-        );
-        list_failures(&report.failed);
         if discarded {
+            print_report(&args, &report).ok();
             bail!("nothing could be indexed, so no gallery was created at {}", gallery_dir.display());
         }
-        if !report.failed.is_empty() {
-            bail!("{} of the inputs could not be indexed", report.failed.len());
-        }
-        Ok(())
+        print_report(&args, &report)
     })
+}
+
+/// The report on stdout (`--json`) and stderr; an error when any input failed.
+fn print_report(args: &IndexArgs, report: &IndexReport) -> anyhow::Result<()> {
+    if args.json {
+        println!("{}", serde_json::to_string(report)?);
+    }
+    eprintln!(
+        "indexed {} panoramas ({} windows) into {} in {:.1} s ({:.1} panoramas/min); {} already there, {} failed",
+        report.added,
+        report.windows,
+        args.store.describe(),
+        report.seconds,
+        report.added as f64 / report.seconds.max(1e-9) * 60.0,
+        report.skipped_duplicates,
+        report.failed.len()
+    );
+    list_failures(&report.failed);
+    if !report.failed.is_empty() {
+        bail!("{} of the inputs could not be indexed", report.failed.len());
+    }
+    Ok(())
 }
 
 /// Each failure once, at the end of the run.

@@ -1,4 +1,5 @@
-//! `panoloc localize --gallery DIR IMAGE...`: the top panoramas for each photo.
+//! `panoloc localize --gallery DIR IMAGE...` (or `--database-url postgres://...`): the top panoramas
+//! for each photo.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -7,18 +8,20 @@ use anyhow::Context;
 use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
-use panoloc::gallery::{Access, Gallery};
+use panoloc::gallery::{Access, Gallery, Store, StoreView};
 use panoloc::localize::{self, LocalizeResponse};
+use panoloc::pgstore::{PgOptions, PgStore};
 use panoloc::photo_exif::PhotoExif;
+use panoloc::rerank::Reranker;
 use panoloc::search::{GpsPrior, SearchParams};
 
 use super::embed::HeadArg;
-use super::gallery_args::{GalleryDir, SearchArgs, runtime, top_n};
+use super::gallery_args::{SearchArgs, StoreArgs, postgres_runtime, runtime, top_n};
 
 #[derive(Args)]
 pub struct LocalizeArgs {
     #[command(flatten)]
-    dir: GalleryDir,
+    store: StoreArgs,
     /// Photos to localize (JPEG, PNG or WebP).
     #[arg(required = true)]
     images: Vec<PathBuf>,
@@ -49,11 +52,28 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
         _ => None,
     };
     let params = SearchParams { prior, ..args.search.params(args.top_n) };
+    if let Some(url) = &args.store.database_url {
+        let rt = postgres_runtime()?;
+        let store = rt.block_on(PgStore::open(url, None, &PgOptions::default()))?;
+        // Local features live beside a gallery directory; a Postgres gallery is not re-ranked.
+        return localize_all(&args, &params, &rt, &store, None);
+    }
     let rt = runtime()?;
-    let gallery = rt.block_on(Gallery::open(&args.dir.gallery, Access::ReadOnly, None))?;
-    let snapshot = gallery.snapshot();
+    let gallery = rt.block_on(Gallery::open(&args.store.dir.gallery, Access::ReadOnly, None))?;
     let reranker = args.search.reranker(&gallery)?;
-    let calibration = rt.block_on(localize::calibration(&gallery, reranker.as_ref()))?;
+    localize_all(&args, &params, &rt, &gallery, reranker)
+}
+
+/// Every photo of `args` against `store`, printed as text or JSON.
+fn localize_all(
+    args: &LocalizeArgs,
+    params: &SearchParams,
+    rt: &tokio::runtime::Runtime,
+    store: &impl Store,
+    reranker: Option<Reranker>,
+) -> anyhow::Result<()> {
+    let snapshot = store.snapshot();
+    let calibration = rt.block_on(localize::calibration(store, reranker.as_ref()))?;
     args.head.check_gallery(&snapshot.config().encoder)?;
     let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
@@ -68,7 +88,7 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
             &snapshot,
             &photo,
             &PhotoExif::read(&bytes),
-            &params,
+            params,
             reranker.as_ref(),
             calibration.as_ref(),
             decode_ms,

@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_http;
 pub mod bench_search;
+pub mod bench_stores;
 pub mod calibrate;
 pub mod demo;
 pub mod embed;
@@ -14,6 +15,7 @@ pub mod health;
 pub mod index;
 pub mod localize;
 pub mod make_queries;
+pub mod migrate;
 pub mod models;
 pub mod serve;
 pub mod train;

@@ -1,4 +1,4 @@
-//! `panoloc serve`: the HTTP service over one gallery.
+//! `panoloc serve`: the HTTP service over one gallery (a directory, or `--database-url postgres://...`).
 
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -7,12 +7,14 @@ use clap::Args;
 use panoloc::api::{self, ServeConfig};
 
 use super::embed::HeadArg;
-use super::gallery_args::GalleryDir;
+use super::gallery_args::StoreArgs;
 
 #[derive(Args)]
 pub struct ServeArgs {
+    /// The gallery: `--gallery DIR`, or `--database-url` (PANOLOC_DATABASE_URL) for a PostgreSQL +
+    /// pgvector gallery that several nodes serve at once.
     #[command(flatten)]
-    pub dir: GalleryDir,
+    pub store: StoreArgs,
     /// Address to listen on (port 0 picks a free port, printed on stdout).
     #[arg(long, default_value = "127.0.0.1:8080", env = "PANOLOC_ADDR")]
     pub addr: SocketAddr,
@@ -20,7 +22,8 @@ pub struct ServeArgs {
     #[arg(long, env = "PANOLOC_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
     /// Open the gallery read-only (beside another process that writes); no admin routes. It serves
-    /// the gallery as it was at start: restart it to see later writes. PANOLOC_READ_ONLY takes
+    /// the gallery as it was at start: restart it to see later writes (over a database, other
+    /// nodes' writes show within a second). PANOLOC_READ_ONLY takes
     /// 1/0, true/false, yes/no or on/off.
     #[arg(long, env = "PANOLOC_READ_ONLY", value_parser = super::env_bool::parse)]
     pub read_only: bool,
@@ -88,6 +91,10 @@ pub struct ServeArgs {
     /// Seal the head into a segment once it holds this many windows.
     #[arg(long, default_value_t = panoloc::gallery::DEFAULT_SEAL_THRESHOLD, env = "PANOLOC_SEAL_THRESHOLD")]
     pub seal_threshold: usize,
+    /// Seconds a claimed ingest job is held against other nodes sharing the database (renewed every
+    /// third of it while the job is indexed): how long a dead node's job waits for another node.
+    #[arg(long, default_value_t = api::ingest::JOB_LEASE.as_secs(), env = "PANOLOC_JOB_LEASE_S")]
+    pub job_lease_s: u64,
     #[command(flatten)]
     pub head: HeadArg,
 }
@@ -123,8 +130,10 @@ impl ServeArgs {
             ann_k: self.ann_k,
             rerank: self.rerank,
             seal_threshold: self.seal_threshold.max(1),
+            job_lease: Duration::from_secs(self.job_lease_s.max(1)),
             head: self.head.install()?,
-            ..ServeConfig::new(self.dir.gallery.clone(), self.addr)
+            database_url: self.store.database_url.clone().filter(|u| !u.is_empty()),
+            ..ServeConfig::new(self.store.dir.gallery.clone(), self.addr)
         })
     }
 }

@@ -39,6 +39,9 @@ pub struct WhitenArgs {
     /// Where the whitening is written (it is also installed into $PANOLOC_HOME/tables).
     #[arg(long)]
     out: PathBuf,
+    /// Print one JSON object (the file, the flag that names it, its hash, what it was fitted on).
+    #[arg(long)]
+    json: bool,
     #[command(flatten)]
     encoder: EncoderArgs,
     #[command(flatten)]
@@ -68,6 +71,9 @@ pub struct FitArgs {
     /// Where the vocabulary is written (it is also installed into $PANOLOC_HOME/tables).
     #[arg(long)]
     out: PathBuf,
+    /// Print one JSON object (the file, the flag that names it, its hash, what it was fitted on).
+    #[arg(long)]
+    json: bool,
     #[command(flatten)]
     encoder: EncoderArgs,
     #[command(flatten)]
@@ -108,7 +114,15 @@ fn whiten(args: WhitenArgs) -> anyhow::Result<()> {
     panoloc::durable::write_atomic(&args.out, |file| Ok(std::io::Write::write_all(file, &bytes)?))?;
     let whitening = Whitening::install(ProjectionKind::Pca, &args.out)?;
     eprintln!("fitted on {samples} windows in {:.1} s", started.elapsed().as_secs_f64());
-    println!("{}  +pca{}-{}  {}", args.out.display(), whitening.out_dim, whitening.hash, info.input);
+    if args.json {
+        let answer = serde_json::json!({
+            "file": args.out, "hash": whitening.hash.to_string(), "dims": whitening.out_dim,
+            "flag": format!("--whiten {}", args.out.display()), "input": info.input, "fitted_with": info.fitted_with,
+        });
+        println!("{answer}");
+    } else {
+        println!("{}  +pca{}-{}  {}", args.out.display(), whitening.out_dim, whitening.hash, info.input);
+    }
     Ok(())
 }
 
@@ -155,6 +169,15 @@ fn fit(args: FitArgs) -> anyhow::Result<()> {
         sources.len(),
         started.elapsed().as_secs_f64()
     );
-    println!("{}  --aggregator vlad{}-{}  {}", args.out.display(), vocab.k, vocab.hash, info.readout);
+    if args.json {
+        let answer = serde_json::json!({
+            "file": args.out, "hash": vocab.hash.to_string(), "centres": vocab.k,
+            "flag": format!("--aggregator vlad{}-{}", vocab.k, vocab.hash), "readout": info.readout,
+            "fitted_with": info.fitted_with,
+        });
+        println!("{answer}");
+    } else {
+        println!("{}  --aggregator vlad{}-{}  {}", args.out.display(), vocab.k, vocab.hash, info.readout);
+    }
     Ok(())
 }

@@ -7,8 +7,10 @@
 use candle_core::{Result, Tensor, bail};
 use rayon::prelude::*;
 
+use crate::kernels::gemm::{Matrix, MatrixMut, Parallelism, matmul};
+
 /// Rows per parallel task of the element-wise passes: enough to amortise a task.
-pub const ROWS_PER_TASK: usize = 64;
+pub(crate) const ROWS_PER_TASK: usize = 64;
 
 /// A tensor's elements as a flat, row-major f32 vector.
 pub(super) fn flat(t: &Tensor) -> Result<Vec<f32>> {
@@ -16,7 +18,7 @@ pub(super) fn flat(t: &Tensor) -> Result<Vec<f32>> {
 }
 
 /// `y = x W^T + b` for a torch-style weight W [outputs, inputs].
-pub struct Dense {
+pub(crate) struct Dense {
     /// W^T, [inputs, outputs] row-major: gemm ran up to 20 % faster on that layout than on W's
     /// own at 6k rows, and no slower at 257.
     weight_t: Vec<f32>,
@@ -26,7 +28,7 @@ pub struct Dense {
 
 impl Dense {
     /// `weight` [outputs, inputs] and `bias` [outputs], any float dtype (kept as f32).
-    pub fn new(weight: &Tensor, bias: &Tensor) -> Result<Self> {
+    pub(crate) fn new(weight: &Tensor, bias: &Tensor) -> Result<Self> {
         let (outputs, inputs) = weight.dims2()?;
         if bias.dims1()? != outputs {
             bail!("bias {:?} does not fit weight {:?}", bias.dims(), weight.dims());
@@ -34,22 +36,22 @@ impl Dense {
         Ok(Self { weight_t: flat(&weight.t()?)?, bias: flat(bias)?, inputs })
     }
 
-    pub fn inputs(&self) -> usize {
+    pub(crate) fn inputs(&self) -> usize {
         self.inputs
     }
 
-    pub fn outputs(&self) -> usize {
+    pub(crate) fn outputs(&self) -> usize {
         self.bias.len()
     }
 
     /// `out = x W^T + b` for the rows of `x` [rows, inputs]; `out` is [rows, outputs].
-    pub fn forward(&self, x: &[f32], out: &mut [f32]) {
+    pub(crate) fn forward(&self, x: &[f32], out: &mut [f32]) {
         self.for_rows(out, |row| row.copy_from_slice(&self.bias));
         self.accumulate(x, out);
     }
 
     /// `out += x W^T + b`: a residual connection, added in place.
-    pub fn forward_add(&self, x: &[f32], out: &mut [f32]) {
+    pub(crate) fn forward_add(&self, x: &[f32], out: &mut [f32]) {
         self.for_rows(out, |row| row.iter_mut().zip(&self.bias).for_each(|(o, &b)| *o += b));
         self.accumulate(x, out);
     }
@@ -64,24 +66,20 @@ impl Dense {
         let (inputs, outputs) = (self.inputs, self.outputs());
         let rows = x.len() / inputs;
         assert!(x.len() == rows * inputs && out.len() == rows * outputs, "Dense: buffer sizes do not match");
-        // SAFETY: x is [rows, inputs], weight_t [inputs, outputs], out [rows, outputs]; all
-        // row-major and in bounds as just checked.
-        unsafe {
-            matmul(
-                MatrixMut { ptr: out.as_mut_ptr(), row_stride: outputs },
-                Matrix { ptr: x.as_ptr(), row_stride: inputs, col_stride: 1 },
-                Matrix { ptr: self.weight_t.as_ptr(), row_stride: outputs, col_stride: 1 },
-                (rows, outputs, inputs),
-                true,
-                gemm::Parallelism::Rayon(rayon::current_num_threads()),
-            )
-        }
+        matmul(
+            MatrixMut { data: out, row_stride: outputs, col_stride: 1 },
+            Matrix { data: x, row_stride: inputs, col_stride: 1 },
+            Matrix { data: &self.weight_t, row_stride: outputs, col_stride: 1 },
+            (rows, outputs, inputs),
+            true,
+            Parallelism::Rayon(rayon::current_num_threads()),
+        )
     }
 }
 
 /// A buffer that parallel tasks write in disjoint parts of, each through its own offset.
 #[derive(Clone, Copy)]
-pub struct SharedMut(pub *mut f32);
+pub(crate) struct SharedMut(pub *mut f32);
 
 // SAFETY: users write disjoint elements of an allocation that outlives the parallel loop.
 unsafe impl Send for SharedMut {}
@@ -89,62 +87,8 @@ unsafe impl Sync for SharedMut {}
 
 impl SharedMut {
     /// A method, so closures capture the `Sync` wrapper rather than the raw pointer field.
-    pub fn at(&self, offset: usize) -> *mut f32 {
+    pub(crate) fn at(&self, offset: usize) -> *mut f32 {
         self.0.wrapping_add(offset)
-    }
-}
-
-/// A read-only strided view: element (i, j) at `ptr + i * row_stride + j * col_stride`.
-#[derive(Clone, Copy)]
-pub struct Matrix {
-    pub ptr: *const f32,
-    pub row_stride: usize,
-    pub col_stride: usize,
-}
-
-/// A writable view with unit column stride.
-#[derive(Clone, Copy)]
-pub struct MatrixMut {
-    pub ptr: *mut f32,
-    pub row_stride: usize,
-}
-
-/// `dst (+)= lhs · rhs` for an [m, k] by [k, n] product; `accumulate` keeps what `dst` held.
-///
-/// # Safety
-/// Every element the shapes and strides address must be in bounds; `dst` must not overlap the
-/// inputs, nor be written by anyone else meanwhile.
-pub unsafe fn matmul(
-    dst: MatrixMut,
-    lhs: Matrix,
-    rhs: Matrix,
-    (m, n, k): (usize, usize, usize),
-    accumulate: bool,
-    parallelism: gemm::Parallelism,
-) {
-    // SAFETY: forwarded from the caller's contract.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.ptr,
-            1,
-            dst.row_stride as isize,
-            accumulate,
-            lhs.ptr,
-            lhs.col_stride as isize,
-            lhs.row_stride as isize,
-            rhs.ptr,
-            rhs.col_stride as isize,
-            rhs.row_stride as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        )
     }
 }
 
@@ -153,15 +97,22 @@ mod tests {
     use candle_core::{Device, Module};
 
     use super::*;
+    use crate::rng::Rng;
+
+    /// A seeded standard-normal tensor, so a failure reproduces.
+    fn random(rng: &mut Rng, shape: (usize, usize)) -> Tensor {
+        let values: Vec<f32> = (0..shape.0 * shape.1).map(|_| rng.gaussian() as f32).collect();
+        Tensor::from_vec(values, shape, &Device::Cpu).unwrap()
+    }
 
     #[test]
     fn forward_and_residual_match_candle_linear() {
-        let device = Device::Cpu;
+        let mut rng = Rng::new(11);
         let (rows, inputs, outputs) = (37, 24, 19);
-        let weight = Tensor::randn(0f32, 1.0, (outputs, inputs), &device).unwrap();
-        let bias = Tensor::randn(0f32, 1.0, outputs, &device).unwrap();
-        let x = Tensor::randn(0f32, 1.0, (rows, inputs), &device).unwrap();
-        let residual = Tensor::randn(0f32, 1.0, (rows, outputs), &device).unwrap();
+        let weight = random(&mut rng, (outputs, inputs));
+        let bias = random(&mut rng, (1, outputs)).squeeze(0).unwrap();
+        let x = random(&mut rng, (rows, inputs));
+        let residual = random(&mut rng, (rows, outputs));
         let expected = candle_nn::Linear::new(weight.clone(), Some(bias.clone())).forward(&x).unwrap();
 
         let dense = Dense::new(&weight, &bias).unwrap();

@@ -13,8 +13,10 @@ use candle_core::{CpuStorage, DType, IndexOp, Result, Storage, Tensor, bail};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::dense::{Dense, Matrix, MatrixMut, ROWS_PER_TASK, SharedMut, flat, matmul};
-use super::{Backbone, Facet, Features, vector};
+use super::dense::{Dense, ROWS_PER_TASK, SharedMut, flat};
+use super::{Backbone, Facet, Features};
+use crate::kernels::gemm::{Matrix, MatrixMut, Parallelism, RawMatrix, RawMatrixMut, matmul, matmul_raw};
+use crate::kernels::vector;
 
 /// Side of a square patch, in pixels; input sides must be multiples of it.
 pub const PATCH_SIZE: usize = 14;
@@ -164,27 +166,24 @@ fn attention(qkv: &[f32], out: &mut [f32], tokens: usize) {
             let (image, head) = (task / HEADS, task % HEADS);
             let query = &qkv[image * tokens * row + head * HEAD_DIM..];
             let (key, value) = (&query[EMBED_DIM..], &query[2 * EMBED_DIM..]);
-            let scores_view = MatrixMut { ptr: scores.as_mut_ptr(), row_stride: tokens };
-            let dst =
-                MatrixMut { ptr: shared_out.at((image * tokens) * EMBED_DIM + head * HEAD_DIM), row_stride: EMBED_DIM };
-            // SAFETY: the views cover this image's rows of qkv (query, key and value columns of
-            // this head), the tokens x tokens scores, and this head's 64 columns of this image's
-            // rows of out, which no other task writes; all within the buffers checked above.
-            unsafe {
-                let by_token = |m: &[f32]| Matrix { ptr: m.as_ptr(), row_stride: row, col_stride: 1 };
-                let keys_transposed = Matrix { ptr: key.as_ptr(), row_stride: 1, col_stride: row };
-                matmul(
-                    scores_view,
-                    by_token(query),
-                    keys_transposed,
-                    (tokens, tokens, HEAD_DIM),
-                    false,
-                    gemm::Parallelism::None,
-                );
-                scores.chunks_exact_mut(tokens).for_each(vector::softmax);
-                let weights = Matrix { ptr: scores.as_ptr(), row_stride: tokens, col_stride: 1 };
-                matmul(dst, weights, by_token(value), (tokens, HEAD_DIM, tokens), false, gemm::Parallelism::None);
-            }
+            let queries = Matrix { data: query, row_stride: row, col_stride: 1 };
+            let keys_transposed = Matrix { data: key, row_stride: 1, col_stride: row };
+            let scores_view = MatrixMut { data: scores, row_stride: tokens, col_stride: 1 };
+            matmul(scores_view, queries, keys_transposed, (tokens, tokens, HEAD_DIM), false, Parallelism::None);
+            scores.chunks_exact_mut(tokens).for_each(vector::softmax);
+            // This head's 64 columns of this image's rows of `out`: interleaved with the other
+            // heads' columns, which other tasks write, so no slice can hold them.
+            let dst = RawMatrixMut {
+                ptr: shared_out.at((image * tokens) * EMBED_DIM + head * HEAD_DIM),
+                row_stride: EMBED_DIM,
+                col_stride: 1,
+            };
+            let weights = RawMatrix { ptr: scores.as_ptr(), row_stride: tokens, col_stride: 1 };
+            let values = RawMatrix { ptr: value.as_ptr(), row_stride: row, col_stride: 1 };
+            // SAFETY: `dst` is inside `out` (its size checked above) and no other task writes
+            // those elements; the scores and this image's value rows are in bounds of their
+            // buffers (tokens x tokens, and the rows of `qkv` checked above).
+            unsafe { matmul_raw(dst, weights, values, (tokens, HEAD_DIM, tokens), false, Parallelism::None) }
         },
     );
 }

@@ -12,7 +12,6 @@ pub mod mobilenetv2;
 pub mod ops;
 pub mod preprocess;
 mod shared_map;
-mod vector;
 pub mod vlad;
 pub mod whiten;
 

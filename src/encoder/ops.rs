@@ -171,9 +171,18 @@ mod tests {
     use super::scratch::Scratch;
     use super::unrolled::UnrolledConv;
     use super::*;
+    use crate::kernels::dispatch::{Isa, with_isa};
+    use crate::rng::Rng;
+
+    thread_local! {
+        /// Seeded per test thread, so each test draws the same values every run.
+        static RNG: std::cell::RefCell<Rng> = std::cell::RefCell::new(Rng::new(5));
+    }
 
     fn random(shape: &[usize]) -> Tensor {
-        Tensor::randn(0f32, 1f32, shape, &Device::Cpu).unwrap()
+        let values: Vec<f32> =
+            RNG.with(|rng| (0..shape.iter().product()).map(|_| rng.borrow_mut().gaussian() as f32).collect());
+        Tensor::from_vec(values, shape, &Device::Cpu).unwrap()
     }
 
     /// A layer with random weights, scaled so activations stay near 1 through a deep stack.
@@ -223,6 +232,13 @@ mod tests {
     ];
 
     #[test]
+    fn depthwise_matches_candle_grouped_conv_on_every_instruction_set() {
+        for isa in Isa::available() {
+            eprintln!("{isa:?}");
+            with_isa(isa, depthwise_matches_candle_grouped_conv);
+        }
+    }
+
     fn depthwise_matches_candle_grouped_conv() {
         // 83 channels: a block of 64, one of 16 and 3 left over.
         let channels = 83;
@@ -260,6 +276,13 @@ mod tests {
     }
 
     #[test]
+    fn pointwise_matches_candle_conv_on_every_instruction_set() {
+        for isa in Isa::available() {
+            eprintln!("{isa:?}");
+            with_isa(isa, pointwise_matches_candle_conv);
+        }
+    }
+
     fn pointwise_matches_candle_conv() {
         let (channels, out_channels, (height, width)) = (19, 37, (9, 7));
         let x = random(&[1, channels, height, width]);
@@ -290,6 +313,13 @@ mod tests {
     }
 
     #[test]
+    fn unrolled_conv_matches_candle_conv_on_every_instruction_set() {
+        for isa in Isa::available() {
+            eprintln!("{isa:?}");
+            with_isa(isa, unrolled_conv_matches_candle_conv);
+        }
+    }
+
     fn unrolled_conv_matches_candle_conv() {
         // 61 x 70 at stride 1 is more than one block of output pixels, split mid-row.
         for (kernel, stride, (height, width)) in [(3, 2, (15, 12)), (3, 1, (61, 70)), (1, 2, (15, 12)), (5, 2, (17, 9))]

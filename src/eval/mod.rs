@@ -23,6 +23,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use serde::Serialize;
 
+use crate::csv_table::CsvTable;
 use crate::encoder::{Encoder, preprocess};
 use crate::gallery::{PanoramaRecord, StoreView};
 use crate::geo::{self, UtmZone};
@@ -134,51 +135,40 @@ pub fn read_pitts_queries(dir: &Path, utm_zone: Option<UtmZone>) -> anyhow::Resu
 /// is relative to the CSV.
 pub fn read_queries(path: &Path) -> anyhow::Result<Vec<QueryTruth>> {
     let dir = path.parent().unwrap_or(Path::new("."));
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .with_context(|| format!("opening {}", path.display()))?;
-    let headers = reader.headers()?.clone();
-    let col = |name: &str| headers.iter().position(|h| h == name);
+    let mut table = CsvTable::open(path)?;
+    let col = |name: &str| table.column(name, &[]);
     let file_col = col("file").with_context(|| format!("{} has no `file` column", path.display()))?;
-    let (id_col, pos_col, ext_col, lat_col, lon_col, yaw_col) =
-        (col("panorama_id"), col("positives"), col("external_id"), col("lat"), col("lon"), col("yaw_deg"));
+    let (id_col, pos_col, ext_col, yaw_col) =
+        (col("panorama_id"), col("positives"), col("external_id"), col("yaw_deg"));
     let (exclude_col, protocol_col) = (col("exclude"), col("protocol"));
-    if id_col.is_none() && pos_col.is_none() && ext_col.is_none() && lat_col.is_none() {
+    let position_cols = table.position_columns()?;
+    if id_col.is_none() && pos_col.is_none() && ext_col.is_none() && position_cols.is_none() {
         bail!("{} needs a panorama_id, positives, external_id or lat/lon column", path.display());
     }
     let mut out = Vec::new();
-    for (n, record) in reader.records().enumerate() {
-        let record = record?;
-        let line = n + 2;
-        let get = |c: Option<usize>| c.and_then(|c| record.get(c)).filter(|v| !v.is_empty());
-        let float = |c: Option<usize>| -> anyhow::Result<Option<f64>> {
-            get(c)
-                .map(|v| v.parse::<f64>().with_context(|| format!("{} line {line}: {v:?}", path.display())))
-                .transpose()
-        };
+    // A query list is written by a tool or by hand for one run: its first bad row stops the run,
+    // rather than quietly evaluating fewer queries.
+    while let Some(row) = table.next_row()? {
+        let row = row.map_err(|bad| anyhow::anyhow!("{} line {}: {}", path.display(), bad.line, bad.error))?;
+        let at_line = || format!("{} line {}", path.display(), row.line);
         let mut ids = Vec::new();
-        if let Some(text) = get(id_col) {
-            ids.push(text.parse::<i64>().with_context(|| format!("{} line {line}: id {text:?}", path.display()))?);
+        if let Some(text) = row.text(id_col) {
+            ids.push(text.parse::<i64>().with_context(|| format!("{}: id {text:?}", at_line()))?);
         }
-        let (positive_ids, positive_external) = split_names(get(pos_col));
+        let (positive_ids, positive_external) = split_names(row.text(pos_col));
         ids.extend(positive_ids);
-        let mut external_ids: Vec<String> = get(ext_col).map(|e| vec![e.to_owned()]).unwrap_or_default();
+        let mut external_ids: Vec<String> = row.text(ext_col).map(|e| vec![e.to_owned()]).unwrap_or_default();
         external_ids.extend(positive_external);
-        let (excluded_ids, excluded_external_ids) = split_names(get(exclude_col));
-        let position = match (float(lat_col)?, float(lon_col)?) {
-            (Some(lat), Some(lon)) => Some((lat, lon)),
-            _ => None,
-        };
+        let (excluded_ids, excluded_external_ids) = split_names(row.text(exclude_col));
         out.push(QueryTruth {
-            file: dir.join(get(Some(file_col)).with_context(|| format!("{} line {line}: no file", path.display()))?),
+            file: dir.join(row.text(Some(file_col)).with_context(|| format!("{}: no file", at_line()))?),
             panorama_ids: ids,
             external_ids,
-            position,
-            yaw_deg: float(yaw_col)?,
+            position: row.position(position_cols).with_context(at_line)?,
+            yaw_deg: row.number(yaw_col, "yaw_deg").with_context(at_line)?,
             excluded_ids,
             excluded_external_ids,
-            protocol: get(protocol_col).map(str::to_owned),
+            protocol: row.text(protocol_col).map(str::to_owned),
         });
     }
     Ok(out)
@@ -687,6 +677,22 @@ mod tests {
         assert_eq!(q[0].protocol.as_deref(), Some("neighbour"));
         assert_eq!((q[1].panorama_ids.clone(), q[1].protocol.clone()), (vec![3], None));
         assert!(q[1].excluded_external_ids.is_empty() && q[1].excluded_ids.is_empty());
+    }
+
+    #[test]
+    fn query_positions_are_checked_as_the_manifest_checks_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("q.csv");
+        for (rows, error) in [
+            ("file,lat,lon\na.jpg,48.5,\n", "q.csv line 2: lat and lon must be given together"),
+            ("file,lat,lon\na.jpg,48.5,7\nb.jpg,95,7\n", "q.csv line 3: lat/lon (95, 7) out of range"),
+            ("file,lat,lon,yaw_deg\na.jpg,48.5,7,NaN\n", "q.csv line 2: bad yaw_deg \"NaN\": not a number"),
+            ("file,lat\na.jpg,48.5\n", "has only one of `lat` and `lon`"),
+        ] {
+            std::fs::write(&csv, rows).unwrap();
+            let err = format!("{:#}", read_queries(&csv).unwrap_err());
+            assert!(err.contains(error), "{rows:?}: {err}");
+        }
     }
 
     #[test]

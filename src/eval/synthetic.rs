@@ -6,7 +6,7 @@
 //! fresh noise.
 
 use crate::encoder::EncoderId;
-use crate::gallery::{Dtype, Gallery, GalleryConfig, IndexedPanorama, PanoramaMeta};
+use crate::gallery::{Dtype, Gallery, GalleryConfig, IndexedPanorama, PanoramaMeta, Store};
 use crate::rng::Rng;
 use crate::windows::{WindowConfig, WindowKind};
 
@@ -70,13 +70,7 @@ const PANORAMA_SIZE: (u32, u32) = (2048, 1024);
 pub fn gallery_config(dim: usize, dtype: Dtype) -> GalleryConfig {
     GalleryConfig {
         encoder: EncoderId(format!("synthetic-d{dim}")),
-        windows: WindowConfig {
-            kind: WindowKind::Band,
-            count: WINDOWS_PER_PANORAMA as u32,
-            cyclic: true,
-            width: 224,
-            height: 224,
-        },
+        windows: WindowConfig::ring(WindowKind::Band, WINDOWS_PER_PANORAMA as u32, 224, 224),
         dtype,
     }
 }
@@ -109,7 +103,7 @@ pub async fn fill_gallery(
 /// [`fill_gallery`] in batches of `batch` panoramas, also sealing whenever the head holds
 /// `seal_every` windows or more (and at the end), and timing adds and seals apart.
 pub async fn fill_gallery_timed(
-    gallery: &Gallery,
+    gallery: &impl Store,
     vectors: &mut ClusteredVectors,
     panoramas: usize,
     queries: usize,

@@ -1,4 +1,4 @@
-//! The gallery's file readers, reachable by the fuzz targets (`crate::fuzz`), which live outside it.
+//! The gallery's file readers, reachable by the fuzz targets (`crate::fuzzing`), which live outside it.
 
 use std::path::Path;
 
@@ -6,6 +6,9 @@ use super::ann::{AnnIndex, AnnParams};
 use super::catalog::SegmentRow;
 use super::segment::{Dtype, Segment, SegmentWriter};
 use crate::encoder::EncoderId;
+
+/// A graph reader over a damaged copy of a seed's files.
+pub type GraphCheck = Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>;
 
 fn encoder() -> EncoderId {
     EncoderId("mobilenetv2/mean/224x224/bilinear".into())
@@ -46,19 +49,16 @@ pub fn read_segment(path: &Path) -> anyhow::Result<usize> {
 
 /// A valid segment with its graph, as seeds (the graph's two files, length-prefixed), and the
 /// start-up reader over a damaged copy of them: the segment row's checksums are the intact ones.
-#[allow(clippy::type_complexity)]
-pub fn graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>) {
+pub fn graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, GraphCheck) {
     graph_target(dir, true)
 }
 
 /// As [`graph_seeds`], but the reader is hnsw_rs's loader alone, without the checksum.
-#[allow(clippy::type_complexity)]
-pub fn raw_graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>) {
+pub fn raw_graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, GraphCheck) {
     graph_target(dir, false)
 }
 
-#[allow(clippy::type_complexity)]
-fn graph_target(dir: &Path, verified: bool) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) -> anyhow::Result<usize>>) {
+fn graph_target(dir: &Path, verified: bool) -> (Vec<Vec<u8>>, GraphCheck) {
     let data = rows(24, 8);
     let seg = dir.join("segments/seg-000001.seg");
     std::fs::create_dir_all(seg.parent().unwrap()).unwrap();
@@ -67,7 +67,9 @@ fn graph_target(dir: &Path, verified: bool) -> (Vec<Vec<u8>>, Box<dyn Fn(&[u8]) 
     writer.finish().unwrap();
     let refs: Vec<&[f32]> = data.iter().map(Vec::as_slice).collect();
     let ann_dir = dir.join("segments/seg-000001.ann");
-    AnnIndex::build(&refs, AnnParams::default()).unwrap().dump(&ann_dir).unwrap();
+    // On one thread, so the insertion order and hence the dump's bytes are the same in every process.
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    pool.install(|| AnnIndex::build(&refs, AnnParams::default())).unwrap().dump(&ann_dir).unwrap();
     let row = SegmentRow {
         id: 1,
         file: "segments/seg-000001.seg".into(),

@@ -97,8 +97,8 @@ impl Gallery {
             return Err(EnqueueError::ExternalIdTaken(external_id.clone(), id));
         }
         // The image first: a crash after this leaves an unnamed file, which the next writer sweeps.
-        crate::phase::mark("upload.image_write");
-        let image = self.store_image(upload.image_bytes, &upload.image_sha256, upload.image_extension)?;
+        let image =
+            self.store_image(upload.image_bytes, &upload.image_sha256, upload.image_extension, "upload.image_write")?;
         crate::phase::mark("upload.job_commit");
         let committed = self.catalog.insert_queued_job(&upload.meta, &upload.image_sha256, &image.path).await;
         if committed.is_err() {

@@ -17,8 +17,10 @@ mod catalog;
 mod compact;
 mod disk;
 mod jobs;
+mod live;
 mod open;
 mod preflight;
+mod quant;
 mod repair;
 mod seal;
 mod segment;
@@ -27,7 +29,7 @@ mod store;
 mod verify;
 mod write;
 
-#[cfg(test)]
+#[cfg(any(test, feature = "fuzzing"))]
 pub(crate) mod fuzz_hooks;
 
 use std::fs::{self, File};
@@ -38,16 +40,18 @@ use anyhow::{Context, ensure};
 use arc_swap::ArcSwap;
 use tokio::sync::Mutex;
 
+pub use ann::GraphCodes;
 pub use catalog::PanoramaMeta;
 pub use compact::CompactReport;
 pub use disk::is_disk_full;
 pub use jobs::{EnqueueError, IngestJob, JobState, Upload};
+pub use live::LivePanoramas;
 pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};
 pub use store::{BBox, SegmentView, Store, StoreView};
 pub use verify::{DiskBytes, GalleryStats};
-pub use write::{AddOutcome, IndexedPanorama};
+pub use write::{AddOutcome, IndexedPanorama, check_panorama};
 
 use ann::AnnParams;
 use catalog::Catalog;
@@ -116,6 +120,12 @@ impl Gallery {
 
     pub fn set_seal_threshold(&mut self, windows: usize) {
         self.seal_threshold = windows.max(1);
+    }
+
+    /// What the graphs of segments sealed from now on keep for their distance work (int8 codes by
+    /// default; f32 copies to compare against).
+    pub fn set_graph_codes(&mut self, codes: GraphCodes) {
+        self.ann_params.codes = codes;
     }
 
     /// How the windows were encoded (`per-window` or `shared-map`), once the indexer has said.

@@ -12,6 +12,7 @@ use tokio::sync::Mutex;
 
 use super::ann::AnnParams;
 use super::catalog::{Catalog, PanoramaRow, WindowLocation};
+use super::live::LivePanoramas;
 use super::snapshot::{GalleryConfig, Head, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
 use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGMENTS, remove_quietly};
 use crate::encoder::EncoderId;
@@ -191,13 +192,13 @@ async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>
             }
         }
     }
-    let mut panoramas = imbl::OrdMap::new();
+    let mut panoramas = LivePanoramas::default();
     for row in catalog.panoramas().await? {
         if row.state != "ready" {
             continue;
         }
         let span = spans.remove(&row.id).ok_or_else(|| Inconsistent(format!("panorama {} has no windows", row.id)))?;
-        panoramas.insert(row.id, Arc::new(record_from_row(&row, span)?));
+        panoramas.insert(Arc::new(record_from_row(&row, span)?));
     }
     Ok(Snapshot {
         config,

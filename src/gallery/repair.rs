@@ -486,7 +486,7 @@ mod tests {
     fn config() -> GalleryConfig {
         GalleryConfig {
             encoder: EncoderId("mobilenetv2/mean/224x224/bilinear".into()),
-            windows: WindowConfig { kind: WindowKind::Band, count: 4, cyclic: true, width: 64, height: 64 },
+            windows: WindowConfig::ring(WindowKind::Band, 4, 64, 64),
             dtype: crate::gallery::Dtype::F32,
         }
     }
@@ -591,7 +591,7 @@ mod tests {
         let snapshot = gallery.snapshot();
         for (n, id) in ids.iter().enumerate() {
             let p = snapshot.panorama(*id).unwrap();
-            let scores = crate::gallery::StoreView::window_scores(&*snapshot, &[p], &descriptors(n)[0]);
+            let scores = crate::gallery::StoreView::window_scores(&*snapshot, &[p], &descriptors(n)[0]).unwrap();
             assert!((scores[0][0] - 1.0).abs() < 1e-5, "panorama {id} has its descriptors back: {scores:?}");
         }
     }

@@ -130,10 +130,10 @@ impl Gallery {
         }
         for (panorama_id, (first_row, count)) in first_rows {
             next.head.entries.remove(&panorama_id);
-            if let Some(record) = next.panoramas.get(&panorama_id) {
+            if let Some(record) = next.panoramas.get(panorama_id) {
                 let mut record = (**record).clone();
                 record.windows = WindowSpan::Segment { segment_id, first_row, count };
-                next.panoramas.insert(panorama_id, Arc::new(record));
+                next.panoramas.insert(Arc::new(record));
             }
         }
         for id in retired {

@@ -30,6 +30,9 @@ const MAGIC: &[u8; 8] = b"PANOSEG\0";
 const VERSION: u32 = 1;
 const HEADER_LEN: usize = 256;
 const MAX_ENCODER_ID: usize = HEADER_LEN - 32;
+/// Far above any encoder's descriptor: a header that declares more is damaged, not believed (an
+/// empty segment of 553 million dimensions passed the length check, and readers size buffers by it).
+const MAX_DIM: usize = 1 << 20;
 
 /// How descriptor values are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -78,7 +81,7 @@ pub struct SegmentWriter {
 
 impl SegmentWriter {
     pub fn create(path: &Path, encoder: &EncoderId, dim: usize, dtype: Dtype) -> anyhow::Result<Self> {
-        ensure!(dim > 0, "a segment needs a positive dimension");
+        ensure!(dim > 0 && dim <= MAX_DIM, "a segment needs a dimension in 1..={MAX_DIM}, got {dim}");
         ensure!(encoder.0.len() <= MAX_ENCODER_ID, "encoder id longer than {MAX_ENCODER_ID} bytes");
         let part = crate::durable::part_path(path);
         let file = File::create(&part).with_context(|| format!("creating {}", part.display()))?;
@@ -151,7 +154,7 @@ impl Segment {
         let dim = u32_at(16) as usize;
         let id_len = u32_at(20) as usize;
         let count = u64::from_le_bytes(map[24..32].try_into().expect("8 bytes")) as usize;
-        ensure!(dim > 0 && id_len <= MAX_ENCODER_ID, "corrupt segment header");
+        ensure!(dim > 0 && dim <= MAX_DIM && id_len <= MAX_ENCODER_ID, "corrupt segment header");
         let encoder = EncoderId(String::from_utf8(map[32..32 + id_len].to_vec()).context("encoder id is not UTF-8")?);
         let expected = count
             .checked_mul(dim * dtype.size())
@@ -284,6 +287,24 @@ mod tests {
         let mut w = SegmentWriter::create(&dir.join("000001.seg"), &id(), rows[0].len(), dtype).unwrap();
         rows.iter().for_each(|r| w.push(r).unwrap());
         w.finish().unwrap()
+    }
+
+    /// Found by cargo-fuzz (`segment_reader`): an empty segment whose header declares 553 million
+    /// dimensions matched its length, and a reader sized a 2 GiB query by it.
+    #[test]
+    fn an_empty_segment_of_an_absurd_dimension_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = write(dir.path(), &unit_rows(1, 8), Dtype::F32);
+        let mut bytes = fs::read(&path).unwrap();
+        bytes.truncate(HEADER_LEN);
+        bytes[16..20].copy_from_slice(&0x2100_0008u32.to_le_bytes());
+        bytes[24..32].copy_from_slice(&0u64.to_le_bytes());
+        fs::write(&path, &bytes).unwrap();
+        let Err(err) = Segment::open(&path) else { panic!("a 553-million-dimension segment was opened") };
+        assert!(format!("{err:#}").contains("corrupt segment header"), "{err:#}");
+        bytes[16..20].copy_from_slice(&(MAX_DIM as u32).to_le_bytes());
+        fs::write(&path, &bytes).unwrap();
+        assert_eq!(Segment::open(&path).unwrap().dim(), MAX_DIM, "the bound itself is a valid header");
     }
 
     #[test]

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use super::ann::AnnIndex;
+use super::live::LivePanoramas;
 use super::segment::{Segment, dot};
 use super::store::{BBox, SegmentView, StoreView};
 use crate::windows::{Coverage, Window, WindowConfig};
@@ -49,14 +50,24 @@ pub struct PanoramaRecord {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(tag = "in", rename_all = "lowercase")]
 pub enum WindowSpan {
-    Segment { segment_id: i64, first_row: u32, count: u32 },
-    Head { count: u32 },
+    Segment {
+        segment_id: i64,
+        first_row: u32,
+        count: u32,
+    },
+    Head {
+        count: u32,
+    },
+    /// In a database table (the Postgres store), scored there.
+    Table {
+        count: u32,
+    },
 }
 
 impl WindowSpan {
     pub fn count(&self) -> u32 {
         match *self {
-            Self::Segment { count, .. } | Self::Head { count } => count,
+            Self::Segment { count, .. } | Self::Head { count } | Self::Table { count } => count,
         }
     }
 }
@@ -120,7 +131,7 @@ impl SegmentView for Head {
             WindowSpan::Head { .. } => {
                 self.entries.get(&panorama.id).map(|e| e.rows().map(|row| dot(row, query)).collect())
             }
-            WindowSpan::Segment { .. } => None,
+            WindowSpan::Segment { .. } | WindowSpan::Table { .. } => None,
         }
     }
 }
@@ -128,7 +139,7 @@ impl SegmentView for Head {
 #[derive(Clone)]
 pub struct Snapshot {
     pub(super) config: Arc<GalleryConfig>,
-    pub(super) panoramas: imbl::OrdMap<i64, Arc<PanoramaRecord>>,
+    pub(super) panoramas: LivePanoramas,
     pub(super) segments: imbl::OrdMap<i64, Arc<SealedSegment>>,
     pub(super) head: Head,
 }
@@ -139,16 +150,16 @@ impl Snapshot {
     }
 
     pub fn panorama(&self, id: i64) -> Option<&Arc<PanoramaRecord>> {
-        self.panoramas.get(&id)
+        self.panoramas.get(id)
     }
 
     pub fn is_live(&self, id: i64) -> bool {
-        self.panoramas.contains_key(&id)
+        self.panoramas.contains(id)
     }
 
     /// Live panoramas by id.
     pub fn panoramas(&self) -> impl Iterator<Item = &Arc<PanoramaRecord>> {
-        self.panoramas.values()
+        self.panoramas.iter()
     }
 
     pub fn panorama_count(&self) -> usize {
@@ -178,6 +189,7 @@ impl Snapshot {
         match panorama.windows {
             WindowSpan::Segment { segment_id, .. } => self.segments.get(&segment_id).map(|s| &**s as &dyn SegmentView),
             WindowSpan::Head { .. } => Some(&self.head),
+            WindowSpan::Table { .. } => None,
         }
     }
 
@@ -188,7 +200,7 @@ impl Snapshot {
 
     /// Windows of live panoramas, sealed and in the head.
     pub fn live_window_count(&self) -> usize {
-        self.panoramas.values().map(|p| p.windows.count() as usize).sum()
+        self.panoramas.window_count()
     }
 
     /// The planned windows of a panorama (the gallery's window plan at its size), in row order.
@@ -228,29 +240,55 @@ impl StoreView for Snapshot {
     }
 
     fn panoramas_in(&self, bbox: Option<BBox>, limit: usize) -> Vec<&Arc<PanoramaRecord>> {
-        let inside = |p: &&Arc<PanoramaRecord>| match (bbox, p.position) {
-            (None, _) => true,
-            (Some(_), None) => false,
-            (Some(bbox), Some(position)) => bbox.contains(position),
-        };
-        Snapshot::panoramas(self).filter(inside).take(limit).collect()
+        self.panoramas.listed(bbox, limit)
     }
 
-    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> Vec<&Arc<PanoramaRecord>> {
-        let mut owners = Vec::new();
-        for segment in self.segment_views() {
-            segment.candidates(query, k, ef, &mut owners);
-        }
-        let ids: HashSet<i64> = owners.into_iter().collect();
+    fn panoramas_near(&self, center: (f64, f64), radius_m: f64) -> Vec<&Arc<PanoramaRecord>> {
+        self.panoramas.near(center, radius_m)
+    }
+
+    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> anyhow::Result<Vec<&Arc<PanoramaRecord>>> {
+        // Each segment's graph is searched on the rayon pool: a query's latency is then about the
+        // slowest segment's, not the sum of them all.
+        let segments: Vec<&dyn SegmentView> = self.segment_views().collect();
+        let owners: Vec<Vec<i64>> = segments
+            .par_iter()
+            .map(|segment| {
+                let mut owners = Vec::new();
+                segment.candidates(query, k, ef, &mut owners);
+                owners
+            })
+            .collect();
+        let ids: HashSet<i64> = owners.into_iter().flatten().collect();
         let mut found: Vec<_> = ids.into_iter().filter_map(|id| Snapshot::panorama(self, id)).collect();
         found.sort_by_key(|p| p.id);
-        found
+        Ok(found)
     }
 
-    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> Vec<Vec<f32>> {
-        panoramas
+    /// Reads mmapped rows only, so it cannot fail.
+    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> anyhow::Result<Vec<Vec<f32>>> {
+        Ok(panoramas
             .par_iter()
             .map(|p| self.segment_of(p).and_then(|s| s.window_scores(p, query)).unwrap_or_default())
+            .collect())
+    }
+
+    fn window_descriptors(&self, panoramas: &[&Arc<PanoramaRecord>]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+        panoramas
+            .iter()
+            .map(|p| {
+                let rows = match p.windows {
+                    WindowSpan::Segment { segment_id, first_row, count } => self
+                        .segments
+                        .get(&segment_id)
+                        .map(|s| (first_row..first_row + count).map(|r| s.data.row(r as usize)).collect()),
+                    WindowSpan::Head { .. } => {
+                        self.head.entries.get(&p.id).map(|e| e.rows().map(<[f32]>::to_vec).collect())
+                    }
+                    WindowSpan::Table { .. } => None,
+                };
+                rows.ok_or_else(|| anyhow::anyhow!("panorama {}: its windows are not in this gallery's view", p.id))
+            })
             .collect()
     }
 }

@@ -2,18 +2,23 @@
 //! worker and the API write, whichever store holds the gallery.
 //!
 //! The embedded store ([`super::Gallery`]: SQLite catalog, mmapped segments, HNSW graphs, a head)
-//! is the first implementation; a networked one (PostgreSQL + pgvector) is meant to be the second.
-//! So the read side is batched (one call for every segment's candidates, one for the window scores
-//! of every candidate panorama) and returns errors nowhere a local read cannot fail yet, and the
-//! write side is async. Readers hold an immutable view that writers replace atomically, so the read
+//! is the first implementation; the networked one ([`crate::pgstore::PgStore`], PostgreSQL +
+//! pgvector) is the second. So the read side is batched (one call for every segment's candidates,
+//! one for the window scores of every candidate panorama), and those two calls, the ones that go
+//! to storage, are fallible; they stay synchronous because search runs on the encode pool and on
+//! rayon, never on the async runtime (the Postgres view waits without blocking a runtime worker).
+//! The write side is async. Readers hold an immutable view that writers replace atomically, so the read
 //! path takes no lock.
 
 use std::future::Future;
 use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
 
 use super::Gallery;
 use super::compact::CompactReport;
-use super::jobs::{EnqueueError, IngestJob, Upload};
+use super::jobs::{EnqueueError, IngestJob, JobState, Upload};
 use super::snapshot::{GalleryConfig, PanoramaRecord, Snapshot};
 use super::verify::GalleryStats;
 use super::write::{AddOutcome, IndexedPanorama};
@@ -68,13 +73,23 @@ pub trait StoreView: Send + Sync {
     /// Live panoramas with a position inside `bbox` (all of them when None), by id, at most `limit`.
     fn panoramas_in(&self, bbox: Option<BBox>, limit: usize) -> Vec<&Arc<PanoramaRecord>>;
 
+    /// Live panoramas within `radius_m` (haversine) of `center`, by id: a GPS prior's candidates,
+    /// read through a spatial index, not a scan of every panorama.
+    fn panoramas_near(&self, center: (f64, f64), radius_m: f64) -> Vec<&Arc<PanoramaRecord>>;
+
     /// The candidate panoramas for `query`: the live owners of each segment's `k` nearest windows
     /// (HNSW breadth `ef`), and of every window in the head, by id.
-    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> Vec<&Arc<PanoramaRecord>>;
+    /// An error when the store could not be read (a networked store's round trip failed).
+    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> anyhow::Result<Vec<&Arc<PanoramaRecord>>>;
 
     /// The similarity of every window of each panorama to `query` (in window order), in the order
-    /// given; empty for a panorama whose windows are gone.
-    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> Vec<Vec<f32>>;
+    /// given; empty for a panorama whose windows are gone. An error when the store could not be read.
+    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> anyhow::Result<Vec<Vec<f32>>>;
+
+    /// Every window's stored descriptor (as search reads it, f16 widened to f32), in window order,
+    /// for each panorama in the order given: what `gallery migrate` copies into another store. An
+    /// error when a panorama's windows are gone (deleted since this view) or unreadable.
+    fn window_descriptors(&self, panoramas: &[&Arc<PanoramaRecord>]) -> anyhow::Result<Vec<Vec<Vec<f32>>>>;
 
     /// The planned windows of a panorama (the gallery's window plan at its size), in row order.
     fn windows_of(&self, panorama: &PanoramaRecord) -> anyhow::Result<Vec<Window>> {
@@ -109,11 +124,17 @@ impl<T: StoreView + ?Sized> StoreView for Arc<T> {
     fn panoramas_in(&self, bbox: Option<BBox>, limit: usize) -> Vec<&Arc<PanoramaRecord>> {
         (**self).panoramas_in(bbox, limit)
     }
-    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> Vec<&Arc<PanoramaRecord>> {
+    fn panoramas_near(&self, center: (f64, f64), radius_m: f64) -> Vec<&Arc<PanoramaRecord>> {
+        (**self).panoramas_near(center, radius_m)
+    }
+    fn candidates(&self, query: &[f32], k: usize, ef: usize) -> anyhow::Result<Vec<&Arc<PanoramaRecord>>> {
         (**self).candidates(query, k, ef)
     }
-    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> Vec<Vec<f32>> {
+    fn window_scores(&self, panoramas: &[&Arc<PanoramaRecord>], query: &[f32]) -> anyhow::Result<Vec<Vec<f32>>> {
         (**self).window_scores(panoramas, query)
+    }
+    fn window_descriptors(&self, panoramas: &[&Arc<PanoramaRecord>]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+        (**self).window_descriptors(panoramas)
     }
 }
 
@@ -152,6 +173,16 @@ pub trait Store: Send + Sync {
     /// Jobs still to index, oldest first.
     fn queued_jobs(&self) -> impl Future<Output = anyhow::Result<Vec<IngestJob>>> + Send;
 
+    /// The next queued job for this process to index, held for `lease` against other processes
+    /// that share the store (a networked store's nodes); None when none is free. A job whose
+    /// holder died passes to another once its lease lapses.
+    fn claim_job(&self, lease: Duration) -> impl Future<Output = anyhow::Result<Option<IngestJob>>> + Send;
+
+    /// Extends this process's hold on a claimed job to `lease` from now, so a job that takes long
+    /// is not taken by another node while it is still being indexed; false when the job is no
+    /// longer queued (finished elsewhere, or cancelled).
+    fn renew_job(&self, id: i64, lease: Duration) -> impl Future<Output = anyhow::Result<bool>> + Send;
+
     /// Records how a queued job ended; false when it was no longer queued.
     fn finish_job(&self, id: i64, outcome: Result<(), String>) -> impl Future<Output = anyhow::Result<bool>> + Send;
 
@@ -182,6 +213,15 @@ pub trait Store: Send + Sync {
 
     /// Records how the windows are encoded; one encoding for good.
     fn set_window_encoding(&self, encoding: &str) -> impl Future<Output = anyhow::Result<()>> + Send;
+
+    /// A stored image's bytes as ingested, named as a panorama or a job names it (`image_path`,
+    /// `image_sha256`): a file in a gallery directory, a row that every node reads in a shared store.
+    fn read_image(&self, image_path: &str, image_sha256: &str) -> impl Future<Output = anyhow::Result<Vec<u8>>> + Send;
+
+    /// Whether the store answers now (`/readyz`); a directory always does once open.
+    fn ping(&self) -> impl Future<Output = anyhow::Result<()>> + Send {
+        async { Ok(()) }
+    }
 }
 
 /// The embedded store: each call is the `Gallery` method of the same name.
@@ -218,6 +258,14 @@ impl Store for Gallery {
     fn queued_jobs(&self) -> impl Future<Output = anyhow::Result<Vec<IngestJob>>> + Send {
         Gallery::queued_jobs(self)
     }
+    /// The embedded store has one writer, so no lease is needed: the oldest queued job.
+    async fn claim_job(&self, _lease: Duration) -> anyhow::Result<Option<IngestJob>> {
+        Ok(Gallery::queued_jobs(self).await?.into_iter().next())
+    }
+    /// Nothing to extend (one writer holds no lease): whether the job is still queued.
+    async fn renew_job(&self, id: i64, _lease: Duration) -> anyhow::Result<bool> {
+        Ok(Gallery::job(self, id).await?.is_some_and(|job| job.state == JobState::Queued))
+    }
     fn finish_job(&self, id: i64, outcome: Result<(), String>) -> impl Future<Output = anyhow::Result<bool>> + Send {
         Gallery::finish_job(self, id, outcome)
     }
@@ -250,5 +298,9 @@ impl Store for Gallery {
     }
     fn set_window_encoding(&self, encoding: &str) -> impl Future<Output = anyhow::Result<()>> + Send {
         Gallery::set_window_encoding(self, encoding)
+    }
+    async fn read_image(&self, image_path: &str, _image_sha256: &str) -> anyhow::Result<Vec<u8>> {
+        let path = self.dir().join(image_path);
+        tokio::fs::read(&path).await.with_context(|| format!("reading {}", path.display()))
     }
 }

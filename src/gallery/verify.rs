@@ -32,7 +32,7 @@ impl Gallery {
         let windows = snapshot.live_window_count();
         Ok(GalleryStats {
             encoder: snapshot.config().encoder.0.clone(),
-            windows_config: snapshot.config().windows,
+            windows_config: snapshot.config().windows.clone(),
             dtype: snapshot.config().dtype,
             panoramas: snapshot.panorama_count(),
             tombstones: rows.iter().filter(|p| p.state == "deleted").count(),

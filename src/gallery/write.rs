@@ -90,8 +90,12 @@ impl Gallery {
             if outcomes[i].is_some() {
                 continue;
             }
-            crate::phase::mark("add.image_write");
-            let image = match self.store_image(panorama.image_bytes, &panorama.image_sha256, panorama.image_extension) {
+            let image = match self.store_image(
+                panorama.image_bytes,
+                &panorama.image_sha256,
+                panorama.image_extension,
+                "add.image_write",
+            ) {
                 Ok(image) => image,
                 Err(err) => {
                     outcomes[i] = Some(Err(err));
@@ -141,7 +145,7 @@ impl Gallery {
                     let count = panorama.windows.len() as u32;
                     let values = panorama.descriptors.concat();
                     let dim = values.len() / count as usize;
-                    next.panoramas.insert(row.id, Arc::new(record_from_row(&row, WindowSpan::Head { count })?));
+                    next.panoramas.insert(Arc::new(record_from_row(&row, WindowSpan::Head { count })?));
                     next.head.entries.insert(row.id, Arc::new(HeadEntry { panorama_id: row.id, dim, values }));
                     Ok(AddOutcome::Added(row.id))
                 }
@@ -161,7 +165,15 @@ impl Gallery {
         Ok(outcomes.into_iter().map(|o| o.expect("every panorama has an outcome")).collect())
     }
 
-    pub(super) fn store_image(&self, bytes: &[u8], sha256: &str, extension: &str) -> anyhow::Result<StoredImage> {
+    /// Stores an image under its content hash, announcing the write step as `phase`. The write
+    /// and its fsync (a second or more for a 128 MiB upload on a slow disk) hold no async worker.
+    pub(super) fn store_image(
+        &self,
+        bytes: &[u8],
+        sha256: &str,
+        extension: &str,
+        phase: &str,
+    ) -> anyhow::Result<StoredImage> {
         ensure!(sha256.len() == 64 && sha256.bytes().all(|b| b.is_ascii_hexdigit()), "bad sha256 {sha256:?}");
         ensure!(
             !extension.is_empty() && extension.bytes().all(|b| b.is_ascii_alphanumeric()),
@@ -169,10 +181,15 @@ impl Gallery {
         );
         let relative = format!("{IMAGES}/{}/{sha256}.{}", &sha256[..2], extension.to_ascii_lowercase());
         let path = self.dir.join(&relative);
+        crate::phase::mark(phase);
         let created = !path.exists();
         if created {
-            fs::create_dir_all(path.parent().expect("has a parent"))?;
-            durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))?;
+            off_the_workers(|| {
+                #[cfg(test)]
+                tests::slow_disk(&self.dir);
+                fs::create_dir_all(path.parent().expect("has a parent"))?;
+                durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))
+            })?;
         }
         Ok(StoredImage { path: relative, created })
     }
@@ -193,7 +210,7 @@ impl Gallery {
             return Ok(false);
         }
         let mut next = (*self.snapshot()).clone();
-        next.panoramas.remove(&id);
+        next.panoramas.remove(id);
         next.head.entries.remove(&id);
         self.current.store(Arc::new(next));
         Ok(true)
@@ -216,7 +233,13 @@ impl Gallery {
 }
 
 /// What `add` checks before it stores anything: windows and descriptors that match the gallery.
-fn check_panorama(panorama: &IndexedPanorama<'_>, config: &GalleryConfig, dim: Option<usize>) -> anyhow::Result<()> {
+/// Whether a panorama may be stored in a gallery of `config` whose descriptors have `dim` values
+/// (any, when None): its windows follow the plan, one finite descriptor each. Every store checks it.
+pub fn check_panorama(
+    panorama: &IndexedPanorama<'_>,
+    config: &GalleryConfig,
+    dim: Option<usize>,
+) -> anyhow::Result<()> {
     let dim = dim.or_else(|| panorama.descriptors.first().map(Vec::len)).unwrap_or(0);
     ensure!(
         panorama.windows.len() == panorama.descriptors.len(),
@@ -235,4 +258,85 @@ fn check_panorama(panorama: &IndexedPanorama<'_>, config: &GalleryConfig, dim: O
         ensure!(d.iter().all(|v| v.is_finite()), "descriptor has non-finite values");
     }
     Ok(())
+}
+
+/// Runs blocking file work called from async code without holding an async worker: on a
+/// multi-thread runtime the worker first hands its other tasks (the health check, other requests'
+/// I/O) to another thread (`block_in_place`); with no runtime, or a current-thread one (tests), it
+/// just runs. The borrowed upload bytes rule out `spawn_blocking` without a copy of them.
+fn off_the_workers<T>(work: impl FnOnce() -> T) -> T {
+    use tokio::runtime::{Handle, RuntimeFlavor};
+    match Handle::try_current() {
+        Ok(runtime) if runtime.runtime_flavor() == RuntimeFlavor::MultiThread => tokio::task::block_in_place(work),
+        _ => work(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::{Path, PathBuf};
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::{Duration, Instant};
+
+    use super::*;
+    use crate::gallery::{Access, Dtype, PanoramaMeta, Upload};
+    use crate::windows::{WindowConfig, WindowKind};
+
+    /// Galleries whose image writes take a second, as on a slow disk; only the test that adds one
+    /// is slowed.
+    static SLOW_DISKS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+    pub(super) fn slow_disk(gallery: &Path) {
+        if SLOW_DISKS.lock().unwrap().iter().any(|d| d == gallery) {
+            std::thread::sleep(Duration::from_secs(1));
+        }
+    }
+
+    /// While an upload's image is written (a second, here), the runtime's only async worker keeps
+    /// serving other tasks: a ticker on it never waits long. Run on the worker itself, the write
+    /// would stop the ticker for the whole second.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 1)]
+    async fn an_image_write_holds_no_async_worker() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = GalleryConfig {
+            encoder: crate::encoder::EncoderId("mobilenetv2/mean/224x224/bilinear".into()),
+            windows: WindowConfig::ring(WindowKind::Band, 4, 64, 64),
+            dtype: Dtype::F32,
+        };
+        let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+        SLOW_DISKS.lock().unwrap().push(dir.path().to_path_buf());
+        let stop = Arc::new(AtomicBool::new(false));
+        let ticker = tokio::spawn({
+            let stop = Arc::clone(&stop);
+            async move {
+                let (mut last, mut longest) = (Instant::now(), Duration::ZERO);
+                while !stop.load(Ordering::SeqCst) {
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                    longest = longest.max(last.elapsed());
+                    last = Instant::now();
+                }
+                longest
+            }
+        });
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        // A task, as a request is: the test's own future runs on the test thread, not the worker.
+        let write = tokio::spawn(async move {
+            let bytes = vec![7u8; 1 << 20];
+            let upload = Upload {
+                meta: PanoramaMeta::default(),
+                image_bytes: &bytes,
+                image_extension: "jpg",
+                image_sha256: crate::sha256::hex(bytes.as_slice()).unwrap(),
+            };
+            let started = Instant::now();
+            gallery.enqueue(upload).await.unwrap();
+            started.elapsed()
+        });
+        let took = write.await.unwrap();
+        stop.store(true, Ordering::SeqCst);
+        let longest = ticker.await.unwrap();
+        assert!(took >= Duration::from_secs(1), "the slow write ran: {took:?}");
+        assert!(longest < Duration::from_millis(500), "the ticker waited {longest:?} while the image was written");
+    }
 }

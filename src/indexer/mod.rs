@@ -107,9 +107,9 @@ pub async fn index(
 ) -> anyhow::Result<IndexReport> {
     let config = gallery.config();
     config.encoder.ensure_same(encoder.id())?;
-    if options.shared_map && config.windows.kind != WindowKind::Band {
+    if options.shared_map && (config.windows.kind != WindowKind::Band || config.windows.bank_count() > 1) {
         // Gnomonic views are separate renders; strip windows live on a squashed copy, not the band.
-        bail!("a shared feature map needs band windows");
+        bail!("a shared feature map needs one bank of band windows");
     }
     if local.is_some() && options.shared_map {
         bail!("local features need per-window encoding, not a shared map");

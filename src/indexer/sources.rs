@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
+use crate::csv_table::{CsvRow, CsvTable};
 use crate::gallery::PanoramaMeta;
 use crate::geo::{self, UtmZone};
 use crate::windows::Coverage;
@@ -164,12 +165,8 @@ pub fn read_manifest(path: &Path) -> anyhow::Result<Vec<SourcePanorama>> {
 /// is skipped and returned in [`Scan::rejected`] with its line.
 pub fn read_manifest_rows(path: &Path) -> anyhow::Result<Scan> {
     let dir = path.parent().unwrap_or(Path::new("."));
-    let mut reader = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .from_path(path)
-        .with_context(|| format!("opening {}", path.display()))?;
-    let headers = reader.headers().with_context(|| format!("reading the header of {}", path.display()))?.clone();
-    for name in headers.iter().filter(|h| !h.is_empty() && !IGNORED_COLUMNS.contains(h)) {
+    let mut table = CsvTable::open(path)?;
+    for name in table.headers().filter(|h| !h.is_empty() && !IGNORED_COLUMNS.contains(h)) {
         if !COLUMNS.iter().any(|(column, aliases)| *column == name || aliases.contains(&name)) {
             let hint = meant(name).map(|m| format!(" (did you mean `{m}`?)")).unwrap_or_default();
             bail!(
@@ -182,60 +179,40 @@ pub fn read_manifest_rows(path: &Path) -> anyhow::Result<Scan> {
     }
     let column = |name: &str| {
         let (_, aliases) = COLUMNS.iter().find(|(c, _)| *c == name).expect("a listed column");
-        headers.iter().position(|h| h == name || aliases.contains(&h))
+        table.column(name, aliases)
     };
     let columns = Columns {
         file: column("file").with_context(|| {
             format!("{} has no `file` column; the columns are {}", path.display(), expected_columns())
         })?,
-        lat: column("lat"),
-        lon: column("lon"),
+        position: table.position_columns()?,
         heading: column("heading_deg"),
         captured_at: column("captured_at"),
         external_id: column("external_id"),
         h_coverage: column("h_coverage_deg"),
         v_coverage: column("v_coverage_deg"),
     };
-    if columns.lat.is_some() != columns.lon.is_some() {
-        bail!("{} has only one of `lat` and `lon`", path.display());
-    }
     let mut out = Scan::default();
-    let mut record = csv::StringRecord::new();
-    loop {
-        let line = reader.position().line();
-        let reject = |error: String| RejectedRow { manifest: path.to_path_buf(), line, error };
-        match reader.read_record(&mut record) {
-            Ok(false) => break,
-            Ok(true) => match columns.panorama(&record, dir) {
-                Ok(panorama) => out.panoramas.push(panorama),
-                Err(e) => out.rejected.push(reject(format!("{e:#}"))),
+    while let Some(row) = table.next_row()? {
+        let rejected = match row {
+            Ok(row) => match columns.panorama(&row, dir) {
+                Ok(panorama) => {
+                    out.panoramas.push(panorama);
+                    continue;
+                }
+                Err(e) => RejectedRow { manifest: path.to_path_buf(), line: row.line, error: format!("{e:#}") },
             },
-            // A broken file cannot be read past; a malformed row (a field too many) can.
-            Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => {
-                return Err(e).with_context(|| format!("reading {}", path.display()));
-            }
-            Err(e) => out.rejected.push(reject(csv_row_error(&e))),
-        }
+            Err(bad) => RejectedRow { manifest: path.to_path_buf(), line: bad.line, error: bad.error },
+        };
+        out.rejected.push(rejected);
     }
     Ok(out)
-}
-
-/// A csv error without the position the rejection already gives.
-fn csv_row_error(err: &csv::Error) -> String {
-    match err.kind() {
-        csv::ErrorKind::UnequalLengths { expected_len, len, .. } => {
-            format!("{len} fields where the header has {expected_len}")
-        }
-        csv::ErrorKind::Utf8 { .. } => "not UTF-8 text".to_string(),
-        _ => err.to_string(),
-    }
 }
 
 /// Where each of the manifest's columns is.
 struct Columns {
     file: usize,
-    lat: Option<usize>,
-    lon: Option<usize>,
+    position: Option<(usize, usize)>,
     heading: Option<usize>,
     captured_at: Option<usize>,
     external_id: Option<usize>,
@@ -245,45 +222,25 @@ struct Columns {
 
 impl Columns {
     /// One row as a panorama, or why it is not one.
-    fn panorama(&self, record: &csv::StringRecord, dir: &Path) -> anyhow::Result<SourcePanorama> {
-        let field = |col: Option<usize>| col.and_then(|c| record.get(c)).filter(|v| !v.is_empty());
-        let number = |col: Option<usize>, what: &str| -> anyhow::Result<Option<f64>> {
-            field(col)
-                .map(|v| match v.parse::<f64>() {
-                    Ok(n) if n.is_finite() => Ok(n),
-                    _ => bail!("bad {what} {v:?}: not a number"),
-                })
-                .transpose()
-        };
-        let file = field(Some(self.file)).context("empty file")?;
-        let position = match (number(self.lat, "lat")?, number(self.lon, "lon")?) {
-            (Some(lat), Some(lon)) => Some(check_position(lat, lon)?),
-            (None, None) => None,
-            _ => bail!("lat and lon must be given together"),
-        };
-        let coverage = match (number(self.h_coverage, "h_coverage_deg")?, number(self.v_coverage, "v_coverage_deg")?) {
-            (Some(h), Some(v)) => Some(Coverage::new(h, v)?),
-            (None, None) => None,
-            _ => bail!("h_coverage_deg and v_coverage_deg must be given together"),
-        };
+    fn panorama(&self, row: &CsvRow, dir: &Path) -> anyhow::Result<SourcePanorama> {
+        let file = row.text(Some(self.file)).context("empty file")?;
+        let coverage =
+            match (row.number(self.h_coverage, "h_coverage_deg")?, row.number(self.v_coverage, "v_coverage_deg")?) {
+                (Some(h), Some(v)) => Some(Coverage::new(h, v)?),
+                (None, None) => None,
+                _ => bail!("h_coverage_deg and v_coverage_deg must be given together"),
+            };
         Ok(SourcePanorama {
             path: dir.join(file),
             meta: PanoramaMeta {
-                external_id: field(self.external_id).map(str::to_owned),
-                position,
-                heading_deg: number(self.heading, "heading_deg")?.map(|h| h.rem_euclid(360.0)),
-                captured_at: field(self.captured_at).map(crate::capture_time::normalize).transpose()?,
+                external_id: row.text(self.external_id).map(str::to_owned),
+                position: row.position(self.position)?,
+                heading_deg: row.number(self.heading, "heading_deg")?.map(|h| h.rem_euclid(360.0)),
+                captured_at: row.text(self.captured_at).map(crate::capture_time::normalize).transpose()?,
                 coverage,
             },
         })
     }
-}
-
-fn check_position(lat: f64, lon: f64) -> anyhow::Result<(f64, f64)> {
-    if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-        bail!("lat/lon ({lat}, {lon}) out of range");
-    }
-    Ok((lat, lon))
 }
 
 /// Reads a Pitts250k-P2E folder: coordinates from the names, the UTM zone from the names or `zone`.
@@ -375,7 +332,7 @@ fn exif_position(exif: &exif::Exif) -> Option<(f64, f64)> {
     };
     let lat = degrees(exif::Tag::GPSLatitude, exif::Tag::GPSLatitudeRef, b"S")?;
     let lon = degrees(exif::Tag::GPSLongitude, exif::Tag::GPSLongitudeRef, b"W")?;
-    check_position(lat, lon).ok()
+    geo::is_wgs84((lat, lon)).then_some((lat, lon))
 }
 
 /// A number in the XMP packet, written as an element (`<X>1.5</X>`) or an attribute (`X="1.5"`).

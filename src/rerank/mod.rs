@@ -530,13 +530,7 @@ mod tests {
         let params = RerankParams::with_k(RerankParams::DEFAULT_K);
         assert_eq!(params.ranking(), "rerank k=20 w=1.5");
         let encoder = crate::encoder::EncoderConfig::product_default();
-        let windows = crate::windows::WindowConfig {
-            kind: crate::windows::WindowKind::gnomonic(60.0),
-            count: 16,
-            cyclic: true,
-            width: 224,
-            height: 224,
-        };
+        let windows = crate::windows::WindowConfig::product_default(224, 224);
         let config =
             crate::gallery::GalleryConfig { encoder: encoder.id(), windows, dtype: crate::gallery::Dtype::F32 };
         let key = crate::search::confidence::key(&config, Some(&params.ranking()));
@@ -630,8 +624,13 @@ mod tests {
             updated_at: String::new(),
             windows: crate::gallery::WindowSpan::Head { count: 1 },
         };
-        let window =
-            Window { index: 0, yaw_deg: 180.0, fov_deg: 60.0, bbox: PixelBox { x: 0, y: 0, width: 1, height: 1 } };
+        let window = Window {
+            index: 0,
+            yaw_deg: 180.0,
+            fov_deg: 60.0,
+            pitch_deg: 0.0,
+            bbox: PixelBox { x: 0, y: 0, width: 1, height: 1 },
+        };
         Hit { panorama: Arc::new(panorama), score, window, yaw_deg: 180.0, margin: 0.0 }
     }
 

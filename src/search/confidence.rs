@@ -36,10 +36,34 @@ pub struct Sample {
 
 /// Built-in fits (fitted for, intercept, score weight, margin weight, samples); see [`builtin`].
 /// All were fitted with the margin over another place (`Hit::margin`, or over the re-ranked order)
-/// on synthetic and hard queries.
+/// on synthetic and hard queries. The keys spell the plan's JSON on purpose, as a pin: a fit holds
+/// only for the plan it was fitted on, so a change to `WindowConfig::product_default` must fail
+/// `the_builtin_fit_covers_the_default_configuration` and be refitted, not inherit this fit.
 const BUILTIN: &[(&str, f64, f64, f64, usize)] = &[
     (
-        // The default encoder and window plan (`panoloc index` with no flags).
+        // The default encoder and window plan (four banks), re-ranked as `--rerank` does by default.
+        "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear \
+         {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"extra_banks\":[{\"kind\":\"gnomonic\",\"fov_deg\":60.0,\
+         \"pitch_deg\":20.0},{\"kind\":\"gnomonic\",\"fov_deg\":45.0},{\"kind\":\"gnomonic\",\"fov_deg\":90.0}],\
+         \"count\":16,\"cyclic\":true,\"width\":224,\"height\":224} rerank k=20 w=1.5",
+        -13.340042824763744,
+        18.297023772650363,
+        22.638247770808793,
+        4458,
+    ),
+    (
+        // The default encoder and window plan (four banks), in the search's own order (`--rerank 0`).
+        "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear \
+         {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"extra_banks\":[{\"kind\":\"gnomonic\",\"fov_deg\":60.0,\
+         \"pitch_deg\":20.0},{\"kind\":\"gnomonic\",\"fov_deg\":45.0},{\"kind\":\"gnomonic\",\"fov_deg\":90.0}],\
+         \"count\":16,\"cyclic\":true,\"width\":224,\"height\":224}",
+        -13.173338665325911,
+        21.44473548915014,
+        61.54188276954283,
+        4458,
+    ),
+    (
+        // The default encoder with one bank of 60° windows (the default plan before banks).
         "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear \
          {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"count\":16,\"cyclic\":true,\"width\":224,\"height\":224}",
         -13.039984904834586,
@@ -48,7 +72,7 @@ const BUILTIN: &[(&str, f64, f64, f64, usize)] = &[
         4500,
     ),
     (
-        // The default encoder and window plan, re-ranked as `--rerank` does by default.
+        // One bank of 60° windows, re-ranked as `--rerank` does by default.
         "dinov2-s14.b7v/vlad32-03e5c0b4/224x224+crop/bilinear \
          {\"kind\":{\"kind\":\"gnomonic\",\"fov_deg\":60.0},\"count\":16,\"cyclic\":true,\"width\":224,\"height\":224} \
          rerank k=20 w=1.5",
@@ -251,13 +275,7 @@ mod tests {
     #[test]
     fn the_builtin_fit_covers_the_default_configuration() {
         let encoder = crate::encoder::EncoderConfig::product_default();
-        let windows = crate::windows::WindowConfig {
-            kind: crate::windows::WindowKind::gnomonic(60.0),
-            count: 16,
-            cyclic: true,
-            width: 224,
-            height: 224,
-        };
+        let windows = crate::windows::WindowConfig::product_default(224, 224);
         let key = format!("{} {}", encoder.id(), serde_json::to_string(&windows).unwrap());
         let fit = builtin(&key).expect("a built-in fit for the default configuration");
         // A clear best match is confident; a middling score tied with another place is not; a

@@ -127,38 +127,42 @@ pub fn search(
     let mut timing = SearchTiming::default();
     let start = Instant::now();
     let candidates: Vec<&Arc<PanoramaRecord>> = if let Some(prior) = params.prior {
-        snapshot
-            .panoramas()
-            .filter(|p| p.position.is_some_and(|pos| geo::haversine_m(pos, (prior.lat, prior.lon)) <= prior.radius_m))
-            .collect()
+        snapshot.panoramas_near((prior.lat, prior.lon), prior.radius_m)
     } else if params.exact {
         snapshot.panoramas().collect()
     } else {
-        snapshot.candidates(q, params.ann_k, params.ef)
+        snapshot.candidates(q, params.ann_k, params.ef)?
     };
     timing.ann = start.elapsed().as_secs_f64() * 1e3;
     timing.candidates = candidates.len();
 
     let start = Instant::now();
-    let all_scores = snapshot.window_scores(&candidates, q);
-    let mut scored: Vec<(f32, u32, f64, &Arc<PanoramaRecord>)> = candidates
+    let all_scores = snapshot.window_scores(&candidates, q)?;
+    let mut scored: Vec<(f32, usize, usize)> = all_scores
         .par_iter()
-        .zip(all_scores.par_iter())
-        .filter_map(|(p, scores)| {
+        .enumerate()
+        .filter_map(|(c, scores)| {
             let (best, score) = scores.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(&a.0)))?;
-            Some((*score, best as u32, peak_offset(scores, best, snapshot.windows_wrap(p)), *p))
+            Some((*score, best, c))
         })
         .collect();
-    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.3.id.cmp(&b.3.id)));
-    let ranked: Vec<(f32, &PanoramaRecord)> = scored.iter().map(|s| (s.0, s.3.as_ref())).collect();
-    let stride = 360.0 / f64::from(snapshot.config().windows.count);
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(candidates[a.2].id.cmp(&candidates[b.2].id)));
+    let ranked: Vec<(f32, &PanoramaRecord)> = scored.iter().map(|s| (s.0, candidates[s.2].as_ref())).collect();
+    let plan = &snapshot.config().windows;
+    let stride = 360.0 / f64::from(plan.count);
     let hits = scored
         .iter()
         .take(params.top_n)
-        .map(|&(score, position, offset, panorama)| {
+        .map(|&(score, best, c)| {
+            let panorama = candidates[c];
             let windows = snapshot.windows_of(panorama)?;
-            let window =
-                *windows.get(position as usize).ok_or_else(|| anyhow::anyhow!("window {position} not planned"))?;
+            let window = *windows.get(best).ok_or_else(|| anyhow::anyhow!("window {best} not planned"))?;
+            // Refine the yaw between the best window's neighbours in its own bank's ring.
+            let bank = plan.bank_of(&window);
+            let ring = windows.iter().position(|w| plan.bank_of(w) == bank).unwrap_or(0);
+            let ring_len = windows[ring..].iter().take_while(|w| plan.bank_of(w) == bank).count();
+            let ring_scores = &all_scores[c][ring..ring + ring_len];
+            let offset = peak_offset(ring_scores, best - ring, snapshot.windows_wrap(panorama));
             let yaw_deg = (window.yaw_deg + offset * stride).rem_euclid(360.0);
             let margin = margin_over_other_places(score, panorama, &ranked);
             Ok(Hit { panorama: Arc::clone(panorama), score, window, yaw_deg, margin })

@@ -9,6 +9,10 @@
 //! - `band`: the horizon band at the panorama's own aspect, cut into squares 1/8 of its width.
 //! - `gnomonic`: a rectilinear view rendered at each window's yaw, 0 pitch. It looks like a photo.
 //! - `resize`: one window, the whole panorama resized (the baseline PanoVPR's windows improve on).
+//!
+//! A plan may hold several **banks**: rings of N windows of different kinds (say 45°, 60° and 90°
+//! gnomonic views, level and tilted up), planned one after the other. A photo then has more, and
+//! more varied, views of each place to match; a panorama still scores as its best window.
 
 pub mod gnomonic;
 
@@ -51,10 +55,15 @@ impl WindowKind {
     }
 }
 
-/// The full window plan of a gallery.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// The full window plan of a gallery: one ring of `count` windows per bank, the first bank of
+/// `kind`, then one of each of `extra_banks`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WindowConfig {
     pub kind: WindowKind,
+    /// The banks after the first, in row order. Left out of the JSON when empty, so a one-bank
+    /// plan keeps the key it had before banks existed (calibration keys name it).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub extra_banks: Vec<WindowKind>,
     /// Windows per panorama; the stride is 360° / count.
     pub count: u32,
     /// Keep the windows that wrap around the seam.
@@ -67,11 +76,16 @@ pub struct WindowConfig {
 /// One window of one panorama.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Window {
+    /// `bank * count + i` for the i-th window of its bank's ring: unique in the panorama, so the
+    /// catalog and the local features key windows by it.
     pub index: u32,
     /// Centre yaw in degrees, from the panorama's left edge.
     pub yaw_deg: f64,
     /// Horizontal field of view in degrees.
     pub fov_deg: f64,
+    /// Tilt of the view's centre above the horizon, degrees (gnomonic banks only).
+    #[serde(default, skip_serializing_if = "is_level")]
+    pub pitch_deg: f64,
     /// The region of the original panorama the window shows.
     pub bbox: PixelBox,
 }
@@ -163,6 +177,42 @@ pub fn coverage_of(width: u32, height: u32, declared: Option<Coverage>) -> anyho
 }
 
 impl WindowConfig {
+    /// A cyclic plan of one bank of `count` windows of `kind`, each `width` x `height`.
+    pub fn ring(kind: WindowKind, count: u32, width: u32, height: u32) -> Self {
+        Self { kind, extra_banks: Vec::new(), count, cyclic: true, width, height }
+    }
+
+    /// The plan `index` builds when no window flag is given, at the encoder's input size: N = 16
+    /// gnomonic views in four banks, 60° level, 60° tilted up 20°, 45° and 90° (the dev protocols'
+    /// best; docs/RESULTS.md, "Window banks").
+    pub fn product_default(width: u32, height: u32) -> Self {
+        Self {
+            extra_banks: Self::DEFAULT_EXTRA_BANKS.to_vec(),
+            ..Self::ring(WindowKind::gnomonic(60.0), 16, width, height)
+        }
+    }
+
+    /// The banks the default plan adds after its first (60° level) one.
+    pub const DEFAULT_EXTRA_BANKS: [WindowKind; 3] = [
+        WindowKind::Gnomonic { fov_deg: 60.0, pitch_deg: 20.0 },
+        WindowKind::Gnomonic { fov_deg: 45.0, pitch_deg: 0.0 },
+        WindowKind::Gnomonic { fov_deg: 90.0, pitch_deg: 0.0 },
+    ];
+
+    /// Every bank's kind, in row order.
+    pub fn banks(&self) -> impl Iterator<Item = WindowKind> + '_ {
+        std::iter::once(self.kind).chain(self.extra_banks.iter().copied())
+    }
+
+    pub fn bank_count(&self) -> usize {
+        1 + self.extra_banks.len()
+    }
+
+    /// The bank a window of this plan belongs to.
+    pub fn bank_of(&self, window: &Window) -> usize {
+        (window.index / self.count.max(1)) as usize
+    }
+
     pub fn validate(&self) -> anyhow::Result<()> {
         if self.count == 0 {
             bail!("a window plan needs at least one window");
@@ -173,24 +223,28 @@ impl WindowConfig {
         if self.kind == WindowKind::Resize && self.count != 1 {
             bail!("a resize plan has exactly one window (the whole panorama), got {}", self.count);
         }
-        if let WindowKind::Gnomonic { fov_deg, pitch_deg } = self.kind {
-            if !(1.0..=170.0).contains(&fov_deg) {
-                bail!("gnomonic field of view must be in [1, 170] degrees, got {fov_deg}");
+        for (i, kind) in self.banks().enumerate() {
+            if kind == WindowKind::Resize && self.bank_count() > 1 {
+                bail!("a resize plan has one window and no other bank");
             }
-            if !(-60.0..=60.0).contains(&pitch_deg) {
-                bail!("gnomonic pitch must be in [-60, 60] degrees, got {pitch_deg}");
+            if self.banks().take(i).any(|k| k == kind) {
+                bail!("bank {kind:?} is planned twice");
+            }
+            if let WindowKind::Gnomonic { fov_deg, pitch_deg } = kind {
+                if !(1.0..=170.0).contains(&fov_deg) {
+                    bail!("gnomonic field of view must be in [1, 170] degrees, got {fov_deg}");
+                }
+                if !(-60.0..=60.0).contains(&pitch_deg) {
+                    bail!("gnomonic pitch must be in [-60, 60] degrees, got {pitch_deg}");
+                }
             }
         }
         Ok(())
     }
 
-    /// The horizontal field of view of every window.
+    /// The horizontal field of view of every window of the first bank.
     pub fn fov_deg(&self) -> f64 {
-        match self.kind {
-            WindowKind::Strip | WindowKind::Band => 45.0,
-            WindowKind::Gnomonic { fov_deg, .. } => fov_deg,
-            WindowKind::Resize => 360.0,
-        }
+        fov_of(self.kind)
     }
 
     /// Where the windows of a `pano_width` x `pano_height` panorama sit (a full 2:1 panorama).
@@ -198,9 +252,9 @@ impl WindowConfig {
         self.plan_covering(pano_width, pano_height, None)
     }
 
-    /// Where the windows of a panorama with this declared coverage sit (None: a full 2:1 one).
-    /// Windows keep the stride 360° / N and start at yaw 0; in a panorama that does not go all
-    /// the way round, only those that fit inside it are planned.
+    /// Where the windows of a panorama with this declared coverage sit (None: a full 2:1 one),
+    /// bank by bank. Windows keep the stride 360° / N and start at yaw 0; in a panorama that does
+    /// not go all the way round, only those that fit inside it are planned.
     pub fn plan_covering(
         &self,
         pano_width: u32,
@@ -209,32 +263,47 @@ impl WindowConfig {
     ) -> anyhow::Result<Vec<Window>> {
         self.validate()?;
         let coverage = coverage_of(pano_width, pano_height, coverage)?;
+        let mut windows = Vec::with_capacity(self.count as usize * self.bank_count());
+        for (bank, kind) in self.banks().enumerate() {
+            windows.extend(self.plan_bank(bank as u32, kind, pano_width, pano_height, &coverage)?);
+        }
+        Ok(windows)
+    }
+
+    /// The ring of one bank.
+    fn plan_bank(
+        &self,
+        bank: u32,
+        kind: WindowKind,
+        pano_width: u32,
+        pano_height: u32,
+        coverage: &Coverage,
+    ) -> anyhow::Result<Vec<Window>> {
         let span = coverage.horizontal_deg;
         let cyclic = self.cyclic && coverage.wraps();
-        let fov = self.fov_deg();
+        let fov = fov_of(kind);
         let stride = 360.0 / self.count as f64;
         let mut windows = Vec::with_capacity(self.count as usize);
-        for index in 0..self.count {
-            let left = index as f64 * stride;
+        for i in 0..self.count {
+            let left = i as f64 * stride;
             if !cyclic && left + fov > span + 1e-9 {
                 continue;
             }
             let yaw_deg = (left + fov / 2.0).rem_euclid(360.0);
-            let bbox = match self.kind {
-                WindowKind::Strip => square_box(left, span, pano_width, 0, pano_height),
+            let (bbox, pitch_deg) = match kind {
+                WindowKind::Strip => (square_box(left, span, pano_width, 0, pano_height), 0.0),
                 WindowKind::Band => {
                     let side = band_side(pano_width, span);
-                    square_box(left, span, pano_width, (pano_height.saturating_sub(side)) / 2, side.min(pano_height))
+                    let y = (pano_height.saturating_sub(side)) / 2;
+                    (square_box(left, span, pano_width, y, side.min(pano_height)), 0.0)
                 }
-                WindowKind::Resize => PixelBox { x: 0, y: 0, width: pano_width, height: pano_height },
-                WindowKind::Gnomonic { fov_deg, pitch_deg } => gnomonic_box(
-                    &View { pitch_deg, ..View::level(yaw_deg, fov_deg, self.width, self.height) },
-                    &coverage,
-                    pano_width,
-                    pano_height,
-                ),
+                WindowKind::Resize => (PixelBox { x: 0, y: 0, width: pano_width, height: pano_height }, 0.0),
+                WindowKind::Gnomonic { fov_deg, pitch_deg } => {
+                    let view = View { pitch_deg, ..View::level(yaw_deg, fov_deg, self.width, self.height) };
+                    (gnomonic_box(&view, coverage, pano_width, pano_height), pitch_deg)
+                }
             };
-            windows.push(Window { index, yaw_deg, fov_deg: fov, bbox });
+            windows.push(Window { index: bank * self.count + i, yaw_deg, fov_deg: fov, pitch_deg, bbox });
         }
         if windows.is_empty() {
             bail!("a panorama covering {span}° is narrower than one {fov}° window");
@@ -257,8 +326,42 @@ impl WindowConfig {
     ) -> anyhow::Result<(Vec<Window>, Vec<RgbImage>)> {
         let windows = self.plan_covering(panorama.width(), panorama.height(), coverage)?;
         let coverage = coverage_of(panorama.width(), panorama.height(), coverage)?;
+        let mut images = Vec::with_capacity(windows.len());
+        for (bank, kind) in self.banks().enumerate() {
+            let ring: Vec<Window> = windows.iter().filter(|w| self.bank_of(w) == bank).copied().collect();
+            images.extend(self.render_bank(kind, &ring, panorama, &coverage)?);
+        }
+        Ok((windows, images))
+    }
+
+    /// Cuts out the one planned window with this index (see [`Window::index`]); None when the plan
+    /// has no such window for this panorama.
+    pub fn render_window(
+        &self,
+        panorama: &RgbImage,
+        coverage: Option<Coverage>,
+        index: u32,
+    ) -> anyhow::Result<Option<(Window, RgbImage)>> {
+        let windows = self.plan_covering(panorama.width(), panorama.height(), coverage)?;
+        let Some(window) = windows.into_iter().find(|w| w.index == index) else {
+            return Ok(None);
+        };
+        let coverage = coverage_of(panorama.width(), panorama.height(), coverage)?;
+        let kind = self.banks().nth(self.bank_of(&window)).expect("a planned window's bank");
+        let image = self.render_bank(kind, &[window], panorama, &coverage)?.pop().expect("one image a window");
+        Ok(Some((window, image)))
+    }
+
+    /// The images of one bank's planned windows.
+    fn render_bank(
+        &self,
+        kind: WindowKind,
+        windows: &[Window],
+        panorama: &RgbImage,
+        coverage: &Coverage,
+    ) -> anyhow::Result<Vec<RgbImage>> {
         let span = coverage.horizontal_deg;
-        let images = match self.kind {
+        Ok(match kind {
             WindowKind::Strip => {
                 let side = self.height;
                 // The strip keeps 8 windows' width per 360°.
@@ -268,7 +371,7 @@ impl WindowConfig {
                 windows
                     .iter()
                     .map(|w| {
-                        let mut x = left_column(w, strip_width, self.fov_deg(), span);
+                        let mut x = left_column(w, strip_width, fov_of(kind), span);
                         if !coverage.wraps() {
                             x = x.min(strip_width.saturating_sub(side));
                         }
@@ -284,14 +387,22 @@ impl WindowConfig {
                 .iter()
                 .map(|w| {
                     let view = View { pitch_deg, ..View::level(w.yaw_deg, fov_deg, self.width, self.height) };
-                    view.render_covering(panorama, &coverage)
+                    view.render_covering(panorama, coverage)
                 })
                 .collect(),
             WindowKind::Resize => {
                 vec![imageops::resize(panorama, self.width, self.height, ResizeFilter::Bilinear, None)?]
             }
-        };
-        Ok((windows, images))
+        })
+    }
+}
+
+/// The horizontal field of view of a window of this kind.
+fn fov_of(kind: WindowKind) -> f64 {
+    match kind {
+        WindowKind::Strip | WindowKind::Band => 45.0,
+        WindowKind::Gnomonic { fov_deg, .. } => fov_deg,
+        WindowKind::Resize => 360.0,
     }
 }
 
@@ -359,7 +470,7 @@ mod tests {
     }
 
     fn config(kind: WindowKind, count: u32) -> WindowConfig {
-        WindowConfig { kind, count, cyclic: true, width: 32, height: 32 }
+        WindowConfig::ring(kind, count, 32, 32)
     }
 
     #[test]
@@ -409,7 +520,7 @@ mod tests {
 
     #[test]
     fn gnomonic_windows_centre_on_their_yaw_and_bound_their_view() {
-        let cfg = WindowConfig { kind: WindowKind::gnomonic(60.0), count: 12, cyclic: true, width: 64, height: 64 };
+        let cfg = WindowConfig::ring(WindowKind::gnomonic(60.0), 12, 64, 64);
         let windows = cfg.plan(3600, 1800).unwrap();
         assert_eq!(windows[0].yaw_deg, 30.0);
         assert_eq!(windows[11].yaw_deg, 0.0);
@@ -423,8 +534,8 @@ mod tests {
 
     #[test]
     fn pitched_gnomonic_windows_look_up_and_name_their_pitch() {
-        let level = WindowConfig { kind: WindowKind::gnomonic(60.0), count: 8, cyclic: true, width: 64, height: 64 };
-        let up = WindowConfig { kind: WindowKind::Gnomonic { fov_deg: 60.0, pitch_deg: 20.0 }, ..level };
+        let level = WindowConfig::ring(WindowKind::gnomonic(60.0), 8, 64, 64);
+        let up = WindowConfig { kind: WindowKind::Gnomonic { fov_deg: 60.0, pitch_deg: 20.0 }, ..level.clone() };
         let (l, u) = (level.plan(3600, 1800).unwrap()[2].bbox, up.plan(3600, 1800).unwrap()[2].bbox);
         // 10 px a degree: the level view spans latitudes ±30° or more, the tilted one reaches 50° up.
         assert!(u.y + 150 < l.y, "the tilted window reaches higher: {u:?} against {l:?}");
@@ -445,6 +556,46 @@ mod tests {
     }
 
     #[test]
+    fn banks_plan_one_ring_each_with_indexes_that_name_the_bank() {
+        let tilted = WindowKind::Gnomonic { fov_deg: 60.0, pitch_deg: 20.0 };
+        let one = WindowConfig::ring(WindowKind::gnomonic(60.0), 8, 32, 32);
+        let banks = WindowConfig { extra_banks: vec![tilted, WindowKind::gnomonic(90.0)], ..one.clone() };
+        let pano = coordinate_pano(720, 360);
+        let (windows, images) = banks.render(&pano).unwrap();
+        assert_eq!((windows.len(), images.len()), (24, 24));
+        assert_eq!(windows.iter().map(|w| w.index).collect::<Vec<_>>(), (0..24).collect::<Vec<_>>());
+        let bank_of: Vec<usize> = windows.iter().map(|w| banks.bank_of(w)).collect();
+        assert_eq!(bank_of, [[0; 8], [1; 8], [2; 8]].concat());
+        // Each bank is the ring a one-bank plan of its kind would cut, pixel for pixel.
+        for (bank, kind) in banks.banks().enumerate() {
+            let (alone, alone_images) = WindowConfig { kind, ..one.clone() }.render(&pano).unwrap();
+            for (i, (w, image)) in alone.iter().zip(&alone_images).enumerate() {
+                let row = bank * 8 + i;
+                assert_eq!((windows[row].yaw_deg, windows[row].bbox), (w.yaw_deg, w.bbox), "bank {bank} window {i}");
+                assert_eq!(&images[row], image, "bank {bank} window {i}");
+            }
+        }
+        assert_eq!((windows[8].pitch_deg, windows[8].fov_deg), (20.0, 60.0));
+        let (window, image) = banks.render_window(&pano, None, 17).unwrap().unwrap();
+        assert_eq!((window, &image), (windows[17], &images[17]), "one window alone renders as in the plan");
+        assert!(banks.render_window(&pano, None, 24).unwrap().is_none());
+        assert_eq!((windows[16].yaw_deg, windows[16].fov_deg, windows[16].pitch_deg), (45.0, 90.0, 0.0));
+        // A partial panorama plans each bank's windows that fit, and keeps their bank in the index.
+        let half = Some(Coverage::new(180.0, 90.0).unwrap());
+        let partial = banks.plan_covering(1800, 900, half).unwrap();
+        let indexes: Vec<u32> = partial.iter().map(|w| w.index).collect();
+        assert_eq!(indexes, vec![0, 1, 2, 8, 9, 10, 16, 17, 18], "45° stride: 60° and 90° views from 0°, 45°, 90°");
+        // One bank keeps its old JSON; banks round-trip.
+        assert!(!serde_json::to_string(&one).unwrap().contains("extra_banks"));
+        let json = serde_json::to_string(&banks).unwrap();
+        assert_eq!(serde_json::from_str::<WindowConfig>(&json).unwrap(), banks);
+        // A bank twice, or a resize among banks, is refused.
+        assert!(WindowConfig { extra_banks: vec![WindowKind::gnomonic(60.0)], ..one.clone() }.validate().is_err());
+        let resize = WindowConfig { extra_banks: vec![WindowKind::Band], ..config(WindowKind::Resize, 1) };
+        assert!(resize.validate().is_err());
+    }
+
+    #[test]
     fn resize_is_one_window_of_the_whole_panorama() {
         let pano = coordinate_pano(512, 256);
         let cfg = config(WindowKind::Resize, 1);
@@ -460,7 +611,7 @@ mod tests {
     fn partial_panoramas_plan_windows_inside_their_coverage() {
         // 180° x 90° at 10 px per degree: column x is yaw x / 10, row y is latitude 45 - y / 10.
         let half = Some(Coverage::new(180.0, 90.0).unwrap());
-        let cfg = WindowConfig { kind: WindowKind::gnomonic(60.0), count: 16, cyclic: true, width: 64, height: 64 };
+        let cfg = WindowConfig::ring(WindowKind::gnomonic(60.0), 16, 64, 64);
         let windows = cfg.plan_covering(1800, 900, half).unwrap();
         // Stride 22.5°; a 60° window fits from yaw 0 up to a left edge of 120°: windows 0..=5.
         assert_eq!(windows.iter().map(|w| w.index).collect::<Vec<_>>(), vec![0, 1, 2, 3, 4, 5]);
@@ -477,7 +628,7 @@ mod tests {
         assert!(near(windows[0].bbox, 0), "{:?}", windows[0].bbox);
         assert!(near(windows[5].bbox, 1125), "{:?}", windows[5].bbox);
 
-        let band = WindowConfig { kind: WindowKind::Band, ..cfg };
+        let band = WindowConfig { kind: WindowKind::Band, ..cfg.clone() };
         let windows = band.plan_covering(1800, 900, half).unwrap();
         // 45° windows, 450 px square, centred on the horizon (row 450); left edges up to 135°.
         assert_eq!(windows.len(), 7);
@@ -530,7 +681,7 @@ mod tests {
         let err = cfg.plan(1000, 600).unwrap_err().to_string();
         assert!(err.contains("2:1") && err.contains("h_coverage_deg"), "{err}");
         assert_eq!(cfg.plan_covering(1000, 600, Some(Coverage::new(200.0, 120.0).unwrap())).unwrap().len(), 4);
-        assert!(WindowConfig { count: 0, ..cfg }.plan(200, 100).is_err());
+        assert!(WindowConfig { count: 0, ..cfg.clone() }.plan(200, 100).is_err());
         assert!(WindowConfig { kind: WindowKind::gnomonic(180.0), ..cfg }.plan(200, 100).is_err());
     }
 }

@@ -2,7 +2,10 @@
 #![allow(dead_code)]
 
 pub mod openapi;
+pub mod pg_cluster;
+pub mod postgres;
 pub mod server;
+pub mod synthetic;
 
 use std::path::{Path, PathBuf};
 
@@ -44,16 +47,10 @@ pub fn default_encoder_config() -> panoloc::encoder::EncoderConfig {
 
 /// The product's default gallery configuration for `encoder`.
 pub fn default_gallery_config(encoder: &panoloc::encoder::EncoderConfig) -> panoloc::gallery::GalleryConfig {
-    use panoloc::windows::{WindowConfig, WindowKind};
+    use panoloc::windows::WindowConfig;
     panoloc::gallery::GalleryConfig {
         encoder: encoder.id(),
-        windows: WindowConfig {
-            kind: WindowKind::gnomonic(60.0),
-            count: 16,
-            cyclic: true,
-            width: encoder.preprocess.width,
-            height: encoder.preprocess.height,
-        },
+        windows: WindowConfig::product_default(encoder.preprocess.width, encoder.preprocess.height),
         dtype: panoloc::gallery::Dtype::F32,
     }
 }

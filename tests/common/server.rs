@@ -51,6 +51,14 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// Where a served gallery is.
+#[derive(Clone, Copy)]
+pub enum Gallery<'a> {
+    Dir(&'a Path),
+    /// A PostgreSQL + pgvector gallery's URL.
+    Database(&'a str),
+}
+
 pub struct Server {
     pub child: Child,
     pub base: String,
@@ -76,15 +84,43 @@ impl Server {
         env: &[(&str, &str)],
         stderr: Stdio,
     ) -> Self {
+        Self::start_at(Gallery::Dir(gallery), extra, token, env, stderr)
+    }
+
+    /// `panoloc serve` over a gallery directory or a PostgreSQL database (`--database-url`).
+    pub fn start_at(
+        gallery: Gallery<'_>,
+        extra: &[&str],
+        token: Option<&str>,
+        env: &[(&str, &str)],
+        stderr: Stdio,
+    ) -> Self {
+        let server = Self::launch(gallery, extra, token, env, stderr);
+        server.wait_ready(Duration::from_secs(120));
+        server
+    }
+
+    /// [`Server::start_at`] without waiting for `/readyz`: once it is listening.
+    pub fn launch(
+        gallery: Gallery<'_>,
+        extra: &[&str],
+        token: Option<&str>,
+        env: &[(&str, &str)],
+        stderr: Stdio,
+    ) -> Self {
         let mut command = panoloc();
+        command.arg("serve");
+        match gallery {
+            Gallery::Dir(dir) => command.arg("--gallery").arg(dir),
+            Gallery::Database(url) => command.args(["--database-url", url]),
+        };
         command
-            .arg("serve")
-            .arg("--gallery")
-            .arg(gallery)
             .args(["--addr", "127.0.0.1:0"])
             .args(extra)
             .env_remove("PANOLOC_ADMIN_TOKEN")
             .env_remove("PANOLOC_READ_ONLY")
+            // The caller's environment never picks the store: the flags above do.
+            .env_remove("PANOLOC_DATABASE_URL")
             .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(stderr);
@@ -102,18 +138,27 @@ impl Server {
             .timeout_global(Some(Duration::from_secs(120)))
             .build()
             .into();
-        let server = Self { child, base, agent };
+        Self { child, base, agent }
+    }
+
+    /// Polls `/readyz` until it answers 200, for at most `limit`.
+    pub fn wait_ready(&self, limit: Duration) {
         let start = Instant::now();
         loop {
-            if let Ok(r) = server.get("/readyz")
+            if let Ok(r) = self.get("/readyz")
                 && r.0 == 200
             {
                 break;
             }
-            assert!(start.elapsed() < Duration::from_secs(120), "server not ready after 120 s");
+            assert!(start.elapsed() < limit, "server not ready after {limit:?}");
             std::thread::sleep(Duration::from_millis(100));
         }
-        server
+    }
+
+    /// Sends the process a signal by name (`STOP`, `CONT`, ...).
+    pub fn signal(&self, name: &str) {
+        let status = Command::new("kill").arg(format!("-{name}")).arg(self.child.id().to_string()).status().unwrap();
+        assert!(status.success(), "kill -{name} {}", self.child.id());
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -231,4 +276,31 @@ pub fn rendered_view(panorama: &Path, yaw_deg: f64) -> Vec<u8> {
     let mut out = Vec::new();
     view.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Jpeg).unwrap();
     out
+}
+
+/// The `code` of an API error body (`{"error": {"code", "message"}}`); panics on any other body.
+pub fn error_code(body: &serde_json::Value) -> &str {
+    body["error"]["code"].as_str().unwrap_or_else(|| panic!("not an error body: {body}"))
+}
+
+/// Polls `check` every 100 ms until it holds, for at most `limit`; how long it took.
+pub fn eventually(limit: Duration, what: &str, mut check: impl FnMut() -> bool) -> Duration {
+    let start = Instant::now();
+    while !check() {
+        assert!(start.elapsed() < limit, "{what}: not within {limit:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    start.elapsed()
+}
+
+/// One `localize --json` answer's results as (panorama id, best window index, score), in rank order.
+pub fn ranked_results(answer: &serde_json::Value) -> Vec<(i64, u64, f64)> {
+    answer["results"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no results: {answer}"))
+        .iter()
+        .map(|r| {
+            (r["panorama_id"].as_i64().unwrap(), r["window"]["index"].as_u64().unwrap(), r["score"].as_f64().unwrap())
+        })
+        .collect()
 }

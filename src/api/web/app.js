@@ -213,7 +213,7 @@
       view.dataset.failed = "true";
       $(".window-caption", li).textContent += " (could not be loaded)";
     });
-    $(".window-caption", li).textContent = `Window ${w.index}` + (w.fov_deg != null ? ` (${fixed(w.fov_deg, 0)}° wide)` : "");
+    $(".window-caption", li).textContent = `Window ${w.index}` + (w.fov_deg != null ? ` (${fixed(w.fov_deg, 0)}° wide${w.pitch_deg ? `, tilted ${fixed(w.pitch_deg, 0)}°` : ""})` : "");
 
     $(".score", li).textContent = fixed(r.score, 3);
     const conf = $(".confidence", li);

@@ -7,6 +7,7 @@ use std::ops::Range;
 use candle_core::{Result, bail};
 
 use super::{Activation, ConvBnAct, Padding, PaddingMode};
+use crate::kernels::dispatched;
 
 /// The largest kernel side: tap lists live on the stack.
 const MAX_KERNEL: usize = 7;
@@ -63,32 +64,10 @@ impl Depthwise {
     /// Writes output rows `rows`, [rows.len(), W', C], to `out`; `src` must hold the input rows
     /// they read ([`Self::input_rows`]).
     pub fn run(&self, src: &Rows, pad: Padding, rows: Range<usize>, out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if is_x86_feature_detected!("avx512f") {
-                // SAFETY: the CPU supports AVX-512F.
-                return unsafe { self.run_avx512(src, pad, rows, out) };
-            }
-            if is_x86_feature_detected!("avx2") {
-                // SAFETY: the CPU supports AVX2.
-                return unsafe { self.run_avx2(src, pad, rows, out) };
-            }
-        }
-        self.run_portable(src, pad, rows, out)
+        depthwise_rows(self, src, pad, rows, out)
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    fn run_avx512(&self, src: &Rows, pad: Padding, rows: Range<usize>, out: &mut [f32]) {
-        self.run_portable(src, pad, rows, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn run_avx2(&self, src: &Rows, pad: Padding, rows: Range<usize>, out: &mut [f32]) {
-        self.run_portable(src, pad, rows, out)
-    }
-
+    /// The body [`depthwise_rows`] compiles once per instruction set.
     #[inline(always)]
     fn run_portable(&self, src: &Rows, pad: Padding, rows: Range<usize>, out: &mut [f32]) {
         let (k, s, c) = (self.kernel, self.stride, self.channels);
@@ -126,6 +105,13 @@ impl Depthwise {
                 }
             }
         }
+    }
+}
+
+dispatched! {
+    /// [`Depthwise::run`]: the loops vectorise across channels, 16 lanes wide when dispatched.
+    fn depthwise_rows(conv: &Depthwise, src: &Rows, pad: Padding, rows: Range<usize>, out: &mut [f32]) {
+        conv.run_portable(src, pad, rows, out)
     }
 }
 

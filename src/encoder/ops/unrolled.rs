@@ -5,9 +5,10 @@ use std::ops::Range;
 
 use candle_core::{Result, bail};
 
-use super::pointwise::{Matrix, MatrixMut, add_bias, matmul};
+use super::pointwise::add_bias;
 use super::scratch::{Scratch, grown};
 use super::{Activation, ConvBnAct, Padding, PaddingMode};
+use crate::kernels::gemm::{Matrix, MatrixMut, Parallelism, matmul};
 
 /// Output pixels per block: the unrolled patches (27 values each for an RGB 3x3 stem) stay in L2.
 const BLOCK_PIXELS: usize = 2048;
@@ -77,6 +78,8 @@ impl UnrolledConv {
                 lhs,
                 rhs,
                 (n, self.out_channels, depth),
+                false,
+                Parallelism::None,
             );
             add_bias(dst, &self.bias, None, self.activation);
         }

@@ -1,46 +1,13 @@
 //! Element-wise and row-wise f32 kernels for the transformer: LayerNorm, exact (erf) GELU and
-//! softmax, working in place on slices so a forward pass allocates nothing per op.
-//!
-//! The crate is built for baseline x86-64 (SSE2), which a portable binary has to assume. Each
-//! kernel is therefore compiled three times, for AVX-512, AVX2 + FMA and the baseline, and picks
-//! one at run time ([`dispatched!`]). The loops are written so LLVM vectorises them: no branches,
-//! and reductions over 16 independent lanes (a plain `sum()` over f32 stays scalar, since float
-//! addition is not associative).
+//! softmax, working in place on slices so a forward pass allocates nothing per op. Each is
+//! [`dispatched!`]: the loops are written so LLVM vectorises them, with no branches and reductions
+//! over 16 independent lanes (a plain `sum()` over f32 stays scalar, since float addition is not
+//! associative).
+
+use super::dispatched;
 
 /// Lanes of the reductions: one AVX-512 register of f32.
 const LANES: usize = 16;
-
-/// Defines `fn $name` whose body is compiled for AVX-512, for AVX2 + FMA and for baseline
-/// x86-64, and which runs the widest the CPU has.
-macro_rules! dispatched {
-    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$meta])*
-        $vis fn $name($($arg: $ty),*) {
-            #[inline(always)]
-            fn portable($($arg: $ty),*) $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn avx512($($arg: $ty),*) {
-                    portable($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                fn avx2($($arg: $ty),*) {
-                    portable($($arg),*)
-                }
-                if is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has AVX-512F.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU has AVX2 and FMA.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            portable($($arg),*)
-        }
-    };
-}
 
 /// Sum over `LANES` independent accumulators, then across them.
 #[inline(always)]
@@ -72,7 +39,7 @@ fn lane_max(values: &[f32]) -> f32 {
 
 dispatched! {
     /// `out = (x - mean(x)) / sqrt(var(x) + eps) * weight + bias`, for one row.
-    pub fn layer_norm(x: &[f32], out: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
+    pub(crate) fn layer_norm(x: &[f32], out: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
         let n = x.len() as f32;
         let mean = lane_sum(x, |v| v) / n;
         let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n;
@@ -85,7 +52,7 @@ dispatched! {
 
 dispatched! {
     /// `x = x * (1 + erf(x / sqrt 2)) / 2` in place: the exact GELU DINOv2 was trained with.
-    pub fn gelu_erf(values: &mut [f32]) {
+    pub(crate) fn gelu_erf(values: &mut [f32]) {
         for v in values.iter_mut() {
             *v = 0.5 * *v * (1.0 + erf(*v * std::f32::consts::FRAC_1_SQRT_2));
         }
@@ -94,7 +61,7 @@ dispatched! {
 
 dispatched! {
     /// `x = exp(x - max x) / sum exp(x - max x)` in place, for one row.
-    pub fn softmax(values: &mut [f32]) {
+    pub(crate) fn softmax(values: &mut [f32]) {
         let max = lane_max(values);
         for v in values.iter_mut() {
             *v = exp(*v - max);
@@ -109,7 +76,7 @@ dispatched! {
 /// erf as a rational function of degree 13/8 on [-4, 4] (beyond, erf is ±1 in f32), the form of
 /// Eigen's `generic_fast_erf_float`: branch-free, so it vectorises. Max error about 1e-7.
 #[inline(always)]
-pub fn erf(x: f32) -> f32 {
+pub(crate) fn erf(x: f32) -> f32 {
     let x = x.clamp(-4.0, 4.0);
     let x2 = x * x;
     let mut p = x2 * -2.726_142_3e-10 + 2.770_681_4e-8;
@@ -127,7 +94,7 @@ pub fn erf(x: f32) -> f32 {
 /// built in the exponent bits. Inputs below -87 give about 1e-38 instead of 0, which a softmax
 /// over at least one finite score cannot tell apart.
 #[inline(always)]
-pub fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
     let r = x - n * 0.693_359_4 + n * 2.121_944_4e-4;
@@ -145,6 +112,7 @@ pub fn exp(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::dispatch::{Isa, with_isa};
 
     fn grid(from: f32, to: f32, steps: usize) -> impl Iterator<Item = f32> {
         (0..=steps).map(move |i| from + (to - from) * i as f32 / steps as f32)
@@ -167,7 +135,13 @@ mod tests {
     }
 
     #[test]
-    fn kernels_match_their_definitions_for_rows_of_any_length() {
+    fn kernels_match_their_definitions_for_rows_of_any_length_on_every_instruction_set() {
+        for isa in Isa::available() {
+            with_isa(isa, || kernels_match_their_definitions(isa));
+        }
+    }
+
+    fn kernels_match_their_definitions(isa: Isa) {
         for len in [1, 7, 16, 31, 257, 384] {
             let x: Vec<f32> = (0..len).map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0).collect();
 
@@ -176,7 +150,7 @@ mod tests {
             let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let total: f64 = x.iter().map(|&v| f64::from(v - max).exp()).sum();
             for (&s, &v) in soft.iter().zip(&x) {
-                assert!((f64::from(s) - f64::from(v - max).exp() / total).abs() < 1e-6, "softmax, len {len}");
+                assert!((f64::from(s) - f64::from(v - max).exp() / total).abs() < 1e-6, "softmax, len {len}, {isa:?}");
             }
 
             let (weight, bias): (Vec<f32>, Vec<f32>) = (0..len).map(|i| (1.0 + i as f32 / 10.0, i as f32)).unzip();
@@ -189,7 +163,7 @@ mod tests {
                     (f64::from(x[i]) - mean) / (var + 1e-6).sqrt() * f64::from(weight[i]) + f64::from(bias[i]);
                 assert!(
                     (f64::from(normed[i]) - expected).abs() < 1e-4 * expected.abs().max(1.0),
-                    "layer norm, len {len}"
+                    "layer norm, len {len}, {isa:?}"
                 );
             }
 
@@ -198,7 +172,7 @@ mod tests {
             for (&g, &v) in gelu.iter().zip(&x) {
                 let v = f64::from(v);
                 let expected = 0.5 * v * (1.0 + candle_core::cpu::erf::erf_f64(v / std::f64::consts::SQRT_2));
-                assert!((f64::from(g) - expected).abs() < 1e-5 * expected.abs().max(1.0), "gelu, len {len}");
+                assert!((f64::from(g) - expected).abs() < 1e-5 * expected.abs().max(1.0), "gelu, len {len}, {isa:?}");
             }
         }
     }
