@@ -29,7 +29,8 @@ pub fn seeds(target: &str) -> Vec<Vec<u8>> {
                 encoded(&image, image::ImageFormat::Jpeg),
                 encoded(&image, image::ImageFormat::Png),
                 encoded(&image, image::ImageFormat::WebP),
-                jpeg_with_exif(&image),
+                // EXIF orientation 6: rotated 90°.
+                crate::photo_exif::jpeg_with_orientation(&encoded(&image, image::ImageFormat::Jpeg), 6).unwrap(),
             ]
         }
         "segment_reader" => {
@@ -141,26 +142,6 @@ fn encoded(image: &image::RgbImage, format: image::ImageFormat) -> Vec<u8> {
 
 fn gradient(width: u32, height: u32) -> image::RgbImage {
     image::RgbImage::from_fn(width, height, |x, y| image::Rgb([(x * 7) as u8, (y * 11) as u8, ((x + y) * 3) as u8]))
-}
-
-/// A JPEG with an EXIF APP1 segment that declares an orientation (6: rotated 90°).
-fn jpeg_with_exif(image: &image::RgbImage) -> Vec<u8> {
-    let jpeg = encoded(image, image::ImageFormat::Jpeg);
-    let mut tiff = b"II*\0\x08\0\0\0".to_vec();
-    tiff.extend_from_slice(&1u16.to_le_bytes());
-    tiff.extend_from_slice(&0x0112u16.to_le_bytes());
-    tiff.extend_from_slice(&3u16.to_le_bytes());
-    tiff.extend_from_slice(&1u32.to_le_bytes());
-    tiff.extend_from_slice(&6u32.to_le_bytes());
-    tiff.extend_from_slice(&0u32.to_le_bytes());
-    let mut app1 = b"Exif\0\0".to_vec();
-    app1.extend_from_slice(&tiff);
-    let mut out = jpeg[..2].to_vec();
-    out.extend_from_slice(&[0xFF, 0xE1]);
-    out.extend_from_slice(&((app1.len() + 2) as u16).to_be_bytes());
-    out.extend_from_slice(&app1);
-    out.extend_from_slice(&jpeg[2..]);
-    out
 }
 
 /// A panorama upload: three fields and a small JPEG.

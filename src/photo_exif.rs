@@ -72,9 +72,45 @@ impl PhotoExif {
     }
 }
 
+/// `jpeg` with an EXIF APP1 segment holding `orientation`, written as given (valid or not), right
+/// after its SOI marker: the rotated photo a phone sends, made for the tests and the fuzzer's
+/// seeds. kamadak-exif's writer lays out the TIFF structure.
+pub fn jpeg_with_orientation(jpeg: &[u8], orientation: u16) -> anyhow::Result<Vec<u8>> {
+    anyhow::ensure!(jpeg.starts_with(&[0xFF, 0xD8]), "not a JPEG: no SOI marker");
+    let field = exif::Field {
+        tag: exif::Tag::Orientation,
+        ifd_num: exif::In::PRIMARY,
+        value: exif::Value::Short(vec![orientation]),
+    };
+    let mut writer = exif::experimental::Writer::new();
+    writer.push_field(&field);
+    let mut tiff = std::io::Cursor::new(Vec::new());
+    writer.write(&mut tiff, false)?;
+    let segment = [b"Exif\0\0".as_slice(), tiff.get_ref()].concat();
+    // The length field counts itself and cannot pass 65535.
+    let length = u16::try_from(segment.len() + 2)?;
+    Ok([&jpeg[..2], &[0xFF, 0xE1], &length.to_be_bytes(), &segment, &jpeg[2..]].concat())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_orientation_spliced_into_a_jpeg_reads_back_and_the_image_still_decodes() {
+        let mut jpeg = Vec::new();
+        image::RgbImage::from_pixel(8, 4, image::Rgb([90, 120, 30]))
+            .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)
+            .unwrap();
+        for value in [1, 6, 8] {
+            let rotated = jpeg_with_orientation(&jpeg, value).unwrap();
+            assert_eq!(PhotoExif::read(&rotated).orientation, Some(value));
+            assert_eq!(image::load_from_memory(&rotated).unwrap().width(), 8);
+        }
+        // Out of range: written as asked, then ignored by the reader.
+        assert_eq!(PhotoExif::read(&jpeg_with_orientation(&jpeg, 9).unwrap()).orientation, None);
+        assert!(jpeg_with_orientation(b"PNG", 1).is_err());
+    }
 
     #[test]
     fn the_fov_follows_the_35mm_focal_length_and_the_upright_aspect() {

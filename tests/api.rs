@@ -6,7 +6,8 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::server::{
-    ADMIN_TOKEN, Part, Server, base_gallery_copy, error_code, multipart, multipart_parts, rendered_view,
+    ADMIN_TOKEN, BaseGallery, Part, Server, StoreKind, base_gallery_copy, error_code, multipart, multipart_parts,
+    rendered_view,
 };
 use serde_json::Value;
 
@@ -25,10 +26,34 @@ fn ids_by_file(server: &Server) -> Vec<i64> {
     ids
 }
 
-#[test]
-fn localize_returns_the_panorama_a_view_was_rendered_from() {
-    let (_dir, gallery) = base_gallery_copy();
-    let server = Server::start(&gallery, &[], None);
+/// Runs each named test over both stores with the same assertions, as `NAME::embedded` and
+/// `NAME::postgres` (the latter skipped without a test server, and failing instead under
+/// PANOLOC_REQUIRE_POSTGRES=1, as in CI).
+macro_rules! over_both_stores {
+    ($($name:ident),* $(,)?) => {$(
+        mod $name {
+            #[test]
+            fn embedded() {
+                super::$name(super::StoreKind::Embedded)
+            }
+            #[test]
+            fn postgres() {
+                super::$name(super::StoreKind::Postgres)
+            }
+        }
+    )*};
+}
+
+over_both_stores!(
+    localize_returns_the_panorama_a_view_was_rendered_from,
+    admin_ingest_needs_the_token_then_indexes_and_deletes,
+    a_partial_panorama_upload_declares_its_coverage,
+    a_kill_during_ingest_loses_no_acknowledged_upload,
+);
+
+fn localize_returns_the_panorama_a_view_was_rendered_from(store: StoreKind) {
+    let Some(base) = BaseGallery::copy(store, "localize_returns_the_panorama_a_view_was_rendered_from") else { return };
+    let server = base.serve(&[], None);
     let ids = ids_by_file(&server);
     assert_eq!(ids.len(), 4);
     let panoramas = common::geovisio_panoramas();
@@ -109,10 +134,9 @@ fn localize_returns_the_panorama_a_view_was_rendered_from() {
     assert_eq!(server.terminate().code(), Some(0), "SIGTERM ends the server cleanly");
 }
 
-#[test]
-fn admin_ingest_needs_the_token_then_indexes_and_deletes() {
-    let (_dir, gallery) = base_gallery_copy();
-    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+fn admin_ingest_needs_the_token_then_indexes_and_deletes(store: StoreKind) {
+    let Some(base) = BaseGallery::copy(store, "admin_ingest_needs_the_token_then_indexes_and_deletes") else { return };
+    let server = base.serve(&[], Some(ADMIN_TOKEN));
     let spec = common::openapi::Spec::load();
     let pano5 = std::fs::read(&common::geovisio_panoramas()[4]).unwrap();
     let fields = [("lat", "48.8583"), ("lon", "2.2945"), ("heading_deg", "90"), ("external_id", "geovisio-5")];
@@ -213,10 +237,9 @@ fn an_upload_that_is_no_full_panorama_or_has_a_bad_date_is_told_what_to_do() {
     assert!(answer["error"]["message"].as_str().unwrap().contains("RFC 3339"), "{answer}");
 }
 
-#[test]
-fn a_partial_panorama_upload_declares_its_coverage() {
-    let (_dir, gallery) = base_gallery_copy();
-    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+fn a_partial_panorama_upload_declares_its_coverage(store: StoreKind) {
+    let Some(base) = BaseGallery::copy(store, "a_partial_panorama_upload_declares_its_coverage") else { return };
+    let server = base.serve(&[], Some(ADMIN_TOKEN));
     let spec = common::openapi::Spec::load();
     // The left half of geovisio panorama 5, latitudes ±30°: 180° x 60°, 2880x960 (3:1).
     let path = &common::geovisio_panoramas()[4];
@@ -324,10 +347,9 @@ fn read_only_comes_from_1_yes_or_the_bare_flag_and_a_bad_value_is_refused() {
     assert!(stderr.contains("'maybe'") && stderr.contains("1/0, true/false, yes/no"), "{stderr}");
 }
 
-#[test]
-fn a_kill_during_ingest_loses_no_acknowledged_upload() {
-    let (_dir, gallery) = base_gallery_copy();
-    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+fn a_kill_during_ingest_loses_no_acknowledged_upload(store: StoreKind) {
+    let Some(base) = BaseGallery::copy(store, "a_kill_during_ingest_loses_no_acknowledged_upload") else { return };
+    let server = base.serve(&[], Some(ADMIN_TOKEN));
     let panoramas = common::geovisio_panoramas();
     // Panorama 5 plus two re-encodings of panorama 1 (distinct bytes, so distinct uploads).
     let mut uploads = vec![std::fs::read(&panoramas[4]).unwrap()];
@@ -346,7 +368,7 @@ fn a_kill_during_ingest_loses_no_acknowledged_upload() {
     // Killed right after the last acknowledgement: at least the last upload is still being indexed.
     server.kill();
 
-    let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+    let server = base.serve(&[], Some(ADMIN_TOKEN));
     let start = Instant::now();
     for id in &acknowledged {
         loop {
@@ -360,13 +382,8 @@ fn a_kill_during_ingest_loses_no_acknowledged_upload() {
         }
     }
     drop(server);
-    let out = common::server::panoloc().arg("gallery").arg("verify").arg("--gallery").arg(&gallery).output().unwrap();
-    assert!(
-        out.status.success(),
-        "verify: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let problems = base.verify();
+    assert!(problems.is_empty(), "verify: {problems:?}");
 }
 
 #[test]

@@ -11,6 +11,7 @@ use std::io::Cursor;
 
 use common::server::{ADMIN_TOKEN, Part, Server, base_gallery_copy, multipart, multipart_parts, rendered_view};
 use image::{DynamicImage, ImageFormat};
+use panoloc::photo_exif::jpeg_with_orientation;
 use serde_json::Value;
 
 fn encode(image: DynamicImage, format: ImageFormat) -> Vec<u8> {
@@ -33,27 +34,6 @@ fn json(body: &[u8]) -> Value {
 fn assert_clean_4xx(what: &str, status: u16, body: &Value) {
     assert!((400..500).contains(&status), "{what}: {status} {body}");
     assert!(body["error"]["code"].is_string() && body["error"]["message"].is_string(), "{what}: {body}");
-}
-
-/// A JPEG with an EXIF APP1 segment holding one orientation entry of `value`.
-fn jpeg_with_orientation(jpeg: &[u8], value: u16) -> Vec<u8> {
-    let mut tiff = Vec::new();
-    tiff.extend_from_slice(b"MM\0\x2a\0\0\0\x08"); // big-endian TIFF, IFD at 8
-    tiff.extend_from_slice(&1u16.to_be_bytes()); // one entry
-    tiff.extend_from_slice(&0x0112u16.to_be_bytes()); // Orientation
-    tiff.extend_from_slice(&3u16.to_be_bytes()); // SHORT
-    tiff.extend_from_slice(&1u32.to_be_bytes());
-    tiff.extend_from_slice(&value.to_be_bytes());
-    tiff.extend_from_slice(&[0, 0]);
-    tiff.extend_from_slice(&0u32.to_be_bytes()); // no next IFD
-    let mut app1 = b"Exif\0\0".to_vec();
-    app1.extend_from_slice(&tiff);
-    let mut out = jpeg[..2].to_vec();
-    out.extend_from_slice(&[0xFF, 0xE1]);
-    out.extend_from_slice(&((app1.len() + 2) as u16).to_be_bytes());
-    out.extend_from_slice(&app1);
-    out.extend_from_slice(&jpeg[2..]);
-    out
 }
 
 #[test]
@@ -133,7 +113,7 @@ fn other_formats_pixel_formats_and_shapes_get_clean_answers() {
 
     // EXIF orientations that do not exist (0, 9, 65535) are ignored, not trusted.
     for value in [0, 9, 65535] {
-        let (status, body) = localize_raw(&server, "image/jpeg", &jpeg_with_orientation(&good, value));
+        let (status, body) = localize_raw(&server, "image/jpeg", &jpeg_with_orientation(&good, value).unwrap());
         assert_eq!(status, 200, "orientation {value}: {body}");
         assert_eq!(body["photo"]["width"], 640, "orientation {value}: {body}");
     }

@@ -310,6 +310,21 @@ fn serve_without_a_gallery_says_how_to_get_one_before_listening() {
 }
 
 #[test]
+fn serve_refuses_a_job_lease_out_of_range_before_listening() {
+    let dir = tempfile::tempdir().unwrap();
+    for lease in ["0.05", "NaN", "1e9"] {
+        let out = panoloc()
+            .args(["serve", "--addr", "127.0.0.1:0", "--job-lease-s", lease, "--gallery"])
+            .arg(dir.path())
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "--job-lease-s {lease} was accepted");
+        assert!(stderr.contains("--job-lease-s") && stderr.contains("from 0.1 to 86400 seconds"), "{stderr}");
+    }
+}
+
+#[test]
 fn health_reports_an_unreachable_server() {
     // Nothing listens on port 9 of loopback (discard, never served here).
     let out = panoloc().args(["health", "--timeout-s", "2"]).env("PANOLOC_ADDR", "0.0.0.0:9").output().unwrap();

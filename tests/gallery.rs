@@ -12,10 +12,14 @@ use panoloc::gallery::{Access, Gallery, Snapshot, StoreView};
 use panoloc::indexer::{self, IndexOptions};
 use panoloc::localize;
 use panoloc::search::{self, SearchParams};
+use panoloc::weights;
 use panoloc::windows::View;
 
 fn encoder() -> Arc<Encoder> {
-    Arc::new(Encoder::load(default_encoder_config(), &cpu()).unwrap())
+    Arc::new(
+        Encoder::load(default_encoder_config(), weights::var_builder(default_encoder_config().model, &cpu()).unwrap())
+            .unwrap(),
+    )
 }
 
 async fn build(dir: &Path, encoder: &Arc<Encoder>, seal_threshold: usize) -> Gallery {

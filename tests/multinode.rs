@@ -16,9 +16,12 @@ use common::pg_cluster::{Instance, Workspace};
 use common::server::{ADMIN_TOKEN, Gallery, Server, error_code, eventually, multipart, panoloc, rendered_view};
 use serde_json::Value;
 
-/// Short enough that a dead node's job passes on within a second or two; renewed every third of
-/// it, so a job of this machine's half a second is renewed about once.
+/// Short enough that a dead node's job passes on within a second or two, long enough that A's job
+/// is still leased when the test reads the queue after A's kill.
 const LEASE_S: &str = "1";
+/// B's lease, renewed every 67 ms: shorter than any job's encoding (8 windows), whatever the
+/// machine, so each job B indexes is renewed at least once (CI's jobs took under a third of 1 s).
+const SHORT_LEASE_S: &str = "0.2";
 /// The nodes' log filter: the ingest worker's lease renewals (debug) are counted.
 const LOG: (&str, &str) = ("PANOLOC_LOG", "info,panoloc::api::ingest=debug");
 /// Eight 60° views a panorama, 45° apart (no gaps between them), one bank: a fraction of the
@@ -87,8 +90,8 @@ impl Drop for Logs {
     }
 }
 
-fn node(url: &str, extra: &[&str], logs: &mut Logs, name: &str) -> Server {
-    let mut flags = vec!["--rerank", "0", "--job-lease-s", LEASE_S];
+fn node(url: &str, lease_s: &str, extra: &[&str], logs: &mut Logs, name: &str) -> Server {
+    let mut flags = vec!["--rerank", "0", "--job-lease-s", lease_s];
     flags.extend_from_slice(extra);
     // Phase marks (`src/phase.rs`) tell the test when a job's encoding begins.
     let env = [LOG, ("PANOLOC_TRACE_PHASES", "1")];
@@ -144,9 +147,9 @@ fn nodes_share_a_primary_and_a_replica_survive_a_kill_and_an_outage() {
         test_start.elapsed()
     );
 
-    let a = node(&url, &[], &mut logs, "a");
-    let b = node(&url, &[], &mut logs, "b");
-    let c = node(&replica_url, &["--read-only"], &mut logs, "c");
+    let a = node(&url, LEASE_S, &[], &mut logs, "a");
+    let b = node(&url, SHORT_LEASE_S, &[], &mut logs, "b");
+    let c = node(&replica_url, LEASE_S, &["--read-only"], &mut logs, "c");
     eprintln!("three nodes ready: {:?}", test_start.elapsed());
 
     // A panorama ingested through A is found by B, then by C once the replica has replayed it.
@@ -230,7 +233,7 @@ fn nodes_share_a_primary_and_a_replica_survive_a_kill_and_an_outage() {
     });
     let renewals = logs.count("b", "lease renewed");
     eprintln!("B renewed its jobs' leases {renewals} times");
-    assert!(renewals > 0, "B renews the lease of the jobs it indexes (every third of {LEASE_S} s)");
+    assert!(renewals >= left.len(), "B renews the lease of each job it indexes (every third of {SHORT_LEASE_S} s)");
 
     // The primary stopped: B answers 503 on /readyz and localize; a node started meanwhile (A
     // again) too; the replica node reads on. Started again: both recover without a restart.

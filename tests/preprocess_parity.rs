@@ -6,7 +6,7 @@ mod common;
 use candle_core::{D, IndexOp, Tensor};
 use common::{cosine, cpu, fixture, geovisio};
 use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, preprocess};
-use panoloc::weights::ModelKind;
+use panoloc::weights::{self, ModelKind};
 
 /// The two images the reference tensors were made from, in order.
 const REFERENCE_IMAGES: [&str; 2] = ["e1.jpg", "1.jpg"];
@@ -37,7 +37,7 @@ fn own_preprocessing_is_close_to_pillow_bilinear() {
 #[test]
 fn mobilenet_gap_descriptor_matches_reference_features() {
     let config = EncoderConfig::default_for(ModelKind::MobileNetV2);
-    let encoder = Encoder::load(config, &cpu()).unwrap();
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &cpu()).unwrap()).unwrap();
     let ours = rows(&encoder.encode_tensor(&own_inputs(&config)).unwrap());
     let reference = rows(&fixture("mobilenetv2_features.npy").flatten_from(2).unwrap().mean(D::Minus1).unwrap());
     for (i, (a, b)) in ours.iter().zip(&reference).enumerate() {
@@ -51,7 +51,7 @@ fn dinov2_cls_descriptor_matches_reference_tokens() {
     let mut config = EncoderConfig::default_for(ModelKind::Dinov2S14);
     config.block = None;
     config.aggregator = Aggregator::Cls;
-    let encoder = Encoder::load(config, &cpu()).unwrap();
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &cpu()).unwrap()).unwrap();
     let ours = rows(&encoder.encode_tensor(&own_inputs(&config)).unwrap());
     let reference = rows(&fixture("dinov2_last_hidden_state.npy").i((.., 0, ..)).unwrap());
     for (i, (a, b)) in ours.iter().zip(&reference).enumerate() {

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use common::{cosine, cpu, geovisio};
 use panoloc::encoder::{Encoder, EncoderConfig, preprocess};
-use panoloc::weights::ModelKind;
+use panoloc::weights::{self, ModelKind};
 use panoloc::windows::{WindowConfig, WindowKind, crop_wrapped};
 
 #[test]
@@ -16,7 +16,11 @@ fn shared_map_windows_agree_with_per_window_encoding() {
     let (windows, crops) = plan.render(&pano).unwrap();
     let band_box = windows[0].bbox;
     let band = crop_wrapped(&pano, 0, band_box.y, pano.width(), band_box.height);
-    let encoder = Encoder::load(EncoderConfig::default_for(ModelKind::MobileNetV2), &cpu()).unwrap();
+    let encoder = Encoder::load(
+        EncoderConfig::default_for(ModelKind::MobileNetV2),
+        weights::var_builder(ModelKind::MobileNetV2, &cpu()).unwrap(),
+    )
+    .unwrap();
 
     let start = Instant::now();
     let per_window = encoder.encode_images(&crops).unwrap();
@@ -41,7 +45,11 @@ fn shared_map_windows_agree_with_per_window_encoding() {
 
 #[test]
 fn transformers_refuse_shared_map_encoding() {
-    let encoder = Encoder::load(EncoderConfig::default_for(ModelKind::Dinov2S14), &cpu()).unwrap();
+    let encoder = Encoder::load(
+        EncoderConfig::default_for(ModelKind::Dinov2S14),
+        weights::var_builder(ModelKind::Dinov2S14, &cpu()).unwrap(),
+    )
+    .unwrap();
     let band = image::RgbImage::new(1024, 128);
     let err = encoder.encode_band_windows(&band, &[(0, 128)]).unwrap_err();
     assert!(err.to_string().contains("not a CNN"), "{err}");

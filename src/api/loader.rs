@@ -19,6 +19,7 @@ use super::{AppState, ServeConfig, Service, store};
 use crate::encoder::{Encoder, EncoderConfig};
 use crate::gallery::{Access, Gallery, Store};
 use crate::pgstore::is_unavailable;
+use crate::weights;
 
 /// The first pause between attempts to reach the database; it doubles up to [`MAX_PAUSE`]. Each
 /// attempt itself waits up to the pool's acquire timeout (5 s) for a connection.
@@ -81,9 +82,11 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
     if let Some(head) = config.head {
         encoder_config.ensure_head(head)?;
     }
-    let encoder = tokio::task::spawn_blocking(move || Encoder::load(encoder_config, &Device::Cpu))
-        .await
-        .context("loading the encoder")??;
+    let encoder = tokio::task::spawn_blocking(move || {
+        Encoder::load(encoder_config, weights::var_builder(encoder_config.model, &Device::Cpu)?)
+    })
+    .await
+    .context("loading the encoder")??;
     // Local features (re-ranking, and uploads' own) live in a sidecar beside a gallery directory;
     // a database has none, so it is served without them, as a directory without the sidecar is.
     let (reranker, local_features) = match store.dir() {

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use candle_core::{DType, Device, Tensor};
 use clap::{Args, Subcommand};
 use panoloc::encoder::{Encoder, EncoderConfig};
-use panoloc::weights::ModelKind;
+use panoloc::weights::{self, ModelKind};
 use serde::Serialize;
 
 use super::embed::{Readout, parse_readout};
@@ -77,7 +77,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         }
         config.preprocess.width = args.size;
         config.preprocess.height = args.size;
-        let encoder = Encoder::load(config, &Device::Cpu)?;
+        let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
         let gflop_per_crop = nominal_gflop(config, args.size);
         for &batch in &args.batch {
             let input = Tensor::randn(0f32, 1.0, (batch, 3, args.size as usize, args.size as usize), &Device::Cpu)?

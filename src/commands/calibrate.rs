@@ -13,6 +13,7 @@ use panoloc::gallery::{Access, Gallery};
 use panoloc::localize;
 use panoloc::progress::{Progress, Unit};
 use panoloc::search::confidence::{self, Calibration, Sample};
+use panoloc::weights;
 use serde_json::json;
 
 use super::gallery_args::{GalleryDir, SearchArgs, runtime, top_n};
@@ -50,7 +51,8 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let access = if args.write { Access::Write } else { Access::ReadOnly };
     let gallery = rt.block_on(Gallery::open(&args.dir.gallery, access, None))?;
     let snapshot = gallery.snapshot();
-    let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
+    let config = EncoderConfig::from_id(&snapshot.config().encoder)?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let reranker = args.search.reranker(&gallery)?;
     let ranking = reranker.as_ref().map(|r| r.ranking());
     let params = args.search.params(args.top_n);

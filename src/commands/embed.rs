@@ -7,7 +7,7 @@ use candle_core::{Device, Tensor};
 use clap::{Args, ValueEnum};
 use panoloc::encoder::whiten::Whitening;
 use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, EncoderId, Facet, ProjectionKind, preprocess, vlad};
-use panoloc::weights::ModelKind;
+use panoloc::weights::{self, ModelKind};
 use serde::Serialize;
 
 #[derive(Args)]
@@ -174,7 +174,8 @@ pub fn run(args: EmbedArgs) -> anyhow::Result<()> {
     if args.batch == 0 {
         bail!("--batch must be at least 1");
     }
-    let encoder = Encoder::load(args.encoder.config()?, &Device::Cpu)?;
+    let config = args.encoder.config()?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let mut rows = Vec::with_capacity(args.images.len());
     for paths in args.images.chunks(args.batch) {
         let images = paths

@@ -14,6 +14,7 @@ use panoloc::gallery::{Access, Gallery, PanoramaRecord, Store, StoreView};
 use panoloc::geo::UtmZone;
 use panoloc::pgstore::{PgOptions, PgStore};
 use panoloc::rerank::Reranker;
+use panoloc::weights;
 use serde_json::json;
 
 use super::embed::HeadArg;
@@ -88,7 +89,8 @@ fn evaluate(
     image_path: Option<&dyn Fn(&PanoramaRecord) -> PathBuf>,
 ) -> anyhow::Result<()> {
     args.head.check_gallery(&snapshot.config().encoder)?;
-    let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
+    let config = EncoderConfig::from_id(&snapshot.config().encoder)?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let top_n = (*RECALL_AT.iter().max().expect("non-empty")).max(args.predictions_top as usize);
     let options =
         EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n), progress: true };

@@ -7,6 +7,7 @@ use clap::Subcommand;
 use panoloc::encoder::{Encoder, EncoderConfig};
 use panoloc::gallery::{Access, Gallery};
 use panoloc::indexer;
+use panoloc::weights;
 
 use super::gallery_args::{GalleryDir, postgres_runtime, runtime};
 
@@ -67,7 +68,7 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
                     let report = Gallery::repair(&dir.gallery, &mut |request| {
                         if encoder.is_none() {
                             let config = EncoderConfig::from_id(&request.config.encoder)?;
-                            encoder = Some(Encoder::load(config, &Device::Cpu)?);
+                            encoder = Some(Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?);
                         }
                         indexer::reencode(encoder.as_ref().expect("loaded above"), request)
                     })
@@ -108,7 +109,7 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
                 // The writer's lock, so no panorama is added meanwhile without its features.
                 let gallery = Gallery::open(&dir.gallery, Access::Write, None).await?;
                 let config = EncoderConfig::from_id(&gallery.config().encoder)?;
-                let encoder = Encoder::load(config, &Device::Cpu)?;
+                let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
                 let report = indexer::local_features(&gallery, &encoder, true)?;
                 println!("{}", serde_json::to_string(&report)?);
             }

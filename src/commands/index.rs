@@ -12,6 +12,7 @@ use panoloc::gallery::{Access, Gallery};
 use panoloc::geo::UtmZone;
 use panoloc::indexer::{self, IndexFailure, IndexOptions, IndexReport};
 use panoloc::pgstore::{PgOptions, PgStore};
+use panoloc::weights;
 
 use super::embed::EncoderArgs;
 use super::gallery_args::{StoreArgs, WindowArgs, postgres_runtime, runtime};
@@ -60,7 +61,7 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
         bail!("no panoramas found in the inputs");
     }
     let sources = scan.panoramas;
-    let encoder = Arc::new(Encoder::load(encoder_config, &Device::Cpu)?);
+    let encoder = Arc::new(Encoder::load(encoder_config, weights::var_builder(encoder_config.model, &Device::Cpu)?)?);
     let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
     if let Some(url) = &args.store.database_url {
         if args.local_features && indexer::has_local_features(&encoder) {

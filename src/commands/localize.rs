@@ -14,6 +14,7 @@ use panoloc::pgstore::{PgOptions, PgStore};
 use panoloc::photo_exif::PhotoExif;
 use panoloc::rerank::Reranker;
 use panoloc::search::{GpsPrior, SearchParams};
+use panoloc::weights;
 
 use super::embed::HeadArg;
 use super::gallery_args::{SearchArgs, StoreArgs, postgres_runtime, runtime, top_n};
@@ -75,7 +76,8 @@ fn localize_all(
     let snapshot = store.snapshot();
     let calibration = rt.block_on(localize::calibration(store, reranker.as_ref()))?;
     args.head.check_gallery(&snapshot.config().encoder)?;
-    let encoder = Encoder::load(EncoderConfig::from_id(&snapshot.config().encoder)?, &Device::Cpu)?;
+    let config = EncoderConfig::from_id(&snapshot.config().encoder)?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let mut answers: Vec<LocalizeResponse> = Vec::with_capacity(args.images.len());
     for path in &args.images {
         let start = Instant::now();

@@ -93,8 +93,9 @@ pub struct ServeArgs {
     pub seal_threshold: usize,
     /// Seconds a claimed ingest job is held against other nodes sharing the database (renewed every
     /// third of it while the job is indexed): how long a dead node's job waits for another node.
-    #[arg(long, default_value_t = api::ingest::JOB_LEASE.as_secs(), env = "PANOLOC_JOB_LEASE_S")]
-    pub job_lease_s: u64,
+    /// From 0.1 to 86400.
+    #[arg(long, default_value_t = api::ingest::JOB_LEASE.as_secs_f64(), env = "PANOLOC_JOB_LEASE_S")]
+    pub job_lease_s: f64,
     #[command(flatten)]
     pub head: HeadArg,
 }
@@ -106,6 +107,11 @@ impl ServeArgs {
             if origin != "*" && !origin.is_empty() && axum::http::HeaderValue::from_str(origin).is_err() {
                 anyhow::bail!("--cors-origin {origin:?} is not a valid origin (e.g. https://app.example.com)");
             }
+        }
+        // Shorter than a renewal round trip, live jobs would pass between nodes; longer than a day,
+        // a dead node's job waits past any use.
+        if !(0.1..=86_400.0).contains(&self.job_lease_s) {
+            anyhow::bail!("--job-lease-s {} must be from 0.1 to 86400 seconds", self.job_lease_s);
         }
         Ok(ServeConfig {
             admin_token: self.admin_token.clone().filter(|t| !t.is_empty()),
@@ -130,7 +136,7 @@ impl ServeArgs {
             ann_k: self.ann_k,
             rerank: self.rerank,
             seal_threshold: self.seal_threshold.max(1),
-            job_lease: Duration::from_secs(self.job_lease_s.max(1)),
+            job_lease: Duration::from_secs_f64(self.job_lease_s),
             head: self.head.install()?,
             database_url: self.store.database_url.clone().filter(|u| !u.is_empty()),
             ..ServeConfig::new(self.store.dir.gallery.clone(), self.addr)

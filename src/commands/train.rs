@@ -14,6 +14,7 @@ use panoloc::indexer;
 use panoloc::rng::Rng;
 use panoloc::train::data::{self, QueryInput, TrainingData};
 use panoloc::train::{self, TrainOptions};
+use panoloc::weights;
 
 use super::embed::EncoderArgs;
 use super::gallery_args::WindowArgs;
@@ -137,7 +138,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         };
         inputs.push(QueryInput::Rendered(options));
     }
-    let encoder = Encoder::load(config, &Device::Cpu)?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let cache = args.cache.clone().unwrap_or_else(|| args.out.join("cache"));
     let started = std::time::Instant::now();
     let data = data::prepare(&encoder, &windows, &sources, &inputs, &cache, true)?;

@@ -10,6 +10,7 @@ use panoloc::encoder::vlad::{self, Vocabulary, VocabularyInfo};
 use panoloc::encoder::whiten::{self, Whitening, WhiteningInfo};
 use panoloc::encoder::{Aggregator, Encoder, ProjectionKind};
 use panoloc::indexer;
+use panoloc::weights;
 
 use super::embed::EncoderArgs;
 use super::gallery_args::WindowArgs;
@@ -95,7 +96,7 @@ fn whiten(args: WhitenArgs) -> anyhow::Result<()> {
     let windows = args.windows.gallery_config(&config)?.windows;
     let mut sources = indexer::discover(&args.panoramas, None)?;
     sources.truncate(args.limit);
-    let encoder = Encoder::load(config, &Device::Cpu)?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let started = std::time::Instant::now();
     let data = indexer::fit::window_descriptors(&encoder, &windows, &sources)?;
     let samples = data.len() / encoder.dim();
@@ -138,7 +139,7 @@ fn fit(args: FitArgs) -> anyhow::Result<()> {
     if sources.is_empty() {
         bail!("no panoramas found");
     }
-    let encoder = Encoder::load(config, &Device::Cpu)?;
+    let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let started = std::time::Instant::now();
     let (sample, dim) = indexer::fit::sample_patch_features(&encoder, &windows, &sources, args.per_window, args.seed)?;
     let points = sample.len() / dim;

@@ -19,13 +19,14 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
+use candle_nn::VarBuilder;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 pub use aggregate::Aggregator;
 pub use preprocess::{Preprocess, ResizeFilter};
 
-use crate::weights::{self, ModelKind};
+use crate::weights::ModelKind;
 
 /// What a backbone hands to the aggregator.
 #[derive(Debug, Clone)]
@@ -321,8 +322,11 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    /// Loads `config`'s model from the weight cache, fetching it first if needed.
-    pub fn load(config: EncoderConfig, device: &Device) -> anyhow::Result<Self> {
+    /// Builds `config`'s encoder over the weights it is given, read by tensor name as
+    /// candle-transformers models read theirs; `weights::var_builder` gives the pinned ones. It
+    /// computes on the `VarBuilder`'s device. The fitted tables the config names (a vocabulary, a
+    /// whitening, a head) are read from the table store.
+    pub fn load(config: EncoderConfig, weights: VarBuilder) -> anyhow::Result<Self> {
         config.validate()?;
         let vocabulary = match config.aggregator {
             Aggregator::Vlad { k, vocab } => {
@@ -355,13 +359,13 @@ impl Encoder {
             }
             None => None,
         };
-        let vb = weights::var_builder(config.model, device)?;
+        let device = weights.device().clone();
         let backbone: Box<dyn Backbone> = match config.model {
-            ModelKind::Dinov2S14 => Box::new(dinov2::Dinov2::load_facet(vb, config.block, config.facet)?),
-            ModelKind::MobileNetV2 => Box::new(mobilenetv2::MobileNetV2::load(vb)?),
-            ModelKind::EfficientNetLite0 => Box::new(efficientnet_lite0::EfficientNetLite0::load(vb)?),
+            ModelKind::Dinov2S14 => Box::new(dinov2::Dinov2::load_facet(weights, config.block, config.facet)?),
+            ModelKind::MobileNetV2 => Box::new(mobilenetv2::MobileNetV2::load(weights)?),
+            ModelKind::EfficientNetLite0 => Box::new(efficientnet_lite0::EfficientNetLite0::load(weights)?),
         };
-        Ok(Self { config, id: config.id(), backbone, vocabulary, whitening, device: device.clone() })
+        Ok(Self { config, id: config.id(), backbone, vocabulary, whitening, device })
     }
 
     pub fn config(&self) -> &EncoderConfig {
@@ -487,6 +491,20 @@ mod tests {
     fn ids_name_model_readout_aggregator_and_size() {
         assert_eq!(EncoderConfig::default_for(ModelKind::MobileNetV2).id().0, "mobilenetv2/mean/224x224/bilinear");
         assert_eq!(EncoderConfig::default_for(ModelKind::Dinov2S14).id().0, "dinov2-s14.b8/gem/224x224/bilinear");
+    }
+
+    #[test]
+    fn load_reads_the_weights_it_is_given_and_nothing_else() {
+        // No tensors given: the load fails on the first name the network asks for, rather than
+        // fetching the pinned weights behind the caller's back.
+        let empty = VarBuilder::from_tensors(std::collections::HashMap::new(), candle_core::DType::F32, &Device::Cpu);
+        let err = Encoder::load(EncoderConfig::default_for(ModelKind::MobileNetV2), empty).err().expect("no weights");
+        assert!(format!("{err:#}").contains("cannot find tensor"), "{err:#}");
+        // Given weights of the right shapes (zeros here), it builds on their device.
+        let zeros = VarBuilder::zeros(candle_core::DType::F32, &Device::Cpu);
+        let encoder = Encoder::load(EncoderConfig::default_for(ModelKind::MobileNetV2), zeros).unwrap();
+        assert!(encoder.device().is_cpu());
+        assert_eq!(encoder.dim(), 1280);
     }
 
     #[test]

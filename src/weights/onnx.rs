@@ -3,6 +3,12 @@
 //! ONNX files are protobuf `ModelProto` messages. Rather than pull in a protobuf code generator
 //! for four message types, this decodes the wire format by hand over one in-memory buffer; names
 //! and raw tensor bytes are borrowed from it, and only the tensors asked for are converted.
+//!
+//! Kept over `candle-onnx` 0.11.1 by measurement (docs/BENCHMARKS.md, "ONNX reader"): its build
+//! runs prost-build, which needs a `protoc` binary this machine, CI and the Docker image lack, and
+//! its types own every tensor (`raw_data: Vec<u8>`), so decoding the 97 MB DINOv2 file peaks at
+//! 205 MB against a bare read's 97 MB (0.25 s against 0.10 s). Only prost-build's `bytes` option
+//! (not candle-onnx's) comes near this reader's one buffer.
 
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;

@@ -38,6 +38,65 @@ pub fn base_gallery_copy() -> (tempfile::TempDir, PathBuf) {
     (copy, target)
 }
 
+/// Which store a test's server runs over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StoreKind {
+    Embedded,
+    Postgres,
+}
+
+/// The base gallery (geovisio 1-4) in one store, the test's own: a directory copy, or a fresh
+/// database on the test server filled by `gallery migrate` (ids, settings and calibration kept).
+pub enum BaseGallery {
+    Dir(tempfile::TempDir, PathBuf),
+    Database(String),
+}
+
+impl BaseGallery {
+    /// None (with a message) when `store` is Postgres and there is no test server to use.
+    pub fn copy(store: StoreKind, test: &str) -> Option<Self> {
+        let (dir, gallery) = base_gallery_copy();
+        if store == StoreKind::Embedded {
+            return Some(Self::Dir(dir, gallery));
+        }
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let url = rt.block_on(super::postgres::fresh_database(test))?;
+        let out = panoloc().args(["gallery", "migrate", "--from"]).arg(&gallery).args(["--to", &url]).output().unwrap();
+        assert!(out.status.success(), "gallery migrate: {}", String::from_utf8_lossy(&out.stderr));
+        Some(Self::Database(url))
+    }
+
+    pub fn gallery(&self) -> Gallery<'_> {
+        match self {
+            Self::Dir(_, path) => Gallery::Dir(path),
+            Self::Database(url) => Gallery::Database(url),
+        }
+    }
+
+    /// `panoloc serve` over it, ready.
+    pub fn serve(&self, extra: &[&str], token: Option<&str>) -> Server {
+        Server::start_at(self.gallery(), extra, token, &[], Stdio::inherit())
+    }
+
+    /// The store's own consistency check (`Store::verify`): the problems it finds.
+    pub fn verify(&self) -> Vec<String> {
+        use panoloc::gallery::{Access, Store};
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        rt.block_on(async {
+            match self {
+                Self::Dir(_, path) => {
+                    let gallery = panoloc::gallery::Gallery::open(path, Access::ReadOnly, None).await.unwrap();
+                    gallery.verify().await.unwrap()
+                }
+                Self::Database(url) => {
+                    let store = panoloc::pgstore::PgStore::open(url, None, &Default::default()).await.unwrap();
+                    store.verify().await.unwrap()
+                }
+            }
+        })
+    }
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for entry in std::fs::read_dir(from).unwrap() {
