@@ -26,9 +26,11 @@ const FULL_DISK_PAUSE: Duration = Duration::from_millis(250);
 const MAX_FULL_DISK_PAUSE: Duration = Duration::from_secs(4);
 /// How long a claimed job is held against other nodes by default (`serve --job-lease-s`): the
 /// worker renews it while it indexes (every third of it), so it only bounds how long a dead node's
-/// job waits before another node takes it, and how long a live node may go without reaching the
-/// database before its job may be indexed twice (harmlessly: see `Store::renew_job`).
-pub const JOB_LEASE: Duration = Duration::from_secs(300);
+/// job waits before another node takes it (a crashed node restarted is another node: it waits too),
+/// and how long a live node may go without reaching the database before its job may be indexed
+/// twice (harmlessly: see `Store::renew_job`). 30 s: a crash delays its jobs half a minute, and a
+/// renewal may be late by 20 s before the job is at risk of a second indexing.
+pub const JOB_LEASE: Duration = Duration::from_secs(30);
 /// How often an idle worker over a shared store looks for jobs other nodes queued (or left behind
 /// when they died); its own node's uploads wake it at once.
 const SHARED_POLL: Duration = Duration::from_secs(2);

@@ -130,18 +130,10 @@ impl StoreView for PgView {
             .await
             .context("the Postgres gallery's window scores")
         })?;
-        let mut scores: HashMap<i64, Vec<f32>> =
-            panoramas.iter().map(|p| (p.id, vec![f32::NAN; p.windows.count() as usize])).collect();
-        for (id, window, score) in rows {
-            if let Some(slot) = scores.get_mut(&id).and_then(|s| s.get_mut(window as usize)) {
-                *slot = score as f32;
-            }
-        }
+        let rows = rows.into_iter().map(|(id, window, score)| (id, window, score as f32));
+        let mut scores = in_window_order(panoramas, rows);
         // A panorama whose windows are gone (deleted since this view) has none to score.
-        Ok(ids
-            .iter()
-            .map(|id| scores.remove(id).filter(|s| s.iter().all(|v| !v.is_nan())).unwrap_or_default())
-            .collect())
+        Ok(ids.iter().map(|id| scores.remove(id).unwrap_or_default()).collect())
     }
 
     fn window_descriptors(&self, panoramas: &[&Arc<PanoramaRecord>]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
@@ -158,17 +150,10 @@ impl StoreView for PgView {
             .await
             .context("the Postgres gallery's window descriptors")
         })?;
-        let mut found: HashMap<i64, Vec<Option<Vec<f32>>>> =
-            panoramas.iter().map(|p| (p.id, vec![None; p.windows.count() as usize])).collect();
-        for (id, window, descriptor) in rows {
-            if let Some(slot) = found.get_mut(&id).and_then(|s| s.get_mut(window as usize)) {
-                *slot = Some(descriptor);
-            }
-        }
+        let mut found = in_window_order(panoramas, rows);
         ids.iter()
             .map(|id| {
-                let windows = found.remove(id).unwrap_or_default();
-                windows.into_iter().collect::<Option<Vec<_>>>().with_context(|| {
+                found.remove(id).with_context(|| {
                     format!(
                         "panorama {id}: some of its windows are not in the Postgres gallery (deleted since this view?)"
                     )
@@ -176,4 +161,28 @@ impl StoreView for PgView {
             })
             .collect()
     }
+}
+
+/// Each panorama's rows in window order, ascending `window_index` (as its plan lists them; a partial
+/// panorama's indexes skip the windows it lacks, so an index is not a position), for the panoramas
+/// given whose rows are all there: one with rows missing (deleted since this view) is left out.
+fn in_window_order<T>(
+    panoramas: &[&Arc<PanoramaRecord>],
+    rows: impl IntoIterator<Item = (i64, i32, T)>,
+) -> HashMap<i64, Vec<T>> {
+    let mut by_panorama: HashMap<i64, Vec<(i32, T)>> = HashMap::new();
+    for (id, window, value) in rows {
+        by_panorama.entry(id).or_default().push((window, value));
+    }
+    panoramas
+        .iter()
+        .filter_map(|p| {
+            let mut rows = by_panorama.remove(&p.id)?;
+            if rows.len() != p.windows.count() as usize {
+                return None;
+            }
+            rows.sort_unstable_by_key(|(window, _)| *window);
+            Some((p.id, rows.into_iter().map(|(_, value)| value).collect()))
+        })
+        .collect()
 }
