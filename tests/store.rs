@@ -188,6 +188,16 @@ async fn the_postgres_store_keeps_the_store_contract() {
     let reopened = PgStore::open(&url, None, &PgOptions::default()).await.unwrap();
     assert_eq!(reopened.snapshot().panorama_count(), 40);
     assert!(reopened.verify().await.unwrap().is_empty());
+    // The GPS prior asked of the database (the indexed coordinates) finds what the view's grid finds.
+    let view = reopened.snapshot();
+    let (mut rng, mut found) = (Lcg(99), 0);
+    for _ in 0..20 {
+        let centre = (rng.range(45.0, 46.0), rng.range(6.0, 7.0));
+        let near: Vec<i64> = view.panoramas_near(centre, 20_000.0).iter().map(|p| p.id).collect();
+        assert_eq!(reopened.ids_near(centre, 20_000.0).await.unwrap(), near, "around {centre:?}");
+        found += near.len();
+    }
+    assert!(found > 0, "the priors held panoramas");
     let other = synthetic::gallery_config(DIM + 1, Dtype::F32);
     let err = PgStore::open(&url, Some(&other), &PgOptions::default()).await.err().unwrap();
     assert!(format!("{err:#}").contains("was built with encoder"), "{err:#}");

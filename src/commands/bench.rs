@@ -20,6 +20,9 @@ pub enum BenchCommand {
     /// The embedded store and PostgreSQL + pgvector on the same synthetic gallery and queries:
     /// load rate, ANN latency p50/p99, top-10 agreement with exact search.
     Stores(super::bench_stores::StoresBenchArgs),
+    /// The GPS prior over PostgreSQL both ways: the view's in-memory grid against a WHERE clause on
+    /// the indexed coordinates, their agreement, and what the view costs to load and hold.
+    Prior(super::bench_prior::PriorBenchArgs),
     /// Load on `POST /v1/localize` of a running (or self-started) server: closed-loop QPS and
     /// p50/p99, then the shedding at a multiple of the sustained rate, and the recovery.
     Http(super::bench_http::HttpBenchArgs),
@@ -61,6 +64,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Search(args) => return super::bench_search::run(args),
         BenchCommand::Http(args) => return super::bench_http::run(args),
         BenchCommand::Stores(args) => return super::bench_stores::run(args),
+        BenchCommand::Prior(args) => return super::bench_prior::run(args),
     };
     let models = if args.model.is_empty() {
         ModelKind::ALL.to_vec()

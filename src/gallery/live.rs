@@ -117,7 +117,7 @@ impl LivePanoramas {
 /// Boxes that hold every point within `radius_m` of `center`: one, or two where the circle
 /// crosses the antimeridian. The longitude half-width is asin(sin r / cos lat) (Matuschek's bound);
 /// a circle over a pole takes every longitude.
-fn bounding_boxes((lat, lon): (f64, f64), radius_m: f64) -> Vec<BBox> {
+pub(crate) fn bounding_boxes((lat, lon): (f64, f64), radius_m: f64) -> Vec<BBox> {
     // A hair wider than the bound, for rounding; the exact distance filter follows.
     let dlat = radius_m / METRES_PER_DEG + 1e-9;
     let (min_lat, max_lat) = (lat - dlat, lat + dlat);

@@ -46,6 +46,7 @@ pub use compact::CompactReport;
 pub use disk::is_disk_full;
 pub use jobs::{EnqueueError, IngestJob, JobState, Upload};
 pub use live::LivePanoramas;
+pub(crate) use live::bounding_boxes;
 pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};

@@ -141,6 +141,32 @@ impl PgStore {
             .await?)
     }
 
+    /// The ids of the live panoramas within `radius_m` (haversine) of `center`, asked of the
+    /// database: the GPS prior as a WHERE clause on the indexed coordinates (`panoramas_position`).
+    /// Search asks the view's grid instead (`StoreView::panoramas_near`: no round trip, the view
+    /// holds every live panorama anyway); `bench prior` times the two and checks they agree.
+    pub async fn ids_near(&self, center: (f64, f64), radius_m: f64) -> anyhow::Result<Vec<i64>> {
+        let mut ids = Vec::new();
+        for b in crate::gallery::bounding_boxes(center, radius_m) {
+            let rows: Vec<(i64, f64, f64)> = sqlx::query_as(
+                "SELECT id, lat, lon FROM panoramas WHERE state = 'ready' AND lat BETWEEN $1 AND $2 \
+                 AND lon BETWEEN $3 AND $4",
+            )
+            .bind(b.min_lat)
+            .bind(b.max_lat)
+            .bind(b.min_lon)
+            .bind(b.max_lon)
+            .fetch_all(&self.pool)
+            .await
+            .context("the panoramas near a position")?;
+            let within = |&(_, lat, lon): &(i64, f64, f64)| crate::geo::haversine_m((lat, lon), center) <= radius_m;
+            ids.extend(rows.into_iter().filter(within).map(|(id, ..)| id));
+        }
+        ids.sort_unstable();
+        ids.dedup();
+        Ok(ids)
+    }
+
     /// The index kind serving candidates, once the first descriptor fixed the dimension.
     pub fn ann_index(&self) -> Option<AnnIndex> {
         self.current.load().dim.map(AnnIndex::for_dim)
