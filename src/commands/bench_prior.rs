@@ -25,6 +25,7 @@ pub struct PriorBenchArgs {
     /// Panoramas, spread uniformly over a square of --area-km a side.
     #[arg(long, default_value_t = 100_000)]
     panoramas: usize,
+    /// Side of the square the panoramas lie in, in km.
     #[arg(long, default_value_t = 20.0)]
     area_km: f64,
     /// The prior's radius.
