@@ -17,6 +17,9 @@ use panoloc::rng::Rng;
 use panoloc::windows::{WindowConfig, WindowKind};
 use serde_json::json;
 
+use super::bench_search::rss_bytes;
+use super::bench_stores::percentile;
+
 #[derive(Args)]
 pub struct PriorBenchArgs {
     /// The (empty) PostgreSQL + pgvector database to fill.
@@ -41,26 +44,12 @@ const DIM: usize = 8;
 const BATCH: usize = 2_000;
 const METRES_PER_DEG: f64 = 111_195.0;
 
-/// The p-th percentile (0..=100) of `values`, nearest rank.
-fn percentile(values: &mut [f64], p: f64) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let rank = ((p / 100.0) * values.len() as f64).ceil() as usize;
-    values.get(rank.saturating_sub(1)).copied().unwrap_or(f64::NAN)
-}
-
 /// A uniform point of the square, as (lat, lon).
 fn position(rng: &mut Rng, side_m: f64) -> (f64, f64) {
     let half = side_m / 2.0 / METRES_PER_DEG;
     let lat = CENTRE.0 + (rng.next_f64() * 2.0 - 1.0) * half;
     let lon = CENTRE.1 + (rng.next_f64() * 2.0 - 1.0) * half / CENTRE.0.to_radians().cos();
     (lat, lon)
-}
-
-/// This process's resident set, in MB (Linux).
-fn rss_mb() -> f64 {
-    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
-    let pages: f64 = statm.split_whitespace().nth(1).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
-    pages * 4096.0 / 1e6
 }
 
 async fn fill(store: &PgStore, args: &PriorBenchArgs, config: &GalleryConfig, rng: &mut Rng) -> anyhow::Result<f64> {
@@ -116,11 +105,11 @@ pub fn run(args: PriorBenchArgs) -> anyhow::Result<()> {
         let fill_s = fill(&store, &args, &config, &mut rng).await?;
         drop(store);
         // What a node pays for the in-memory view: a fresh open loads every live panorama.
-        let before = rss_mb();
+        let before = rss_bytes();
         let start = Instant::now();
         let store = PgStore::open(&args.database_url, None, &PgOptions::default()).await?;
         let load_s = start.elapsed().as_secs_f64();
-        let view_mb = rss_mb() - before;
+        let view_mb = rss_bytes().saturating_sub(before) as f64 / 1e6;
         let view = store.snapshot();
         let side_m = args.area_km * 1e3;
         let centres: Vec<(f64, f64)> = (0..args.queries).map(|_| position(&mut rng, side_m)).collect();

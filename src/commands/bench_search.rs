@@ -51,7 +51,8 @@ pub struct SearchBenchArgs {
     json: bool,
 }
 
-fn rss_bytes() -> u64 {
+/// This process's resident set in bytes, from /proc (Linux); 0 where it cannot be read.
+pub(super) fn rss_bytes() -> u64 {
     std::fs::read_to_string("/proc/self/statm")
         .ok()
         .and_then(|s| s.split_whitespace().nth(1).and_then(|p| p.parse::<u64>().ok()))

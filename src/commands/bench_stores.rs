@@ -38,7 +38,7 @@ pub struct StoresBenchArgs {
 }
 
 /// The p-th percentile (0..=100) of `ms`, nearest rank.
-fn percentile(ms: &mut [f64], p: f64) -> f64 {
+pub(super) fn percentile(ms: &mut [f64], p: f64) -> f64 {
     ms.sort_by(f64::total_cmp);
     let rank = ((p / 100.0) * ms.len() as f64).ceil() as usize;
     ms.get(rank.saturating_sub(1)).copied().unwrap_or(f64::NAN)
