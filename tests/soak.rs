@@ -123,10 +123,10 @@ fn rss_and_descriptors_stay_flat_under_mixed_localize_and_ingest() {
 
     // After a warm-up (the first quarter: the first ingest's and search's allocations), flat. Each
     // ingest encodes a whole plan (64 windows) and frees it, so RSS is a sawtooth; a leak raises
-    // every tooth, so compare the later half's peak with the earlier half's. Troughs are printed
-    // but not bounded: glibc raises its mmap threshold after a large free, so later encoding
-    // buffers come from the heap and stay mapped, and the trough climbs to a plateau (CI: 245 ->
-    // 304 MB, peaks 533 -> 533) without any leak.
+    // every tooth, so compare the later half's peaks and troughs with the earlier half's. The
+    // troughs hold only because the server fixes glibc's mmap threshold (api::memory): with
+    // glibc's default the encoder's freed tensors stayed in the heaps, and in CI troughs climbed
+    // 245 -> 304 and 182 -> 255 MB, peaks 473 -> 568 MB, without any leak.
     let warm: Vec<&(f64, f64, usize)> = samples.iter().filter(|s| s.0 >= seconds as f64 / 4.0).collect();
     let (early, late) = warm.split_at(warm.len() / 2);
     let peak = |half: &[&(f64, f64, usize)]| half.iter().map(|s| s.1).fold(0.0, f64::max);
@@ -149,6 +149,7 @@ fn rss_and_descriptors_stay_flat_under_mixed_localize_and_ingest() {
     }
     assert!(served > 0 && uploaded > 0, "the soak did nothing");
     assert!(late_peak < early_peak * 1.1 + 30.0, "RSS peaks grew from {early_peak:.0} to {late_peak:.0} MB");
+    assert!(late_trough < early_trough * 1.1 + 30.0, "RSS troughs grew from {early_trough:.0} to {late_trough:.0} MB");
     assert!(max_fds <= base_fds + 30, "descriptors grew from {base_fds} to {max_fds}");
     assert_eq!(server.json("/healthz").0, 200);
 }

@@ -13,6 +13,7 @@ pub mod error;
 pub mod ingest;
 mod loader;
 pub mod localize;
+pub mod memory;
 pub mod metrics;
 pub mod ops;
 pub mod panoramas;

@@ -37,6 +37,10 @@ pub struct EvalArgs {
     /// `--exact` ranks by brute force only; otherwise both run, to measure ANN against exact.
     #[command(flatten)]
     search: SearchArgs,
+    /// ANN only, without the brute-force search that measures it (a full scan of every window per
+    /// query: the slow part of an eval over Postgres).
+    #[arg(long, conflicts_with = "exact")]
+    ann_only: bool,
     #[command(flatten)]
     head: HeadArg,
     /// Print one JSON object instead of text.
@@ -92,8 +96,12 @@ fn evaluate(
     let config = EncoderConfig::from_id(&snapshot.config().encoder)?;
     let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let top_n = (*RECALL_AT.iter().max().expect("non-empty")).max(args.predictions_top as usize);
-    let options =
-        EvalOptions { positive_dist_m: args.positive_dist, search: args.search.params(top_n), progress: true };
+    let options = EvalOptions {
+        positive_dist_m: args.positive_dist,
+        search: args.search.params(top_n),
+        ann_only: args.ann_only,
+        progress: true,
+    };
     let outcomes = eval::evaluate(snapshot, &encoder, queries, &options, reranker)?;
     let s = eval::summarize(&outcomes);
     if let Some(path) = &args.predictions {

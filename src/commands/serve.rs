@@ -145,6 +145,8 @@ impl ServeArgs {
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    // Before the runtime's threads exist: RSS then follows what the server holds (api::memory).
+    api::memory::return_large_frees_to_the_os();
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     runtime.block_on(api::serve(args.config()?))
 }

@@ -294,7 +294,7 @@ pub struct QueryOutcome {
     pub own_found_at: Option<usize>,
     /// |yaw error| when the top answer is the query's own panorama and the true yaw is known.
     pub yaw_error_deg: Option<f64>,
-    /// Whether ANN's top 10 equals brute force's (None when only exact search ran).
+    /// Whether ANN's top 10 equals brute force's (None when only one of them ran).
     pub ann_equals_exact: Option<bool>,
     pub timing_ms: QueryTiming,
     /// Why the query's photo could not be read (then it has no answers: a miss).
@@ -305,8 +305,11 @@ pub struct QueryOutcome {
 pub struct EvalOptions {
     pub positive_dist_m: f64,
     /// How answers are ranked; `exact` ranks by brute force only, otherwise ANN ranks and brute
-    /// force runs beside it to measure their agreement.
+    /// force runs beside it to measure their agreement, unless `ann_only`.
     pub search: SearchParams,
+    /// ANN without the brute force beside it: that reads every window per query, which over
+    /// Postgres at 12,288-d took 2.2 s a query on 14,400 windows, 10x the ANN search.
+    pub ann_only: bool,
     /// Show the run's progress on stderr (`panoloc eval`).
     pub progress: bool,
 }
@@ -317,6 +320,7 @@ impl Default for EvalOptions {
         Self {
             positive_dist_m: DEFAULT_POSITIVE_DIST_M,
             search: SearchParams { top_n, ..Default::default() },
+            ann_only: false,
             progress: false,
         }
     }
@@ -357,19 +361,24 @@ pub fn evaluate(
             let start = Instant::now();
             let (descriptor, local) = rerank::encode_query(encoder, &photo, reranker)?;
             timing.encode = start.elapsed().as_secs_f64() * 1e3;
-            let start = Instant::now();
-            let (exact, _) = search::search(snapshot, &descriptor, &exact_params)?;
-            timing.exact_search = start.elapsed().as_secs_f64() * 1e3;
-            let exact = keep(exact);
-            let (ranked, ann_equals_exact) = if options.search.exact {
-                (exact, None)
+            let exact = if options.ann_only && !options.search.exact {
+                None
             } else {
-                let (ann, t) = search::search(snapshot, &descriptor, &params)?;
-                (timing.ann, timing.rescore) = (t.ann, t.rescore);
-                let ann = keep(ann);
-                let ids = |h: &[search::Hit]| h.iter().take(10).map(|h| h.panorama.id).collect::<Vec<_>>();
-                let agree = ids(&ann) == ids(&exact);
-                (ann, Some(agree))
+                let start = Instant::now();
+                let (exact, _) = search::search(snapshot, &descriptor, &exact_params)?;
+                timing.exact_search = start.elapsed().as_secs_f64() * 1e3;
+                Some(keep(exact))
+            };
+            let (ranked, ann_equals_exact) = match exact {
+                Some(exact) if options.search.exact => (exact, None),
+                exact => {
+                    let (ann, t) = search::search(snapshot, &descriptor, &params)?;
+                    (timing.ann, timing.rescore) = (t.ann, t.rescore);
+                    let ann = keep(ann);
+                    let ids = |h: &[search::Hit]| h.iter().take(10).map(|h| h.panorama.id).collect::<Vec<_>>();
+                    let agree = exact.map(|exact| ids(&ann) == ids(&exact));
+                    (ann, agree)
+                }
             };
             let start = Instant::now();
             let ranked = match (reranker, &local) {
