@@ -60,6 +60,21 @@ fn eval_writes_summary_predictions_and_a_self_contained_report() {
     // Three panoramas: every query's own panorama is in its top 20.
     assert_eq!(s["recall"]["r@20"], 100.0);
     assert_eq!(s["own_panorama_recall"]["r@20"], 100.0);
+    assert!(s["ann_top10_equals_exact"].is_number() && s["ms_per_query"]["exact_search"].as_f64().unwrap() > 0.0);
+
+    // `--ann-only`: the same answers, without the brute-force search beside them.
+    let ann_only = run_ok(
+        panoloc()
+            .args(["eval", "--json", "--ann-only", "--gallery"])
+            .arg(dir.path().join("g"))
+            .arg("--queries")
+            .arg(dir.path().join("q/queries.csv")),
+    );
+    let a: serde_json::Value = serde_json::from_str(&ann_only).unwrap();
+    assert_eq!(a["recall"], s["recall"]);
+    assert!(a["ann_top10_equals_exact"].is_null(), "{a}");
+    assert_eq!(a["ms_per_query"]["exact_search"], 0.0, "{a}");
+    assert!(a["ms_per_query"]["ann"].as_f64().unwrap() > 0.0, "{a}");
 
     let lines: Vec<serde_json::Value> =
         std::fs::read_to_string(&predictions).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
