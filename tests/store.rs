@@ -75,10 +75,9 @@ async fn the_store_contract<S: Store>(store: &S, config: &GalleryConfig, vectors
     assert!((scores[5] - 1.0).abs() < 1e-5, "a window scores 1 against its own descriptor: {scores:?}");
 
     // Search: a noisy copy of a window finds its panorama by brute force, and by ANN but for at
-    // most one query in ten. The embedded graphs are built by parallel insertion, so each run's
-    // differs, and a cluster of near-identical windows (two panoramas at one synthetic place) was
-    // once cut off from the rest of its 200-row graph (1 run in about 50, under load): ANN is
-    // approximate, and this checks that it works, not that it is exact.
+    // most one query in ten: ANN is approximate, and this checks that it works, not that it is
+    // exact. (A cluster of near-identical windows was once cut off from the rest of a 200-row
+    // embedded graph, 1 run in about 50; a segment no larger than `ef` is now scanned instead.)
     let params = SearchParams { top_n: 5, ..Default::default() };
     let exact = SearchParams { exact: true, ..params };
     let mut ann_misses = Vec::new();
@@ -171,6 +170,38 @@ async fn the_embedded_store_keeps_the_store_contract() {
     let mut gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
     gallery.set_seal_threshold(200);
     the_store_contract(&gallery, &config, &mut ClusteredVectors::new(7, DIM, 30)).await;
+}
+
+/// A sealed segment of at most `ef` rows is scanned: every panorama in it is a candidate, and ANN
+/// answers as exact search does. A larger one goes through its graph, which yields a few.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_segment_no_larger_than_ef_is_scanned_and_a_larger_one_searched_through_its_graph() {
+    let config = synthetic::gallery_config(DIM, Dtype::F32);
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+    let plan = config.windows.plan(2048, 1024).unwrap();
+    // Few places for many panoramas: clusters of near-identical windows, the graph's hard case.
+    let mut vectors = ClusteredVectors::new(11, DIM, 6);
+    let ps: Vec<Synthetic> = (0..30).map(|i| synthetic(&mut vectors, 3000 + i, None)).collect();
+    gallery.add_many(ps.iter().map(|p| p.indexed(&plan, None)).collect()).await.unwrap();
+    assert!(gallery.seal().await.unwrap().is_some());
+    let view = gallery.snapshot();
+    let rows = 30 * WINDOWS_PER_PANORAMA;
+    let search = |query: &[f32], ef: usize| {
+        let params = SearchParams { top_n: 10, ann_k: 4, ef, ..Default::default() };
+        let query = panoloc::encoder::Descriptor { encoder: config.encoder.clone(), values: query.to_vec() };
+        let (hits, timing) = search::search(&*view, &query, &params).unwrap();
+        (hits.iter().map(|h| h.panorama.id).collect::<Vec<_>>(), timing.candidates)
+    };
+    for p in &ps {
+        let query = vectors.noisy(&p.descriptors[3]);
+        let (scanned, candidates) = search(&query, rows);
+        assert_eq!(candidates, 30, "a segment of {rows} rows at ef {rows} is scanned");
+        let exact = SearchParams { top_n: 10, exact: true, ..Default::default() };
+        assert_eq!(scanned, answer(&*view, &query, &exact, &config), "a scan answers as exact search");
+        let (_, candidates) = search(&query, rows - 1);
+        assert!(candidates <= 4, "at ef {} the graph yields the owners of 4 windows, not {candidates}", rows - 1);
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -308,7 +308,7 @@ pub struct EvalOptions {
     /// force runs beside it to measure their agreement, unless `ann_only`.
     pub search: SearchParams,
     /// ANN without the brute force beside it: that reads every window per query, which over
-    /// Postgres at 12,288-d took 2.2 s a query on 14,400 windows, 10x the ANN search.
+    /// Postgres at 12,288-d took 2.2 s a query on 14,400 windows, 5x the ANN search and re-score.
     pub ann_only: bool,
     /// Show the run's progress on stderr (`panoloc eval`).
     pub progress: bool,

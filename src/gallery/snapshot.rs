@@ -84,10 +84,15 @@ pub struct SealedSegment {
 }
 
 impl SegmentView for SealedSegment {
+    /// A segment of at most `ef` rows is scanned, not searched through its graph (as qdrant's
+    /// `full_scan_threshold`): the graph would visit about as many rows, and it can miss a cluster
+    /// of near-identical windows cut off from its entry point (a flaky store test, 1 run in 50).
     fn candidates(&self, query: &[f32], k: usize, ef: usize, out: &mut Vec<i64>) {
         match &self.ann {
-            Some(ann) => out.extend(ann.search(query, k, ef).into_iter().map(|(row, _)| self.owners[row as usize].0)),
-            None => out.extend(self.owners.iter().map(|o| o.0)),
+            Some(ann) if self.owners.len() > ef => {
+                out.extend(ann.search(query, k, ef).into_iter().map(|(row, _)| self.owners[row as usize].0))
+            }
+            _ => out.extend(self.owners.iter().map(|o| o.0)),
         }
     }
 
