@@ -67,13 +67,20 @@ impl AnnIndex {
         }
     }
 
-    /// The HNSW breadth for `k` windows at the caller's `ef`: at least the rows the scan must yield.
-    pub fn ef_search(self, k: usize, ef: usize) -> usize {
-        let rows = match self {
-            Self::SignBits => k * SIGN_BITS_SHORTLIST,
+    /// The rows the index scan must yield for `k` windows at the caller's `ef`: `k`, or for the
+    /// sign bits a shortlist of at least `k` x [`SIGN_BITS_SHORTLIST`] and at least `ef` (so that
+    /// `--ef` lengthens it, as it widens the other indexes' search).
+    pub fn scanned_rows(self, k: usize, ef: usize) -> usize {
+        match self {
+            Self::SignBits => (k * SIGN_BITS_SHORTLIST).max(ef),
             _ => k,
-        };
-        ef.max(rows).clamp(1, MAX_EF_SEARCH)
+        }
+    }
+
+    /// The HNSW breadth for `k` windows at the caller's `ef`: at least the rows the scan must
+    /// yield, up to pgvector's largest (its iterative scan goes on past it to fill the LIMIT).
+    pub fn ef_search(self, k: usize, ef: usize) -> usize {
+        ef.max(self.scanned_rows(k, ef)).clamp(1, MAX_EF_SEARCH)
     }
 }
 
@@ -88,6 +95,9 @@ mod tests {
         assert_eq!(AnnIndex::for_dim(3_072), AnnIndex::HalfVector);
         assert_eq!(AnnIndex::for_dim(12_288), AnnIndex::SignBits);
         assert_eq!(AnnIndex::SignBits.ef_search(100, 40), 400);
+        assert_eq!((AnnIndex::SignBits.scanned_rows(100, 40), AnnIndex::SignBits.scanned_rows(100, 1600)), (400, 1600));
+        assert_eq!(AnnIndex::SignBits.ef_search(100, 1600), MAX_EF_SEARCH);
+        assert_eq!(AnnIndex::Vector.scanned_rows(100, 1600), 100);
         assert_eq!(AnnIndex::Vector.ef_search(100, 400), 400);
         assert_eq!(AnnIndex::Vector.ef_search(5_000, 400), MAX_EF_SEARCH);
     }

@@ -101,7 +101,7 @@ impl StoreView for PgView {
             let owners = sqlx::query_scalar(&sql)
                 .bind(query)
                 .bind(k as i64)
-                .bind((k * super::ann::SIGN_BITS_SHORTLIST) as i64)
+                .bind(index.scanned_rows(k, ef) as i64)
                 .fetch_all(&mut *tx)
                 .await
                 .context("the Postgres gallery's nearest windows")?;
