@@ -17,7 +17,7 @@ pub const MMAP_THRESHOLD: usize = 1 << 20;
 pub fn return_large_frees_to_the_os() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        // SAFETY: mallopt only sets an allocator parameter; it is called before other threads allocate.
+        // SAFETY: mallopt sets one allocator parameter under the allocator's own lock.
         unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD as libc::c_int) == 1 }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
