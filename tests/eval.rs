@@ -2,6 +2,7 @@
 
 mod common;
 
+use std::ffi::OsStr;
 use std::path::Path;
 use std::process::Command;
 
@@ -15,6 +16,14 @@ fn run_ok(cmd: &mut Command) -> String {
     let out = cmd.output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8(out.stdout).unwrap()
+}
+
+/// `panoloc eval --json --gallery GALLERY --queries QUERIES FLAGS...`: its summary.
+fn eval_json(gallery: &Path, queries: &Path, flags: &[&dyn AsRef<OsStr>]) -> serde_json::Value {
+    let mut cmd = panoloc();
+    cmd.args(["eval", "--json", "--gallery"]).arg(gallery).arg("--queries").arg(queries);
+    cmd.args(flags.iter().map(|f| f.as_ref()));
+    serde_json::from_str(&run_ok(&mut cmd)).unwrap()
 }
 
 /// Three real panoramas named by external id only (no GPS), indexed with the defaults, and one
@@ -42,18 +51,8 @@ fn eval_writes_summary_predictions_and_a_self_contained_report() {
     let dir = tempfile::tempdir().unwrap();
     setup(dir.path());
     let (predictions, report) = (dir.path().join("p.jsonl"), dir.path().join("r.html"));
-    let out = run_ok(
-        panoloc()
-            .args(["eval", "--json", "--gallery"])
-            .arg(dir.path().join("g"))
-            .arg("--queries")
-            .arg(dir.path().join("q/queries.csv"))
-            .arg("--predictions")
-            .arg(&predictions)
-            .arg("--report")
-            .arg(&report),
-    );
-    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let (gallery, queries) = (dir.path().join("g"), dir.path().join("q/queries.csv"));
+    let s = eval_json(&gallery, &queries, &[&"--predictions", &predictions, &"--report", &report]);
     assert_eq!(s["queries"], 3);
     assert_eq!(s["queries_without_positives"], 0);
     assert_eq!(s["queries_naming_a_panorama"], 3);
@@ -63,14 +62,7 @@ fn eval_writes_summary_predictions_and_a_self_contained_report() {
     assert!(s["ann_top10_equals_exact"].is_number() && s["ms_per_query"]["exact_search"].as_f64().unwrap() > 0.0);
 
     // `--ann-only`: the same answers, without the brute-force search beside them.
-    let ann_only = run_ok(
-        panoloc()
-            .args(["eval", "--json", "--ann-only", "--gallery"])
-            .arg(dir.path().join("g"))
-            .arg("--queries")
-            .arg(dir.path().join("q/queries.csv")),
-    );
-    let a: serde_json::Value = serde_json::from_str(&ann_only).unwrap();
+    let a = eval_json(&gallery, &queries, &[&"--ann-only"]);
     assert_eq!(a["recall"], s["recall"]);
     assert!(a["ann_top10_equals_exact"].is_null(), "{a}");
     assert_eq!(a["ms_per_query"]["exact_search"], 0.0, "{a}");
@@ -113,10 +105,7 @@ fn eval_writes_summary_predictions_and_a_self_contained_report() {
     let listed = std::fs::read_to_string(dir.path().join("q/queries.csv")).unwrap();
     let with_broken = dir.path().join("q/with_broken.csv");
     std::fs::write(&with_broken, format!("{}broken.jpg,street_1,,,,,,,,\n", listed)).unwrap();
-    let out = run_ok(
-        panoloc().args(["eval", "--json", "--gallery"]).arg(dir.path().join("g")).arg("--queries").arg(&with_broken),
-    );
-    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let s = eval_json(&gallery, &with_broken, &[]);
     assert_eq!(s["queries"], 4);
     assert_eq!(s["recall"]["r@20"], 75.0, "the unreadable query counts as a miss: {s}");
     let unreadable = s["unreadable_queries"].as_array().unwrap();
@@ -138,16 +127,7 @@ fn eval_reads_positive_ids_and_pitts_folders_and_counts_queries_without_positive
     let rows: Vec<String> = files.iter().map(|f| format!("{},1;2;3", q.join(f).display())).collect();
     std::fs::write(&csv, format!("file,positives\n{}\n", rows.join("\n"))).unwrap();
     let predictions = dir.path().join("p.csv");
-    let out = run_ok(
-        panoloc()
-            .args(["eval", "--exact", "--json", "--gallery"])
-            .arg(&gallery)
-            .arg("--queries")
-            .arg(&csv)
-            .arg("--predictions")
-            .arg(&predictions),
-    );
-    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let s = eval_json(&gallery, &csv, &[&"--exact", &"--predictions", &predictions]);
     assert_eq!(s["recall"]["r@1"], 100.0, "every panorama is a positive");
     let table = std::fs::read_to_string(&predictions).unwrap();
     assert!(table.starts_with("query,rank,panorama_id,external_id,score,"));
@@ -206,18 +186,9 @@ fn neighbour_queries_exclude_their_source_from_the_ranking() {
     assert_eq!(csv.lines().count(), 1 + 4);
 
     let predictions = dir.path().join("p.jsonl");
-    let out = run_ok(
-        panoloc()
-            // Every panorama scored (the graphs' top windows may all be the excluded source's and one
-            // other's among 3 x 64 windows), so the two that are left both rank.
-            .args(["eval", "--json", "--exact", "--gallery"])
-            .arg(&gallery)
-            .arg("--queries")
-            .arg(q.join("queries.csv"))
-            .arg("--predictions")
-            .arg(&predictions),
-    );
-    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    // Every panorama scored (the graphs' top windows may all be the excluded source's and one
+    // other's among 3 x 64 windows), so the two that are left both rank.
+    let s = eval_json(&gallery, &q.join("queries.csv"), &[&"--exact", &"--predictions", &predictions]);
     assert_eq!(s["protocol"], "neighbour");
     assert_eq!((s["queries"].as_u64(), s["queries_with_exclusions"].as_u64()), (Some(4), Some(4)));
     assert_eq!(s["queries_without_positives"], 0);
@@ -268,23 +239,10 @@ fn hard_queries_are_reproducible_and_named_by_eval() {
     let (a, b) = (make("h1"), make("h2"));
     assert_eq!(a.len(), 4, "3 photos and queries.csv");
     assert_eq!(a, b, "same seed, same files");
-    let out = run_ok(
-        panoloc()
-            .args(["eval", "--json", "--exact", "--gallery"])
-            .arg(dir.path().join("g"))
-            .arg("--queries")
-            .arg(dir.path().join("h1/queries.csv")),
-    );
-    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let s = eval_json(&dir.path().join("g"), &dir.path().join("h1/queries.csv"), &[&"--exact"]);
     assert_eq!((s["protocol"].as_str(), s["queries"].as_u64()), (Some("hard"), Some(3)));
     assert_eq!(s["queries_with_exclusions"], 0);
     // The synthetic set of `setup` has today's columns: eval cannot name its protocol.
-    let out = run_ok(
-        panoloc()
-            .args(["eval", "--json", "--exact", "--gallery"])
-            .arg(dir.path().join("g"))
-            .arg("--queries")
-            .arg(dir.path().join("q/queries.csv")),
-    );
-    assert!(serde_json::from_str::<serde_json::Value>(&out).unwrap()["protocol"].is_null());
+    let s = eval_json(&dir.path().join("g"), &dir.path().join("q/queries.csv"), &[&"--exact"]);
+    assert!(s["protocol"].is_null());
 }
