@@ -169,13 +169,11 @@ mod targets {
         fuzz("graph_reader", fuzzing::graph_reader);
     }
 
-    /// hnsw_rs's own loader on damaged dumps, without panoloc's checksum in front. Not a test:
-    /// it is expected to die (see docs/RELIABILITY.md), which is why start-up never calls it on
-    /// an unverified dump. `scripts/fuzz.sh` runs it in a child process and records how it ends.
+    /// The flat graph's parser and search on damaged files, without the checksum in front: unlike
+    /// hnsw_rs's loader (which aborted the process, see docs/RELIABILITY.md) it must refuse them.
     #[test]
-    #[ignore]
-    fn fuzz_hnsw_rs_loader_unverified() {
-        run("hnsw_rs_loader", fuzzing::seeds("graph_reader"), fuzzing::hnsw_rs_loader_unverified);
+    fn fuzz_the_graph_parser_unverified() {
+        run("graph_parser", fuzzing::seeds("graph_reader"), fuzzing::graph_parser_unverified);
     }
 
     #[test]

@@ -87,15 +87,14 @@ impl GraphState {
     }
 }
 
-/// A segment's graph (its two files, length-prefixed) read through start-up's checks: the
-/// catalog's checksums first, hnsw_rs's loader only on a dump that matches them.
+/// A segment's graph file read through start-up's checks: the catalog's checksums first, the
+/// graph's parser only on a file that matches them.
 pub fn graph_reader(bytes: &[u8]) -> String {
     GRAPH.with(|g| kind(&(g.check)(bytes)))
 }
 
-/// hnsw_rs's own loader on the same input, without the checksum in front. Known to abort on
-/// damaged dumps, which is why start-up never calls it on an unverified one.
-pub fn hnsw_rs_loader_unverified(bytes: &[u8]) -> String {
+/// The graph's parser and a search on the same input, without the checksum in front.
+pub fn graph_parser_unverified(bytes: &[u8]) -> String {
     RAW_GRAPH.with(|g| kind(&(g.check)(bytes)))
 }
 

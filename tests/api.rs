@@ -666,3 +666,28 @@ fn crc32(data: &[u8]) -> u32 {
     }
     !crc
 }
+
+/// `serve --read-only` beside a writer on the same gallery directory serves what the writer
+/// commits (here a delete) within its `--follow-ms`; with `--follow-ms 0` it keeps its start view.
+#[test]
+fn a_read_only_server_follows_the_writer_on_the_same_gallery() {
+    let (_dir, gallery) = base_gallery_copy();
+    let writer = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
+    let follower = Server::start(&gallery, &["--read-only", "--follow-ms", "100"], None);
+    let frozen = Server::start(&gallery, &["--read-only", "--follow-ms", "0"], None);
+    let ids = ids_by_file(&writer);
+    assert_eq!((ids.len(), ids_by_file(&follower), ids_by_file(&frozen)), (4, ids.clone(), ids.clone()));
+
+    let victim = ids[1];
+    let (status, _, reply) =
+        writer.request("DELETE", &format!("/v1/admin/panoramas/{victim}"), None, Some(ADMIN_TOKEN), b"");
+    assert_eq!(status, 200, "{}", String::from_utf8_lossy(&reply));
+    let start = Instant::now();
+    while ids_by_file(&follower).contains(&victim) {
+        assert!(start.elapsed() < Duration::from_secs(20), "the follower still serves panorama {victim}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(follower.json(&format!("/v1/panoramas/{victim}")).0, 404);
+    assert_eq!(ids_by_file(&follower), ids_by_file(&writer));
+    assert_eq!(ids_by_file(&frozen), ids, "--follow-ms 0 serves the gallery as it was at start");
+}

@@ -104,6 +104,21 @@ fn damage_and_repair_in(
     (dir, gallery, report)
 }
 
+/// Adds a `gallery_meta` row of `bytes` bytes, which SQLite keeps in overflow pages at the file's end.
+fn grow_with_overflow_pages(catalog: &Path, bytes: usize) {
+    tokio::runtime::Runtime::new().unwrap().block_on(async {
+        use sqlx::Connection;
+        let mut conn = sqlx::SqliteConnection::connect(&format!("sqlite://{}", catalog.display())).await.unwrap();
+        sqlx::query("INSERT INTO gallery_meta (key, value) VALUES ('padding', ?)")
+            .bind("x".repeat(bytes))
+            .execute(&mut conn)
+            .await
+            .unwrap();
+        sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&mut conn).await.unwrap();
+        conn.close().await.unwrap();
+    });
+}
+
 fn truncate(path: &Path, keep: f64) {
     let len = std::fs::metadata(path).unwrap().len();
     std::fs::OpenOptions::new().write(true).open(path).unwrap().set_len((len as f64 * keep) as u64).unwrap();
@@ -119,7 +134,7 @@ fn a_truncated_segment_is_refused_and_rebuilt_from_the_stored_panoramas() {
 
 #[test]
 fn flipped_bytes_in_a_graph_are_refused_and_the_graph_rebuilt_from_its_segment() {
-    let report = damage_and_repair("segments/seg-000001.ann/ann.hnsw.graph", "segments/seg-000001.ann", |path| {
+    let report = damage_and_repair("segments/seg-000001.ann/graph.flat", "segments/seg-000001.ann", |path| {
         let mut bytes = std::fs::read(path).unwrap();
         let middle = bytes.len() / 2;
         for b in &mut bytes[middle..middle + 4] {
@@ -133,7 +148,9 @@ fn flipped_bytes_in_a_graph_are_refused_and_the_graph_rebuilt_from_its_segment()
 
 #[test]
 fn a_truncated_catalog_is_refused_and_rebuilt_from_its_readable_rows() {
-    // Its last quarter lost: free and overflow pages, which SQLite still refuses to open past.
+    // Its last quarter lost: overflow pages, which SQLite still refuses to open past. A catalog of
+    // four panoramas fits in some 20 pages, with the schema's leaves last, so a long meta value
+    // (planted) gives it the tail of overflow pages that a larger gallery's rows would.
     // And a stored image whose row the damage took (planted: which rows a truncation loses depends
     // on SQLite's page layout). The sweep of leftovers at open must not delete the only copy of it.
     let lost_image = "ff/ff00000000000000000000000000000000000000000000000000000000000000.jpg";
@@ -141,6 +158,7 @@ fn a_truncated_catalog_is_refused_and_rebuilt_from_its_readable_rows() {
         let image = path.parent().unwrap().join("images").join(lost_image);
         std::fs::create_dir_all(image.parent().unwrap()).unwrap();
         std::fs::write(&image, b"an image whose catalog row was lost").unwrap();
+        grow_with_overflow_pages(path, 60_000);
         truncate(path, 0.75)
     });
     assert!(report["catalog_rebuilt"].as_str().unwrap().starts_with("catalog.sqlite.damaged-"), "{report}");

@@ -142,6 +142,16 @@ fn http(base: &str, method: &str, path: &str, body: Option<(&str, Vec<u8>)>) -> 
     Some((response.status().as_u16(), serde_json::from_slice(&bytes).unwrap_or(serde_json::Value::Null)))
 }
 
+/// Jobs queued or running, from `/metrics`.
+fn indexing_backlog(base: &str) -> Option<i64> {
+    let mut response = agent().get(format!("{base}/metrics")).call().ok()?;
+    let text = response.body_mut().read_to_string().ok()?;
+    text.lines()
+        .find_map(|l| l.strip_prefix("panoloc_indexing_backlog "))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .map(|v| v as i64)
+}
+
 /// Distinct 1024x512 panoramas (JPEG), from geovisio's fifth with a numbered mark.
 fn distinct_panorama(base: &image::RgbImage, n: usize) -> Vec<u8> {
     let mut image = base.clone();
@@ -363,6 +373,11 @@ async fn killing_the_server_mid_ingest_loses_no_acknowledged_upload() {
             assert!(Instant::now() < deadline, "acknowledged panorama {id} was never indexed");
             std::thread::sleep(Duration::from_millis(100));
         }
+    }
+    // Uploads cut off after their job committed are queued too; the last start indexes them as well.
+    while indexing_backlog(&server.base) != Some(0) {
+        assert!(Instant::now() < deadline, "the queue never drained");
+        std::thread::sleep(Duration::from_millis(100));
     }
     let mut child = server.child;
     let _ = Command::new("kill").arg("-TERM").arg(child.id().to_string()).status();

@@ -367,3 +367,230 @@ async fn a_partial_panorama_with_declared_coverage_is_indexed_and_localized() {
         assert!((heading - (100.0 + best.yaw_deg - 90.0)).abs() < 1e-9, "{heading}");
     }
 }
+
+/// Rewrites a catalog to the layout before migration 0006: one `windows` row per sealed window
+/// (segment and row, no descriptor) and no `sealed_panoramas`, as a gallery sealed then would be.
+async fn downgrade_to_one_row_per_window(catalog: &Path) {
+    use sqlx::Connection;
+    let url = format!("sqlite://{}", catalog.display());
+    let mut conn = sqlx::SqliteConnection::connect(&url).await.unwrap();
+    for sql in [
+        "INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, segment_id, row) \
+         SELECT s.panorama_id, json_extract(j.value, '$[0]'), json_extract(j.value, '$[1]'), \
+         json_extract(j.value, '$[2]'), s.segment_id, s.first_row + j.key \
+         FROM sealed_panoramas s, json_each(s.windows) j",
+        "DROP TABLE sealed_panoramas",
+        "DELETE FROM _sqlx_migrations WHERE version = 6",
+    ] {
+        sqlx::query(sql).execute(&mut conn).await.unwrap();
+    }
+    conn.close().await.unwrap();
+}
+
+async fn count(catalog: &Path, sql: &str) -> i64 {
+    use sqlx::Connection;
+    let mut conn = sqlx::SqliteConnection::connect(&format!("sqlite://{}", catalog.display())).await.unwrap();
+    let n = sqlx::query_scalar(sql).fetch_one(&mut conn).await.unwrap();
+    conn.close().await.unwrap();
+    n
+}
+
+/// The catalog holds one row per sealed panorama, not per window; a gallery sealed with one row
+/// per window (before migration 0006) is carried over and answers exactly as before.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gallery_sealed_with_one_catalog_row_per_window_migrates_and_answers_the_same() {
+    let config = panoloc::eval::synthetic::gallery_config(8, panoloc::gallery::Dtype::F32);
+    let plan = config.windows.plan(2048, 1024).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let catalog = dir.path().join("catalog.sqlite");
+    let ps: Vec<SyntheticPanorama> = (0..7).map(|i| synthetic_panorama(40 + i, i as u8 + 1, None)).collect();
+    let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+    // Two segments, a tombstone in the first, one panorama left in the head.
+    gallery.add_many(ps[..3].iter().map(|p| p.indexed(&plan, None)).collect()).await.unwrap();
+    gallery.seal().await.unwrap().unwrap();
+    gallery.add_many(ps[3..6].iter().map(|p| p.indexed(&plan, None)).collect()).await.unwrap();
+    gallery.seal().await.unwrap().unwrap();
+    gallery.add(ps[6].indexed(&plan, None)).await.unwrap();
+    assert!(gallery.delete(2).await.unwrap());
+    let queries: Vec<Vec<f32>> = ps.iter().map(|p| p.descriptors[3].clone()).collect();
+    let answers = |snapshot: &Snapshot| -> Vec<Vec<(i64, u32, String)>> {
+        queries
+            .iter()
+            .map(|q| {
+                let q = Descriptor { encoder: config.encoder.clone(), values: q.clone() };
+                let (hits, _) =
+                    search::search(snapshot, &q, &SearchParams { exact: true, ..Default::default() }).unwrap();
+                hits.iter().map(|h| (h.panorama.id, h.window.index, format!("{:.6}", h.score))).collect()
+            })
+            .collect()
+    };
+    let before = (observe_synthetic(&gallery.snapshot()), answers(&gallery.snapshot()));
+    drop(gallery);
+    let window_rows = "SELECT count(*) FROM windows";
+    assert_eq!(count(&catalog, window_rows).await, 16, "only the head's panorama has window rows");
+    assert_eq!(count(&catalog, "SELECT count(*) FROM sealed_panoramas").await, 6, "one row per sealed panorama");
+
+    downgrade_to_one_row_per_window(&catalog).await;
+    assert_eq!(count(&catalog, window_rows).await, 7 * 16, "the old layout: a row per window");
+    let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+    assert_eq!(
+        (observe_synthetic(&reopened.snapshot()), answers(&reopened.snapshot())),
+        before,
+        "read-only, unmigrated"
+    );
+    // The reader stays open while a writer migrates the catalog under it, and follows.
+    let migrated = Gallery::open(dir.path(), Access::Write, None).await.unwrap();
+    assert_eq!((observe_synthetic(&migrated.snapshot()), answers(&migrated.snapshot())), before, "migrated");
+    assert!(reopened.refresh().await.unwrap(), "the migration is a commit the reader sees");
+    assert_eq!(
+        (observe_synthetic(&reopened.snapshot()), answers(&reopened.snapshot())),
+        before,
+        "a reader that followed the migration"
+    );
+    drop(reopened);
+    assert!(migrated.verify().await.unwrap().is_empty());
+    assert_eq!(count(&catalog, window_rows).await, 16, "the migration collapsed every sealed panorama");
+    // The migrated rows are the ones a seal writes: compaction moves them, and a reopen reads them.
+    let report = migrated.compact().await.unwrap();
+    // Compaction seals the head first: three segments in.
+    assert_eq!((report.segments_before, report.segments_after, report.purged_panoramas), (3, 1, 1), "{report:?}");
+    let after: Vec<String> = before.0.iter().filter(|s| !s.starts_with("2 ")).cloned().collect();
+    assert_eq!(observe_synthetic(&migrated.snapshot()), after);
+    drop(migrated);
+    let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+    assert_eq!(observe_synthetic(&reopened.snapshot()), after);
+    assert!(reopened.verify().await.unwrap().is_empty());
+    assert_eq!(count(&catalog, window_rows).await, 0, "compaction sealed the head too");
+    assert_eq!(count(&catalog, "SELECT count(*) FROM sealed_panoramas").await, 6);
+}
+
+/// Segments merge (as the policy picks them) while another task adds and deletes panoramas and a
+/// third searches: every search sees each finished panorama whole, with its own scores, and at
+/// the end nothing is lost, `verify` passes and a reopen reads the same gallery.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn merges_under_concurrent_reads_and_ingest_lose_nothing() {
+    use panoloc::gallery::{AddOutcome, MergePolicy};
+    use std::sync::Mutex;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let config = panoloc::eval::synthetic::gallery_config(8, panoloc::gallery::Dtype::F32);
+    let plan = config.windows.plan(2048, 1024).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+    gallery.set_seal_threshold(32);
+    gallery.set_merge_policy(MergePolicy { merge_factor: 2, max_segment_rows: usize::MAX });
+    let gallery = Arc::new(gallery);
+    let ps: Arc<Vec<SyntheticPanorama>> =
+        Arc::new((0..60).map(|i| synthetic_panorama(500 + i, i as u8, None)).collect());
+    // (id, index into ps) of each panorama added and not deleted, in the order they finished.
+    let live: Arc<Mutex<Vec<(i64, usize)>>> = Arc::default();
+    let adding = Arc::new(AtomicBool::new(true));
+
+    let ingest = {
+        let (gallery, ps, live, adding) =
+            (Arc::clone(&gallery), Arc::clone(&ps), Arc::clone(&live), Arc::clone(&adding));
+        tokio::spawn(async move {
+            for (i, p) in ps.iter().enumerate() {
+                let AddOutcome::Added(id) = gallery.add(p.indexed(&plan, None)).await.unwrap() else { panic!() };
+                if i % 7 == 3 {
+                    assert!(gallery.delete(id).await.unwrap());
+                } else {
+                    live.lock().unwrap().push((id, i));
+                }
+                tokio::task::yield_now().await;
+            }
+            adding.store(false, Ordering::Release);
+        })
+    };
+    let merges = {
+        let (gallery, adding) = (Arc::clone(&gallery), Arc::clone(&adding));
+        tokio::spawn(async move {
+            let mut merges = 0;
+            while adding.load(Ordering::Acquire) {
+                merges += gallery.merge_until_settled().await.unwrap();
+                tokio::task::yield_now().await;
+            }
+            merges
+        })
+    };
+    let searches = {
+        let (gallery, ps, live, adding) =
+            (Arc::clone(&gallery), Arc::clone(&ps), Arc::clone(&live), Arc::clone(&adding));
+        tokio::spawn(async move {
+            let mut checked = 0;
+            while adding.load(Ordering::Acquire) {
+                let done = live.lock().unwrap().clone();
+                let snapshot = gallery.snapshot();
+                for &(id, i) in &done {
+                    let p = snapshot.panorama(id).unwrap_or_else(|| panic!("panorama {id} vanished"));
+                    let scores = snapshot.window_scores(&[p], &ps[i].descriptors[5]).unwrap().remove(0);
+                    assert_eq!(scores.len(), 16);
+                    assert!((scores[5] - 1.0).abs() < 1e-5, "panorama {id} has its own rows: {scores:?}");
+                    checked += 1;
+                }
+                tokio::task::yield_now().await;
+            }
+            checked
+        })
+    };
+    ingest.await.unwrap();
+    let merges = merges.await.unwrap();
+    let checked = searches.await.unwrap();
+    assert!(merges > 0 && checked > 0, "{merges} merges, {checked} panoramas checked while adding");
+
+    gallery.seal().await.unwrap();
+    gallery.merge_until_settled().await.unwrap();
+    let expected = live.lock().unwrap().clone();
+    assert_eq!(expected.len(), 60 - 9);
+    let snapshot = gallery.snapshot();
+    assert_eq!(snapshot.panorama_count(), expected.len());
+    for &(id, i) in &expected {
+        let q = Descriptor { encoder: config.encoder.clone(), values: ps[i].descriptors[2].clone() };
+        let (hits, _) = search::search(&snapshot, &q, &SearchParams::default()).unwrap();
+        assert_eq!((hits[0].panorama.id, hits[0].window.index), (id, 2), "panorama {id} is found by its own window");
+    }
+    assert!(gallery.verify().await.unwrap().is_empty(), "{:?}", gallery.verify().await);
+    let stats = gallery.stats().await.unwrap();
+    assert!(stats.segments <= 6, "merging keeps few segments: {stats:?}");
+    let seen = observe_synthetic(&snapshot);
+    drop(snapshot);
+    drop(Arc::into_inner(gallery).expect("every task is done"));
+    let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+    assert_eq!(observe_synthetic(&reopened.snapshot()), seen);
+    assert!(reopened.verify().await.unwrap().is_empty());
+}
+
+/// A read-only gallery beside its writer picks up each commit with `refresh`: added panoramas, a
+/// seal, a delete and a merge; with nothing new, a refresh changes nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reader_follows_the_writers_commits() {
+    use panoloc::gallery::MergePolicy;
+    let config = panoloc::eval::synthetic::gallery_config(8, panoloc::gallery::Dtype::F32);
+    let plan = config.windows.plan(2048, 1024).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut writer = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+    writer.set_seal_threshold(usize::MAX);
+    writer.set_merge_policy(MergePolicy { merge_factor: 2, max_segment_rows: usize::MAX });
+    let ps: Vec<SyntheticPanorama> = (0..6).map(|i| synthetic_panorama(900 + i, i as u8 + 1, None)).collect();
+    writer.add_many(ps[..2].iter().map(|p| p.indexed(&plan, None)).collect()).await.unwrap();
+    let reader = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+    assert_eq!(observe_synthetic(&reader.snapshot()), observe_synthetic(&writer.snapshot()));
+    assert!(!reader.refresh().await.unwrap(), "nothing new yet");
+
+    writer.seal().await.unwrap().unwrap();
+    writer.add_many(ps[2..4].iter().map(|p| p.indexed(&plan, None)).collect()).await.unwrap();
+    writer.seal().await.unwrap().unwrap();
+    writer.add(ps[4].indexed(&plan, None)).await.unwrap();
+    assert!(reader.refresh().await.unwrap());
+    assert_eq!(observe_synthetic(&reader.snapshot()), observe_synthetic(&writer.snapshot()), "two seals and a head");
+    assert_eq!(reader.snapshot().segment_count(), 2);
+    assert!(!reader.refresh().await.unwrap());
+
+    assert!(writer.delete(1).await.unwrap());
+    let merged = writer.merge_once().await.unwrap().expect("two segments of one tier merge");
+    assert_eq!(merged.dead_rows, 16, "the deleted panorama's rows are left out");
+    assert!(reader.refresh().await.unwrap());
+    let seen = observe_synthetic(&reader.snapshot());
+    assert_eq!(seen, observe_synthetic(&writer.snapshot()), "after a delete and a merge");
+    assert_eq!((seen.len(), reader.snapshot().segment_count()), (4, 1));
+    assert!(reader.verify().await.unwrap().is_empty());
+}

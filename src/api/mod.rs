@@ -90,6 +90,8 @@ pub struct ServeConfig {
     /// Hits re-ranked by local matches (0: off; also off for a gallery without local features).
     pub rerank: usize,
     pub seal_threshold: usize,
+    /// With `read_only`: how often to look for the writer's new commits (zero: never).
+    pub follow_interval: Duration,
     /// How long a claimed ingest job is held against other nodes sharing the database before it
     /// may pass to another; renewed every third of it while the job is indexed.
     pub job_lease: Duration,
@@ -126,6 +128,7 @@ impl ServeConfig {
             ann_k: crate::search::SearchParams::default().ann_k,
             rerank: crate::rerank::RerankParams::DEFAULT_K,
             seal_threshold: crate::gallery::DEFAULT_SEAL_THRESHOLD,
+            follow_interval: Duration::from_secs(1),
             job_lease: ingest::JOB_LEASE,
             head: None,
         }
@@ -415,10 +418,16 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
             );
             let _ = state.service.set(Arc::clone(&service));
             if state.config.read_only {
-                let mut stop_rx = stop_rx;
-                let _ = stop_rx.wait_for(|stop| *stop).await;
+                follow_the_writer(&service, state.config.follow_interval, stop_rx).await;
             } else {
-                ingest::run_worker(service, state.config.max_panorama_pixels, state.config.job_lease, stop_rx).await;
+                let merges = merge_in_background(&service, stop_rx.clone());
+                let worker = ingest::run_worker(
+                    Arc::clone(&service),
+                    state.config.max_panorama_pixels,
+                    state.config.job_lease,
+                    stop_rx,
+                );
+                tokio::join!(worker, merges);
             }
             anyhow::Ok(())
         })
@@ -453,6 +462,57 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     }
     tracing::info!("stopped");
     Ok(())
+}
+
+/// How often the writer asks its merge policy whether segments should merge.
+const MERGE_POLL: Duration = Duration::from_secs(5);
+
+/// Merges segments while the policy picks some, beside the ingest worker (seals skip while a merge
+/// runs, so indexing goes on). A stop abandons a merge in flight: nothing is committed until its
+/// new segment is complete, and the files it leaves are swept at the next open.
+async fn merge_in_background(service: &Service, mut stop: tokio::sync::watch::Receiver<bool>) {
+    while !*stop.borrow() {
+        let merged = tokio::select! {
+            merged = service.store.merge_once() => merged,
+            _ = stop.changed() => return,
+        };
+        match merged {
+            Ok(true) => continue,
+            Ok(false) => {}
+            Err(err) => tracing::warn!(error = %format!("{err:#}"), "merging segments failed; retrying later"),
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(MERGE_POLL) => {}
+            _ = stop.changed() => return,
+        }
+    }
+}
+
+/// A read-only server beside a writer on the same gallery: picks up each snapshot the writer
+/// commits, every `interval` (zero: never).
+async fn follow_the_writer(service: &Service, interval: Duration, mut stop: tokio::sync::watch::Receiver<bool>) {
+    if interval.is_zero() {
+        let _ = stop.wait_for(|stop| *stop).await;
+        return;
+    }
+    while !*stop.borrow() {
+        tokio::select! {
+            _ = tokio::time::sleep(interval) => {}
+            _ = stop.changed() => return,
+        }
+        match service.store.refresh().await {
+            Ok(true) => {
+                let view = service.store.snapshot();
+                tracing::info!(
+                    panoramas = view.panorama_count(),
+                    segments = view.segment_count(),
+                    "followed the writer"
+                );
+            }
+            Ok(false) => {}
+            Err(err) => tracing::warn!(error = %format!("{err:#}"), "reading the writer's changes failed; retrying"),
+        }
+    }
 }
 
 async fn shutdown_signal() {

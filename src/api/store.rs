@@ -51,6 +51,24 @@ impl ServedStore {
         }
     }
 
+    /// One merge of the embedded gallery's segments, if its policy picks any (see
+    /// `gallery::MergePolicy`); true when one ran. A database keeps one index and merges nothing.
+    pub async fn merge_once(&self) -> anyhow::Result<bool> {
+        match self {
+            Self::Embedded(g) => Ok(g.merge_once().await?.is_some()),
+            Self::Postgres(_) => Ok(false),
+        }
+    }
+
+    /// A read-only embedded gallery loads what its writer has committed since (see
+    /// `Gallery::refresh`); true when the view changed. A database is read live already.
+    pub async fn refresh(&self) -> anyhow::Result<bool> {
+        match self {
+            Self::Embedded(g) => g.refresh().await,
+            Self::Postgres(_) => Ok(false),
+        }
+    }
+
     /// Which store it is, for log lines.
     pub fn kind(&self) -> &'static str {
         match self {

@@ -10,7 +10,7 @@ use std::time::Instant;
 use clap::Args;
 use panoloc::encoder::Descriptor;
 use panoloc::eval::synthetic::{self, ClusteredVectors, WINDOWS_PER_PANORAMA};
-use panoloc::gallery::{Access, Dtype, Gallery, GraphCodes};
+use panoloc::gallery::{Access, Dtype, Gallery, GraphCodes, MergePolicy};
 use panoloc::search::{self, SearchParams};
 use serde_json::json;
 
@@ -40,12 +40,17 @@ pub struct SearchBenchArgs {
     /// Seal into segments of this many windows; default one segment per gallery.
     #[arg(long)]
     seal_threshold: Option<usize>,
+    /// Merge the seals as a server would, with this merge factor (`gallery::MergePolicy`), and
+    /// count the merges in the build time; default no merges.
+    #[arg(long)]
+    merge_factor: Option<usize>,
     /// Panoramas per catalog transaction (`Gallery::add_many`); 1 is one `add` per panorama.
     #[arg(long, default_value_t = synthetic::BATCH)]
     batch: usize,
-    /// Graphs keep f32 copies of the rows instead of int8 codes (the format before int8 codes).
-    #[arg(long)]
-    graph_f32: bool,
+    /// What the graphs walk on: `int8` codes in the graph file, or the segment's own `rows`
+    /// (no copy; with `--f16`, the smallest gallery).
+    #[arg(long, default_value = "int8", value_parser = ["int8", "rows"])]
+    graph_codes: String,
     /// Also print, as the last line per gallery size, one JSON object with the figures.
     #[arg(long)]
     json: bool,
@@ -121,11 +126,11 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
         let encoder = config.encoder.clone();
         let panoramas = total.div_ceil(WINDOWS_PER_PANORAMA);
         let mut vectors = ClusteredVectors::new(total as u64, args.dim, panoramas / 8);
-        let (build_s, filled) = runtime()?.block_on(async {
+        let (build_s, filled, merges, merge_s) = runtime()?.block_on(async {
             let mut gallery = Gallery::open(&dir, Access::Write, Some(&config)).await?;
             // The fill seals itself, so that seals are timed apart from adds.
             gallery.set_seal_threshold(usize::MAX);
-            gallery.set_graph_codes(if args.graph_f32 { GraphCodes::F32 } else { GraphCodes::Int8 });
+            gallery.set_graph_codes(if args.graph_codes == "rows" { GraphCodes::Rows } else { GraphCodes::Int8 });
             let start = Instant::now();
             let seal_every = args.seal_threshold.unwrap_or(usize::MAX);
             let filled = synthetic::fill_gallery_timed(
@@ -137,12 +142,26 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
                 Some(seal_every),
             )
             .await?;
+            // The merges the policy would have run between those seals: the same rewrites, timed apart.
+            let merge_start = Instant::now();
+            let merges = match args.merge_factor {
+                Some(merge_factor) => {
+                    gallery.set_merge_policy(MergePolicy { merge_factor, ..Default::default() });
+                    gallery.set_seal_threshold(seal_every);
+                    gallery.merge_until_settled().await?
+                }
+                None => 0,
+            };
+            let merge_s = merge_start.elapsed().as_secs_f64();
             let build_s = start.elapsed().as_secs_f64();
             // A clean close checkpoints the catalog's WAL, so the reopen below reads one file.
             gallery.close().await;
-            anyhow::Ok((build_s, filled))
+            anyhow::Ok((build_s, filled, merges, merge_s))
         })?;
         drop(vectors);
+        if args.merge_factor.is_some() {
+            eprintln!("{merges} merges in {merge_s:.1} s (in the build time)");
+        }
         let query_rows = filled.queries;
         // Reopen, as a server would, and measure what the loaded gallery costs in RAM.
         let rss_before = rss_bytes();
@@ -199,11 +218,12 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
                     "exact_ms_p50": exact.p50(), "top10_equals_exact": agree as f64 / n,
                     "disk_bytes_per_window": disk_per_window, "build_windows_per_s": rows / build_s,
                     "reopen_s": reopen_s,
-                    "dtype": stats.dtype, "graph": if args.graph_f32 { "f32" } else { "int8" }, "ef": args.ef, "segments": stats.segments, "queries": query_rows.len(),
+                    "dtype": stats.dtype, "graph": args.graph_codes, "ef": args.ef, "segments": stats.segments, "queries": query_rows.len(),
                     "ann_ms_p50": ann.p50(), "ann_ms_mean": ann.mean(), "ann_rescore_ms_mean": ann_rescore.mean(),
                     "exact_ms_p99": exact.p99(), "exact_ms_mean": exact.mean(),
                     "build_s": build_s, "add_s": filled.add_s, "seal_s": filled.seal_s,
                     "seal_windows_per_s": rows / filled.seal_s, "batch": args.batch,
+                    "merges": merges, "merge_s": merge_s,
                     "ram_bytes_per_window": ram as f64 / rows, "bytes": stats.bytes,
                 })
             );

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::bail;
+use anyhow::{Context, bail};
 use candle_core::Device;
 use clap::Args;
 use panoloc::encoder::Encoder;
@@ -89,6 +89,11 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
         if discarded {
             gallery.discard_empty().await?;
         } else {
+            // Fold this run's seals into the few large segments the merge policy keeps.
+            let merges = gallery.merge_until_settled().await.context("merging the new segments")?;
+            if merges > 0 {
+                tracing::info!(merges, "segments merged");
+            }
             gallery.close().await;
         }
         if discarded {

@@ -91,6 +91,10 @@ pub struct ServeArgs {
     /// Seal the head into a segment once it holds this many windows.
     #[arg(long, default_value_t = panoloc::gallery::DEFAULT_SEAL_THRESHOLD, env = "PANOLOC_SEAL_THRESHOLD")]
     pub seal_threshold: usize,
+    /// With --read-only beside a writer on the same gallery directory: milliseconds between looks for
+    /// the writer's new commits, which are then served (0: serve the gallery as it was at start).
+    #[arg(long, default_value_t = 1000, env = "PANOLOC_FOLLOW_MS")]
+    pub follow_ms: u64,
     /// Seconds a claimed ingest job is held against other nodes sharing the database (renewed every
     /// third of it while the job is indexed): how long a dead node's job waits for another node.
     /// From 0.1 to 86400.
@@ -136,6 +140,7 @@ impl ServeArgs {
             ann_k: self.ann_k,
             rerank: self.rerank,
             seal_threshold: self.seal_threshold.max(1),
+            follow_interval: Duration::from_millis(self.follow_ms),
             job_lease: Duration::from_secs_f64(self.job_lease_s),
             head: self.head.install()?,
             database_url: self.store.database_url.clone().filter(|u| !u.is_empty()),
@@ -148,5 +153,9 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     // Before the runtime's threads exist: RSS then follows what the server holds (api::memory).
     api::memory::return_large_frees_to_the_os();
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    runtime.block_on(api::serve(args.config()?))
+    let served = runtime.block_on(api::serve(args.config()?));
+    // A merge's graph build abandoned at the stop may run for minutes on a blocking thread; it has
+    // committed nothing, and its files are swept at the next open, so it is not waited for.
+    runtime.shutdown_timeout(Duration::from_secs(5));
+    served
 }

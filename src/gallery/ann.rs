@@ -1,30 +1,34 @@
-//! An HNSW graph (hnsw_rs) over one sealed segment's rows, dumped next to it and reloaded at start.
+//! A segment's HNSW graph: built by hnsw_rs, kept and searched as a [`FlatGraph`] file that is
+//! mapped at start (`super::graph`), next to the segment.
 //!
-//! Rows are unit vectors and the distance is `1 - dot`, so similarity is `1 - distance`. hnsw_rs
-//! cannot delete: tombstoned rows stay in the graph and the search layer filters them out until
-//! compaction rebuilds the segment.
+//! Rows are unit vectors and similarity is their dot. hnsw_rs cannot delete: tombstoned rows stay
+//! in the graph and the search layer filters them out until compaction rebuilds the segment.
 //!
-//! A graph keeps int8 codes of the rows ([`Quantizer`], fitted per segment) rather than a second
-//! f32 copy: a quarter of the bytes on disk and in the page cache. Its similarities are
-//! approximate, which is why search re-scores the candidates on the segment's own rows. Graphs
-//! dumped before the codes existed keep f32 vectors (no scales file) and still load.
+//! The graph walks either on int8 codes of the rows ([`Quantizer`], fitted per segment, a quarter
+//! of f32's bytes) or on the segment's own rows (no second copy at all, the choice for f16 rows).
+//! Either way search re-scores the candidates on the segment's rows. Galleries sealed before the
+//! flat format keep hnsw_rs dumps (`ann.hnsw.graph`, `ann.hnsw.data`): they still load, through
+//! hnsw_rs's reloader and a conversion in memory (as slow to open as before), until a merge or
+//! compaction writes their segment again.
 
 use std::fs;
-use std::mem::ManuallyDrop;
 use std::path::Path;
-use std::ptr::NonNull;
 
-use anyhow::{Context, bail};
-use hnsw_rs::api::AnnT;
+use anyhow::{Context, bail, ensure};
 use hnsw_rs::hnswio::{HnswIo, ReloadOptions};
-use hnsw_rs::prelude::{DistDot, Hnsw};
+use hnsw_rs::prelude::{DistDot, Distance, Hnsw};
 
+use super::checksum;
+use super::graph::{FlatGraph, Links, Scorer};
 use super::quant::{QuantDot, Quantizer};
+use super::segment::Segment;
 use crate::durable;
 
-/// The basename hnsw_rs gives the dump's two files (`ann.hnsw.graph`, `ann.hnsw.data`).
+/// The flat graph's file in a graph directory.
+const FLAT: &str = "graph.flat";
+/// The basename hnsw_rs gave a legacy dump's two files (`ann.hnsw.graph`, `ann.hnsw.data`).
 const BASENAME: &str = "ann";
-/// The quantiser's scales, next to the dump; its absence marks an f32 graph.
+/// A legacy int8 dump's scales; its absence marked an f32 dump.
 const SCALES: &str = "ann.q8scales";
 /// hnsw_rs's (private) `NB_LAYER_MAX`: it refuses to dump a graph built with any other layer count.
 const HNSW_LAYERS: usize = 16;
@@ -32,16 +36,16 @@ const HNSW_LAYERS: usize = 16;
 /// What the graph's distance work runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GraphCodes {
-    /// A full f32 copy of every row (the format before int8 codes).
-    F32,
-    /// Int8 codes with a per-dimension scale.
+    /// The segment's own rows: no copy in the graph file.
+    Rows,
+    /// Int8 codes with a per-dimension scale, in the graph file.
     Int8,
 }
 
 /// Graph construction settings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct AnnParams {
-    /// Links per node and layer (hnsw_rs exits the process above 256).
+    /// Links per node and upper layer, twice that on layer 0 (hnsw_rs exits the process above 256).
     pub max_connections: usize,
     pub ef_construction: usize,
     pub codes: GraphCodes,
@@ -53,50 +57,34 @@ impl Default for AnnParams {
     }
 }
 
-/// The graph, over whichever vectors it keeps.
-enum Graph {
-    F32(Hnsw<'static, f32, DistDot>),
-    Int8 { hnsw: Hnsw<'static, i8, QuantDot>, quantizer: Quantizer },
-}
-
-/// A searchable graph. A reloaded graph reads its vectors from the dump's mmapped data file.
+/// A searchable graph over one segment's rows.
 pub struct AnnIndex {
-    // Declared before `loader`, and dropped by hand first: a reloaded graph borrows its loader.
-    graph: ManuallyDrop<Graph>,
-    loader: Option<NonNull<HnswIo>>,
+    graph: FlatGraph,
 }
-
-// SAFETY: the loader is owned (boxed, never shared outside this struct) and only read through the
-// graph, which is itself Send + Sync; `HnswIo` holds paths, options and a read-only mmap.
-unsafe impl Send for AnnIndex {}
-unsafe impl Sync for AnnIndex {}
 
 impl AnnIndex {
-    /// Builds a graph over `rows` (unit vectors), row i getting id i, inserting on the rayon pool.
+    /// Builds a graph over `rows` (unit vectors), row i getting node i, inserting on the rayon pool.
     pub fn build(rows: &[&[f32]], params: AnnParams) -> anyhow::Result<Self> {
         if params.max_connections == 0 || params.max_connections > 256 {
             bail!("HNSW max connections must be in 1..=256, got {}", params.max_connections);
         }
+        ensure!(!rows.is_empty(), "a graph needs rows");
         let (m, n, ef) = (params.max_connections, rows.len(), params.ef_construction);
-        let graph = match params.codes {
-            GraphCodes::F32 => {
-                let mut hnsw = Hnsw::new(m, n, HNSW_LAYERS, ef, DistDot);
+        let bytes = match params.codes {
+            GraphCodes::Rows => {
+                let hnsw = Hnsw::new(m, n, HNSW_LAYERS, ef, DistDot);
                 let data: Vec<(&[f32], usize)> = rows.iter().enumerate().map(|(i, r)| (*r, i)).collect();
                 hnsw.parallel_insert_slice(&data);
-                hnsw.set_searching_mode(true);
-                Graph::F32(hnsw)
+                FlatGraph::encode(&export(&hnsw, false)?.0, None)?
             }
             GraphCodes::Int8 => {
-                let quantizer = Quantizer::fit(rows)?;
-                let codes: Vec<Vec<i8>> = rows.iter().map(|r| quantizer.encode(r)).collect();
-                let mut hnsw = Hnsw::new(m, n, HNSW_LAYERS, ef, quantizer.distance());
-                let data: Vec<(&[i8], usize)> = codes.iter().enumerate().map(|(i, c)| (c.as_slice(), i)).collect();
-                hnsw.parallel_insert_slice(&data);
-                hnsw.set_searching_mode(true);
-                Graph::Int8 { hnsw, quantizer }
+                let (hnsw, quantizer, codes) = int8_hnsw(rows, m, ef)?;
+                let links = export(&hnsw, false)?.0;
+                drop(hnsw);
+                FlatGraph::encode(&links, Some((&quantizer, &codes)))?
             }
         };
-        Ok(Self { graph: ManuallyDrop::new(graph), loader: None })
+        Ok(Self { graph: FlatGraph::from_bytes(bytes)? })
     }
 
     /// Writes the graph to directory `dir` atomically (a `.part` directory, synced, renamed).
@@ -106,95 +94,60 @@ impl AnnIndex {
             fs::remove_dir_all(&part).with_context(|| format!("removing stale {}", part.display()))?;
         }
         fs::create_dir_all(&part).with_context(|| format!("creating {}", part.display()))?;
-        let name = match &*self.graph {
-            Graph::F32(hnsw) => hnsw.file_dump(&part, BASENAME),
-            Graph::Int8 { hnsw, quantizer } => {
-                quantizer.write(&part.join(SCALES))?;
-                hnsw.file_dump(&part, BASENAME)
-            }
-        }
-        .context("dumping the HNSW graph")?;
-        if name != BASENAME {
-            bail!("hnsw_rs dumped under {name:?}, expected {BASENAME:?}");
-        }
-        for entry in fs::read_dir(&part)? {
-            fs::File::open(entry?.path())?.sync_all()?;
-        }
+        let file = part.join(FLAT);
+        fs::write(&file, self.graph.bytes()).with_context(|| format!("writing {}", file.display()))?;
+        fs::File::open(&file)?.sync_all()?;
         durable::sync_dir(&part)?;
         durable::publish(&part, dir)
     }
 
-    /// Reloads a graph dumped by [`AnnIndex::dump`], mapping its vectors rather than reading them.
+    /// Opens a graph written by [`AnnIndex::dump`] (mapped), or a legacy hnsw_rs dump (reloaded).
     pub fn load(dir: &Path) -> anyhow::Result<Self> {
-        for suffix in ["hnsw.graph", "hnsw.data"] {
-            let file = dir.join(format!("{BASENAME}.{suffix}"));
-            if !file.is_file() {
-                bail!("HNSW dump {} is missing", file.display());
-            }
+        if is_legacy(dir) {
+            return load_legacy(dir);
         }
-        let scales = dir.join(SCALES);
-        let quantizer = if scales.exists() { Some(Quantizer::read(&scales)?) } else { None };
-        let loader = Box::new(HnswIo::new_with_options(dir, BASENAME, ReloadOptions::default().set_mmap(true)));
-        let loader = NonNull::from(Box::leak(loader));
-        // SAFETY: the loader lives on the heap until `drop`, which drops the graph first, so the
-        // graph's borrow of it never dangles; nothing else touches the loader meanwhile.
-        // hnsw_rs's loader panics on much of what a damaged dump holds (its checksum is checked
-        // before this, at start-up); a panic is an error here, and the loader is leaked.
-        let loaded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| unsafe {
-            let io = &mut *loader.as_ptr();
-            match quantizer {
-                None => io.load_hnsw::<f32, DistDot>().map(Graph::F32),
-                Some(quantizer) => io.load_hnsw::<i8, QuantDot>().and_then(|hnsw| {
-                    hnsw.get_distance().bind(&quantizer)?;
-                    Ok(Graph::Int8 { hnsw, quantizer })
-                }),
-            }
-        }));
-        let Ok(loaded) = loaded else {
-            bail!("reloading HNSW graph {}: the dump is damaged (hnsw_rs panicked)", dir.display());
-        };
-        match loaded {
-            Ok(mut graph) => {
-                match &mut graph {
-                    Graph::F32(hnsw) => hnsw.set_searching_mode(true),
-                    Graph::Int8 { hnsw, .. } => hnsw.set_searching_mode(true),
-                }
-                Ok(Self { graph: ManuallyDrop::new(graph), loader: Some(loader) })
-            }
-            Err(err) => {
-                // SAFETY: the failed load left no borrow of the loader behind.
-                drop(unsafe { Box::from_raw(loader.as_ptr()) });
-                Err(err).with_context(|| format!("reloading HNSW graph {}", dir.display()))
-            }
-        }
+        Ok(Self { graph: FlatGraph::open(&dir.join(FLAT))? })
     }
 
-    /// The sha256 over a dump's files, in a fixed order, each preceded by its length (so bytes
-    /// moved from one file to the other change it too). The scales file, where there is one, comes
-    /// last, so an f32 graph's checksum is what it was before scales existed.
-    pub fn sha256(dir: &Path) -> anyhow::Result<String> {
+    /// Whether `dir` holds a dump in hnsw_rs's format, from before the flat graph.
+    #[cfg(test)]
+    pub fn is_legacy(dir: &Path) -> bool {
+        is_legacy(dir)
+    }
+
+    /// The checksum of a graph directory, as a new record: its graph file's ([`super::checksum`]).
+    pub fn checksum(dir: &Path) -> anyhow::Result<String> {
+        checksum::of_file(&dir.join(FLAT))
+    }
+
+    /// The directory's checksum in the algorithm of `recorded`, to compare with it: a sha256
+    /// record is from before BLAKE3 (a legacy dump's, see [`AnnIndex::legacy_sha256`]).
+    pub fn checksum_as(dir: &Path, recorded: &str) -> anyhow::Result<String> {
+        if checksum::is_blake3(recorded) { Self::checksum(dir) } else { Self::legacy_sha256(dir) }
+    }
+
+    /// The sha256 recorded for legacy dumps: over the dump's files in a fixed order, each preceded
+    /// by its length (so bytes moved from one file to the other change it too), the scales file,
+    /// where there is one, last.
+    pub fn legacy_sha256(dir: &Path) -> anyhow::Result<String> {
         use std::io::{BufReader, Read};
-        let mut parts: Vec<Box<dyn Read>> = Vec::new();
-        let scales = dir.join(SCALES);
         let mut files = vec![dir.join(format!("{BASENAME}.hnsw.graph")), dir.join(format!("{BASENAME}.hnsw.data"))];
-        if scales.exists() {
-            files.push(scales);
+        if dir.join(SCALES).exists() {
+            files.push(dir.join(SCALES));
         }
+        let mut parts: Vec<Box<dyn Read>> = Vec::new();
         for path in files {
             let file = fs::File::open(&path).with_context(|| format!("opening {}", path.display()))?;
             let len = file.metadata()?.len();
             parts.push(Box::new(std::io::Cursor::new(len.to_le_bytes())));
             parts.push(Box::new(BufReader::new(file)));
         }
-        let all = parts.into_iter().reduce(|a, b| Box::new(a.chain(b))).expect("two files");
+        let all = parts.into_iter().reduce(|a, b| Box::new(a.chain(b))).expect("one file at least");
         crate::sha256::hex(all).with_context(|| format!("reading HNSW graph {}", dir.display()))
     }
 
     pub fn len(&self) -> usize {
-        match &*self.graph {
-            Graph::F32(hnsw) => hnsw.get_nb_point(),
-            Graph::Int8 { hnsw, .. } => hnsw.get_nb_point(),
-        }
+        self.graph.len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -202,37 +155,144 @@ impl AnnIndex {
     }
 
     /// What the graph's distance work runs on.
-    #[cfg(test)]
     pub fn codes(&self) -> GraphCodes {
-        match &*self.graph {
-            Graph::F32(_) => GraphCodes::F32,
-            Graph::Int8 { .. } => GraphCodes::Int8,
-        }
+        if self.graph.has_codes() { GraphCodes::Int8 } else { GraphCodes::Rows }
     }
 
-    /// The `k` nearest rows to `query` with search breadth `ef`, as (row, similarity), best first.
-    /// On int8 codes the similarity is approximate.
-    pub fn search(&self, query: &[f32], k: usize, ef: usize) -> Vec<(u32, f32)> {
+    /// Whether this graph can serve `rows`: as many nodes, and codes (if any) of their length.
+    pub fn check_fits(&self, rows: &Segment) -> anyhow::Result<()> {
+        ensure!(self.len() == rows.len(), "{} nodes for {} rows", self.len(), rows.len());
+        if self.graph.has_codes() {
+            ensure!(
+                self.graph.code_dim() == rows.dim(),
+                "codes of {} values for rows of {}",
+                self.graph.code_dim(),
+                rows.dim()
+            );
+        }
+        Ok(())
+    }
+
+    /// The `k` nearest rows of `rows` (this graph's segment) to `query` with search breadth
+    /// `ef`, as (row, similarity), best first. On int8 codes the similarity is approximate.
+    pub fn search(&self, query: &[f32], k: usize, ef: usize, rows: &Segment) -> Vec<(u32, f32)> {
         if self.is_empty() || k == 0 {
             return Vec::new();
         }
-        let found = match &*self.graph {
-            Graph::F32(hnsw) => hnsw.search(query, k, ef.max(k)),
-            Graph::Int8 { hnsw, quantizer } => hnsw.search(&quantizer.encode(query), k, ef.max(k)),
-        };
-        found.into_iter().map(|n| (n.d_id as u32, 1.0 - n.distance)).collect()
+        match self.codes() {
+            GraphCodes::Int8 => self.graph.search(query, k, ef, Scorer::Codes),
+            GraphCodes::Rows => {
+                let score = |row: u32| rows.dot(row as usize, query);
+                self.graph.search(query, k, ef, Scorer::Rows(&score))
+            }
+        }
     }
 }
 
-impl Drop for AnnIndex {
-    fn drop(&mut self) {
-        // SAFETY: dropped exactly once, here, before the loader it may borrow.
-        unsafe { ManuallyDrop::drop(&mut self.graph) };
-        if let Some(loader) = self.loader.take() {
-            // SAFETY: created by Box::leak in `load`; the graph borrowing it is gone.
-            drop(unsafe { Box::from_raw(loader.as_ptr()) });
+/// Writes an hnsw_rs dump over int8 codes of `rows` into `dir`, as galleries sealed before the
+/// flat graph hold them; the graph and its quantiser are handed back to compare with.
+#[cfg(test)]
+pub(super) fn write_legacy_dump(rows: &[&[f32]], dir: &Path) -> (Hnsw<'static, i8, QuantDot>, Quantizer) {
+    use hnsw_rs::api::AnnT;
+    let defaults = AnnParams::default();
+    let (hnsw, quantizer, _) = int8_hnsw(rows, defaults.max_connections, defaults.ef_construction).unwrap();
+    fs::create_dir_all(dir).unwrap();
+    quantizer.write(&dir.join(SCALES)).unwrap();
+    hnsw.file_dump(dir, BASENAME).unwrap();
+    (hnsw, quantizer)
+}
+
+/// hnsw_rs's graph over int8 codes, the quantiser fitted to the rows, and the codes.
+type Int8Build = (Hnsw<'static, i8, QuantDot>, Quantizer, Vec<Vec<i8>>);
+
+/// hnsw_rs's graph over int8 codes of `rows` (quantiser fitted to them), inserted on the rayon pool.
+fn int8_hnsw(rows: &[&[f32]], max_connections: usize, ef_construction: usize) -> anyhow::Result<Int8Build> {
+    let quantizer = Quantizer::fit(rows)?;
+    let codes: Vec<Vec<i8>> = rows.iter().map(|r| quantizer.encode(r)).collect();
+    let hnsw = Hnsw::new(max_connections, rows.len(), HNSW_LAYERS, ef_construction, quantizer.distance());
+    let data: Vec<(&[i8], usize)> = codes.iter().enumerate().map(|(i, c)| (c.as_slice(), i)).collect();
+    hnsw.parallel_insert_slice(&data);
+    Ok((hnsw, quantizer, codes))
+}
+
+fn is_legacy(dir: &Path) -> bool {
+    !dir.join(FLAT).exists() && dir.join(format!("{BASENAME}.hnsw.graph")).exists()
+}
+
+/// hnsw_rs's links per node (row order) and, where asked, each node's vector.
+fn export<T: Clone + Send + Sync, D: Distance<T> + Send + Sync>(
+    hnsw: &Hnsw<'_, T, D>,
+    with_vectors: bool,
+) -> anyhow::Result<(Links, Vec<Vec<T>>)> {
+    let n = hnsw.get_nb_point();
+    let indexation = hnsw.get_point_indexation();
+    let top = indexation.get_max_level_observed() as usize;
+    let mut per_node: Vec<Vec<Vec<u32>>> = vec![Vec::new(); n];
+    let mut vectors: Vec<Vec<T>> = if with_vectors { vec![Vec::new(); n] } else { Vec::new() };
+    let mut entry = None;
+    for point in indexation {
+        let row = point.get_origin_id();
+        ensure!(row < n && per_node[row].is_empty(), "the graph holds node {row} twice or past its {n} rows");
+        let level = point.get_point_id().0 as usize;
+        let mut hood = point.get_neighborhood_id();
+        hood.resize(level + 1, Vec::new());
+        hood.truncate(level + 1);
+        per_node[row] = hood.into_iter().map(|l| l.into_iter().map(|nb| nb.d_id as u32).collect()).collect();
+        if with_vectors {
+            vectors[row] = point.get_v().to_vec();
+        }
+        if level == top && entry.is_none() {
+            entry = Some(row as u32);
         }
     }
+    ensure!(per_node.iter().all(|l| !l.is_empty()), "the graph lacks some of its {n} rows");
+    let entry = entry.context("the graph has no entry node")?;
+    Ok((Links { per_node, entry }, vectors))
+}
+
+/// Reloads a legacy hnsw_rs dump and turns it into a flat graph in memory. hnsw_rs's loader
+/// panics on much of what a damaged dump holds (its checksum is checked before this, at start-up);
+/// a panic is an error here.
+fn load_legacy(dir: &Path) -> anyhow::Result<AnnIndex> {
+    for suffix in ["hnsw.graph", "hnsw.data"] {
+        let file = dir.join(format!("{BASENAME}.{suffix}"));
+        if !file.is_file() {
+            bail!("HNSW dump {} is missing", file.display());
+        }
+    }
+    let scales = dir.join(SCALES);
+    let quantizer = if scales.exists() { Some(Quantizer::read(&scales)?) } else { None };
+    // The reloaded graph borrows its loader: leaked while it lives, the loader is freed after it.
+    let loader: &'static mut HnswIo =
+        Box::leak(Box::new(HnswIo::new_with_options(dir, BASENAME, ReloadOptions::default().set_mmap(true))));
+    let loader_ptr: *mut HnswIo = loader;
+    let converted = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> anyhow::Result<Vec<u8>> {
+        match &quantizer {
+            None => {
+                let hnsw = loader.load_hnsw::<f32, DistDot>()?;
+                let (links, vectors) = export(&hnsw, true)?;
+                let refs: Vec<&[f32]> = vectors.iter().map(Vec::as_slice).collect();
+                let fitted = Quantizer::fit(&refs)?;
+                let codes: Vec<Vec<i8>> = refs.iter().map(|r| fitted.encode(r)).collect();
+                FlatGraph::encode(&links, Some((&fitted, &codes)))
+            }
+            Some(quantizer) => {
+                let hnsw = loader.load_hnsw::<i8, QuantDot>()?;
+                hnsw.get_distance().bind(quantizer)?;
+                let (links, codes) = export(&hnsw, true)?;
+                FlatGraph::encode(&links, Some((quantizer, &codes)))
+            }
+        }
+    }));
+    let Ok(converted) = converted else {
+        // The loader stays leaked: what hnsw_rs left behind in its panic may still point into it.
+        bail!("reloading HNSW graph {}: the dump is damaged (hnsw_rs panicked)", dir.display());
+    };
+    // SAFETY: the graph that borrowed the loader was dropped at the end of the closure; nothing
+    // else holds the loader.
+    drop(unsafe { Box::from_raw(loader_ptr) });
+    let bytes = converted.with_context(|| format!("reloading HNSW graph {}", dir.display()))?;
+    Ok(AnnIndex { graph: FlatGraph::from_bytes(bytes)? })
 }
 
 #[cfg(test)]
@@ -254,26 +314,67 @@ mod tests {
             .collect()
     }
 
+    fn segment_of(dir: &Path, rows: &[Vec<f32>]) -> Segment {
+        use super::super::segment::{Dtype, SegmentWriter};
+        let id = crate::encoder::EncoderId("mobilenetv2/mean/224x224/bilinear".into());
+        let mut w = SegmentWriter::create(&dir.join("seg.seg"), &id, rows[0].len(), Dtype::F32).unwrap();
+        rows.iter().for_each(|r| w.push(r).unwrap());
+        Segment::open(&w.finish().unwrap()).unwrap()
+    }
+
     #[test]
     fn a_dumped_graph_reloads_and_answers_the_same() {
         let rows = unit_rows(500, 32, 7);
         let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
-        for codes in [GraphCodes::F32, GraphCodes::Int8] {
+        let dir = tempfile::tempdir().unwrap();
+        let segment = segment_of(dir.path(), &rows);
+        for codes in [GraphCodes::Rows, GraphCodes::Int8] {
             let built = AnnIndex::build(&refs, AnnParams { codes, ..AnnParams::default() }).unwrap();
-            let dir = tempfile::tempdir().unwrap();
-            let path = dir.path().join("seg-1.ann");
+            let path = dir.path().join(format!("seg-1-{codes:?}.ann"));
             built.dump(&path).unwrap();
             assert!(!durable::part_path(&path).exists());
-            assert_eq!(path.join(SCALES).exists(), codes == GraphCodes::Int8);
             let loaded = AnnIndex::load(&path).unwrap();
             assert_eq!((loaded.len(), loaded.codes()), (500, codes));
+            loaded.check_fits(&segment).unwrap();
             for (i, q) in rows.iter().enumerate().step_by(25) {
-                let a = built.search(q, 5, 64);
-                let b = loaded.search(q, 5, 64);
+                let a = built.search(q, 5, 64, &segment);
+                let b = loaded.search(q, 5, 64, &segment);
                 assert_eq!(a[0].0 as usize, i, "a row is its own nearest neighbour ({codes:?})");
                 assert!((a[0].1 - 1.0).abs() < 0.02, "{codes:?}: self-similarity {}", a[0].1);
-                assert_eq!(a.iter().map(|x| x.0).collect::<Vec<_>>(), b.iter().map(|x| x.0).collect::<Vec<_>>());
+                assert_eq!(a, b);
             }
+        }
+    }
+
+    /// A dump in hnsw_rs's own format (galleries sealed before the flat graph) loads, answers as
+    /// hnsw_rs itself does, and dumped again (flat) reads back the same.
+    #[test]
+    fn a_legacy_hnsw_rs_dump_loads_and_dumps_flat() {
+        let rows = unit_rows(400, 32, 9);
+        let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
+        let dir = tempfile::tempdir().unwrap();
+        let segment = segment_of(dir.path(), &rows);
+        let path = dir.path().join("legacy.ann");
+        let (hnsw, quantizer) = write_legacy_dump(&refs, &path);
+        assert!(AnnIndex::is_legacy(&path));
+        let before = AnnIndex::legacy_sha256(&path).unwrap();
+        let legacy = AnnIndex::load(&path).unwrap();
+        assert_eq!((legacy.len(), legacy.codes()), (400, GraphCodes::Int8));
+        let mut agree = 0;
+        for (i, q) in rows.iter().enumerate().step_by(20) {
+            let ours: Vec<u32> = legacy.search(q, 10, 100, &segment).iter().map(|f| f.0).collect();
+            let theirs: Vec<u32> = hnsw.search(&quantizer.encode(q), 10, 100).iter().map(|n| n.d_id as u32).collect();
+            assert_eq!(ours[0] as usize, i);
+            agree += ours.iter().filter(|r| theirs.contains(r)).count();
+        }
+        assert!(agree >= 190, "{agree} of 200 neighbours agree with hnsw_rs's search");
+        assert_eq!(AnnIndex::checksum_as(&path, &before).unwrap(), before, "loading changes nothing on disk");
+        let flat = dir.path().join("flat.ann");
+        legacy.dump(&flat).unwrap();
+        assert!(!AnnIndex::is_legacy(&flat));
+        let upgraded = AnnIndex::load(&flat).unwrap();
+        for q in rows.iter().step_by(50) {
+            assert_eq!(upgraded.search(q, 10, 100, &segment), legacy.search(q, 10, 100, &segment));
         }
     }
 
@@ -288,6 +389,8 @@ mod tests {
         let refs: Vec<&[f32]> = rows.iter().map(|r| r.as_slice()).collect();
         let ann = AnnIndex::build(&refs, AnnParams::default()).unwrap();
         assert_eq!(ann.codes(), GraphCodes::Int8);
+        let dir = tempfile::tempdir().unwrap();
+        let segment = segment_of(dir.path(), &rows);
         let (mut found, mut wanted) = (0, 0);
         for i in (0..rows.len()).step_by(40) {
             let query = vectors.noisy(&rows[i]);
@@ -295,7 +398,7 @@ mod tests {
                 rows.iter().enumerate().map(|(r, row)| (r, super::super::segment::dot(row, &query))).collect();
             exact.sort_by(|a, b| b.1.total_cmp(&a.1));
             let truth: std::collections::HashSet<u32> = exact[..10].iter().map(|e| e.0 as u32).collect();
-            found += ann.search(&query, 10, 200).iter().filter(|(row, _)| truth.contains(row)).count();
+            found += ann.search(&query, 10, 200, &segment).iter().filter(|(row, _)| truth.contains(row)).count();
             wanted += 10;
         }
         let recall = found as f64 / wanted as f64;

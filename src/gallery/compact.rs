@@ -4,7 +4,6 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
-use super::catalog::PanoramaRow;
 use super::snapshot::SealedSegment;
 use super::{Gallery, remove_quietly};
 
@@ -42,17 +41,7 @@ impl Gallery {
         let before = self.catalog.panoramas().await?.len();
         if rows.is_empty() {
             // Nothing live is left: retire the segments without writing an empty one.
-            let _guard = self.write_lock.lock().await;
-            let dead: Vec<PanoramaRow> =
-                self.catalog.panoramas().await?.into_iter().filter(|p| p.state == "deleted").collect();
-            self.catalog.retire_segments(&retired, &dead.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
-            let mut next = (*self.snapshot()).clone();
-            for id in &retired {
-                next.segments.remove(id);
-            }
-            self.current.store(Arc::new(next));
-            drop(_guard);
-            self.remove_unreferenced_images(&dead).await?;
+            self.retire_empty_segments(&retired).await?;
         } else {
             self.write_segment(&snapshot, rows, &retired).await?;
         }

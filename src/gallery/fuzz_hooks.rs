@@ -47,13 +47,13 @@ pub fn read_segment(path: &Path) -> anyhow::Result<usize> {
     Ok(segment.len())
 }
 
-/// A valid segment with its graph, as seeds (the graph's two files, length-prefixed), and the
-/// start-up reader over a damaged copy of them: the segment row's checksums are the intact ones.
+/// A valid segment with its graph, as seeds (the graph file's bytes), and the start-up reader
+/// over a damaged copy of them: the segment row's checksums are the intact ones.
 pub fn graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, GraphCheck) {
     graph_target(dir, true)
 }
 
-/// As [`graph_seeds`], but the reader is hnsw_rs's loader alone, without the checksum.
+/// As [`graph_seeds`], but the reader is the graph parser alone, without the checksum in front.
 pub fn raw_graph_seeds(dir: &Path) -> (Vec<Vec<u8>>, GraphCheck) {
     graph_target(dir, false)
 }
@@ -75,23 +75,16 @@ fn graph_target(dir: &Path, verified: bool) -> (Vec<Vec<u8>>, GraphCheck) {
         file: "segments/seg-000001.seg".into(),
         ann_dir: Some("segments/seg-000001.ann".into()),
         row_count: 24,
-        file_sha256: Some(crate::sha256::file(&seg).unwrap()),
-        ann_sha256: Some(AnnIndex::sha256(&ann_dir).unwrap()),
+        file_sha256: Some(super::checksum::of_file(&seg).unwrap()),
+        ann_sha256: Some(AnnIndex::checksum(&ann_dir).unwrap()),
     };
-    let graph = std::fs::read(ann_dir.join("ann.hnsw.graph")).unwrap();
-    let vectors = std::fs::read(ann_dir.join("ann.hnsw.data")).unwrap();
-    let seed = [(graph.len() as u64).to_le_bytes().to_vec(), graph, vectors].concat();
+    let seed = std::fs::read(ann_dir.join("graph.flat")).unwrap();
     let dir = dir.to_path_buf();
     let check = move |bytes: &[u8]| -> anyhow::Result<usize> {
-        // The first 8 bytes say where the graph file ends and the data file begins.
-        let split = bytes.get(..8).map(|b| u64::from_le_bytes(b.try_into().unwrap()) as usize).unwrap_or(0);
-        let rest = bytes.get(8..).unwrap_or_default();
-        let split = split.min(rest.len());
-        std::fs::write(ann_dir.join("ann.hnsw.graph"), &rest[..split])?;
-        std::fs::write(ann_dir.join("ann.hnsw.data"), &rest[split..])?;
         if !verified {
-            return AnnIndex::load(&ann_dir).map(|a| a.len());
+            return super::graph::read_for_fuzzing(bytes);
         }
+        std::fs::write(ann_dir.join("graph.flat"), bytes)?;
         match super::repair::check_segment(&dir, &row, &encoder()) {
             Ok((_, ann)) => Ok(ann.map(|a| a.len()).unwrap_or(0)),
             Err(damage) => Err(damage.error(&dir)),

@@ -14,10 +14,13 @@
 
 mod ann;
 mod catalog;
+mod checksum;
 mod compact;
 mod disk;
+mod graph;
 mod jobs;
 mod live;
+mod merge;
 mod open;
 mod preflight;
 mod quant;
@@ -47,6 +50,7 @@ pub use disk::is_disk_full;
 pub use jobs::{EnqueueError, IngestJob, JobState, Upload};
 pub use live::LivePanoramas;
 pub(crate) use live::bounding_boxes;
+pub use merge::{MergePolicy, MergeReport};
 pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};
@@ -90,6 +94,9 @@ pub struct Gallery {
     seal_lock: Mutex<()>,
     ann_params: AnnParams,
     seal_threshold: usize,
+    merge_policy: MergePolicy,
+    /// The catalog's `data_version` the current snapshot was read at (see `refresh`).
+    seen_data_version: std::sync::atomic::AtomicI64,
     _lock_file: Option<File>,
 }
 
@@ -123,8 +130,12 @@ impl Gallery {
         self.seal_threshold = windows.max(1);
     }
 
-    /// What the graphs of segments sealed from now on keep for their distance work (int8 codes by
-    /// default; f32 copies to compare against).
+    pub fn set_merge_policy(&mut self, policy: MergePolicy) {
+        self.merge_policy = policy;
+    }
+
+    /// What the graphs of segments sealed from now on walk on (int8 codes by default, or the
+    /// segment's own rows).
     pub fn set_graph_codes(&mut self, codes: GraphCodes) {
         self.ann_params.codes = codes;
     }

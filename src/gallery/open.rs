@@ -18,6 +18,26 @@ use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGM
 use crate::encoder::EncoderId;
 
 impl Gallery {
+    /// For a read-only gallery beside a writer: loads what the writer has committed since this view
+    /// was read, if anything; true when the snapshot changed. Segments already open are shared, so
+    /// a refresh reads the catalog and only the segments sealed or merged since. On an error (a
+    /// segment retired while it was being opened) the current view stays; call again later.
+    pub async fn refresh(&self) -> anyhow::Result<bool> {
+        use std::sync::atomic::Ordering;
+        // A writer's own snapshot is the catalog's state already.
+        if self.access == Access::Write
+            || self.catalog.data_version().await? == self.seen_data_version.load(Ordering::Acquire)
+        {
+            return Ok(false);
+        }
+        let current = self.snapshot();
+        let (next, data_version) =
+            load_snapshot(&self.dir, &self.catalog, Arc::clone(&current.config), Some(&current)).await?;
+        self.current.store(Arc::new(next));
+        self.seen_data_version.store(data_version, Ordering::Release);
+        Ok(true)
+    }
+
     /// Opens the gallery in `dir`. With `create`, a missing gallery is created with that
     /// configuration, and an existing one must have been built with the same.
     pub async fn open(dir: &Path, access: Access, create: Option<&GalleryConfig>) -> anyhow::Result<Self> {
@@ -66,7 +86,8 @@ impl Gallery {
             sweep_leftovers(dir, &catalog).await?;
             super::repair::record_missing_checksums(dir, &catalog).await?;
         }
-        let snapshot = load_snapshot(dir, &catalog, Arc::new(config)).await.map_err(|e| damaged_catalog(dir, e))?;
+        let (snapshot, data_version) =
+            load_snapshot(dir, &catalog, Arc::new(config), None).await.map_err(|e| damaged_catalog(dir, e))?;
         Ok(Self {
             dir: dir.to_path_buf(),
             catalog,
@@ -76,6 +97,8 @@ impl Gallery {
             seal_lock: Mutex::new(()),
             ann_params: AnnParams::default(),
             seal_threshold: DEFAULT_SEAL_THRESHOLD,
+            merge_policy: Default::default(),
+            seen_data_version: std::sync::atomic::AtomicI64::new(data_version),
             _lock_file: lock_file,
         })
     }
@@ -132,17 +155,73 @@ fn damaged_catalog(dir: &Path, err: anyhow::Error) -> anyhow::Error {
 struct Inconsistent(String);
 
 /// Builds the in-memory view from the catalog: live panoramas, their rows, segments and graphs.
-async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>) -> anyhow::Result<Snapshot> {
+/// Segments that `previous` already has open (same id, files and checksums) are shared, not
+/// checked and loaded again. Returns the catalog's `data_version` the view was read at.
+pub(super) async fn load_snapshot(
+    dir: &Path,
+    catalog: &Catalog,
+    config: Arc<GalleryConfig>,
+    previous: Option<&Snapshot>,
+) -> anyhow::Result<(Snapshot, i64)> {
+    let started = std::time::Instant::now();
+    let state = catalog.read_state().await?;
     let mut segments = BTreeMap::new();
-    for s in catalog.segments().await? {
-        let (data, ann) = super::repair::check_segment(dir, &s, &config.encoder).map_err(|d| d.error(dir))?;
-        let owners = vec![(-1, 0); data.len()];
-        let files = std::iter::once(dir.join(&s.file)).chain(s.ann_dir.as_ref().map(|a| dir.join(a))).collect();
-        segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files });
+    let mut to_open = Vec::new();
+    for s in state.segments {
+        let files: Vec<PathBuf> =
+            std::iter::once(dir.join(&s.file)).chain(s.ann_dir.as_ref().map(|a| dir.join(a))).collect();
+        let checksums = (s.file_sha256.clone(), s.ann_sha256.clone());
+        let open = previous
+            .and_then(|p| p.segments.get(&s.id))
+            .filter(|o| o.files == files && checksums.0.is_some() && o.checksums == checksums);
+        match open {
+            Some(open) => {
+                let (data, ann) = (Arc::clone(&open.data), open.ann.clone());
+                let owners = vec![(-1, 0); data.len()];
+                segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files, checksums });
+            }
+            None => to_open.push((s, files, checksums)),
+        }
     }
+    // Checksums and graph loads are most of an open (10^6 windows: 2.3 s and 8.1 s of 11.7 s), so
+    // they hold no async worker. One segment at a time: in the one run that opened two at once, each
+    // load took 1.6-2x as long and the whole was no faster (BENCHMARKS, issue 15).
+    let opened = {
+        let (dir, encoder) = (dir.to_path_buf(), config.encoder.clone());
+        tokio::task::spawn_blocking(move || {
+            let opened: Vec<_> = to_open
+                .iter()
+                .map(|(s, _, _)| super::repair::check_segment(&dir, s, &encoder).map_err(|d| d.error(&dir)))
+                .collect();
+            (to_open, opened)
+        })
+        .await
+        .context("the segment-opening thread panicked")?
+    };
+    for ((s, files, checksums), result) in opened.0.into_iter().zip(opened.1) {
+        let (data, ann) = result?;
+        let (data, ann) = (Arc::new(data), ann.map(Arc::new));
+        let owners = vec![(-1, 0); data.len()];
+        segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files, checksums });
+    }
+    let segments_opened = started.elapsed();
     let mut spans: BTreeMap<i64, WindowSpan> = BTreeMap::new();
     let mut head: BTreeMap<i64, HeadEntry> = BTreeMap::new();
-    for w in catalog.live_windows().await? {
+    for range in state.sealed {
+        let (panorama_id, segment_id, first_row) = (range.panorama_id, range.segment_id, range.first_row);
+        let segment = segments.get_mut(&segment_id).ok_or_else(|| {
+            Inconsistent(format!("the windows of panorama {panorama_id} are in unknown segment {segment_id}"))
+        })?;
+        let rows = first_row as usize..first_row as usize + range.windows.len();
+        let slots = segment.owners.get_mut(rows).ok_or_else(|| {
+            Inconsistent(format!("the windows of panorama {panorama_id} run beyond segment {segment_id}'s rows"))
+        })?;
+        for (slot, w) in slots.iter_mut().zip(&range.windows) {
+            *slot = (panorama_id, w.0);
+        }
+        spans.insert(panorama_id, WindowSpan::Segment { segment_id, first_row, count: range.windows.len() as u32 });
+    }
+    for w in state.windows {
         match w.location {
             WindowLocation::Segment { segment_id, row } => {
                 let segment = segments.get_mut(&segment_id).ok_or_else(|| {
@@ -193,19 +272,25 @@ async fn load_snapshot(dir: &Path, catalog: &Catalog, config: Arc<GalleryConfig>
         }
     }
     let mut panoramas = LivePanoramas::default();
-    for row in catalog.panoramas().await? {
+    for row in state.panoramas {
         if row.state != "ready" {
             continue;
         }
         let span = spans.remove(&row.id).ok_or_else(|| Inconsistent(format!("panorama {} has no windows", row.id)))?;
         panoramas.insert(Arc::new(record_from_row(&row, span)?));
     }
-    Ok(Snapshot {
+    tracing::debug!(
+        segments_ms = segments_opened.as_millis(),
+        catalog_rows_ms = (started.elapsed() - segments_opened).as_millis(),
+        "snapshot loaded"
+    );
+    let snapshot = Snapshot {
         config,
         panoramas,
         segments: segments.into_iter().map(|(id, s)| (id, Arc::new(s))).collect(),
         head: Head { entries: head.into_iter().map(|(id, e)| (id, Arc::new(e))).collect() },
-    })
+    };
+    Ok((snapshot, state.data_version))
 }
 
 /// Removes files under `segments/` and `images/` that the catalog does not name: the leftovers of

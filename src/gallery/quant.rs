@@ -7,7 +7,6 @@
 //! spread (as PCA-whitened ones are) each keep their full 8 bits.
 
 use std::fs;
-use std::io::Write;
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
 
@@ -39,8 +38,24 @@ impl Quantizer {
         Ok(Self { scale: max_abs.into_iter().map(|m| if m > 0.0 { m / 127.0 } else { 1.0 }).collect() })
     }
 
+    /// Scales read back from a graph file; each must be finite and positive.
+    pub fn from_scales(scale: Vec<f32>) -> anyhow::Result<Self> {
+        ensure!(!scale.is_empty() && scale.iter().all(|s| s.is_finite() && *s > 0.0), "a bad quantiser scale");
+        Ok(Self { scale })
+    }
+
     pub fn dim(&self) -> usize {
         self.scale.len()
+    }
+
+    pub fn scales(&self) -> &[f32] {
+        &self.scale
+    }
+
+    /// `query` times the scales: its dot with a row's codes ([`code_dot`]) is the dot with the
+    /// decoded row, the query itself not quantised.
+    pub fn weighted_query(&self, query: &[f32]) -> Vec<f32> {
+        query.iter().zip(&self.scale).map(|(q, s)| q * s).collect()
     }
 
     /// The codes of `v`; values beyond the fitted range (a query's) saturate.
@@ -61,7 +76,9 @@ impl Quantizer {
     }
 
     /// Writes the scales to `path` (magic, dim as u32, then f32 scales, little endian).
+    #[cfg(test)]
     pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        use std::io::Write;
         let mut out = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut bytes = Vec::with_capacity(12 + 4 * self.dim());
         bytes.extend_from_slice(MAGIC);
@@ -133,6 +150,24 @@ dispatched! {
     }
 }
 
+dispatched! {
+    /// `Σ w[d] c[d]`: a weighted query against one row's codes, over sixteen partial sums.
+    pub fn code_dot(w: &[f32], c: &[i8]) -> f32 {
+        const LANES: usize = 16;
+        let n = w.len().min(c.len());
+        let (w, c) = (&w[..n], &c[..n]);
+        let mut acc = [0f32; LANES];
+        let (wc, cc) = (w.chunks_exact(LANES), c.chunks_exact(LANES));
+        let tail: f32 = wc.remainder().iter().zip(cc.remainder()).map(|(w, c)| w * f32::from(*c)).sum();
+        for (w, c) in wc.zip(cc) {
+            for k in 0..LANES {
+                acc[k] += w[k] * f32::from(c[k]);
+            }
+        }
+        acc.iter().sum::<f32>() + tail
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,6 +204,9 @@ mod tests {
             for isa in Isa::available() {
                 let fast = f64::from(with_isa(isa, || weighted_dot(&w, &a, &b)));
                 assert!((fast - slow).abs() < 1e-4 * slow.abs().max(1.0), "len {len}, {isa:?}: {fast} vs {slow}");
+                let asymmetric: f64 = (0..len).map(|i| f64::from(w[i]) * f64::from(a[i])).sum();
+                let fast = f64::from(with_isa(isa, || code_dot(&w, &a)));
+                assert!((fast - asymmetric).abs() < 1e-4 * asymmetric.abs().max(1.0), "code_dot, len {len}, {isa:?}");
             }
         }
     }

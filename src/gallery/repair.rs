@@ -1,8 +1,9 @@
 //! Damage found at start-up, and its repair.
 //!
-//! Every segment and graph is checked against the sha256 its catalog row recorded before any parser
-//! reads it (hnsw_rs's loader trusts its input: a flipped length is a panic, an exit or an
-//! out-of-bounds read), and the catalog gets SQLite's `quick_check`. Damage is a [`Damaged`]
+//! Every segment and graph is checked against the checksum its catalog row recorded before any parser
+//! reads it (hnsw_rs's loader, which dumps sealed before the flat graph still go through, trusts
+//! its input: a flipped length is a panic, an exit or an out-of-bounds read), and the catalog gets
+//! SQLite's `quick_check`. Damage is a [`Damaged`]
 //! error that names the file and the repair; nothing is served from a damaged gallery.
 //!
 //! [`Gallery::repair`] rebuilds what is damaged from what is intact: a graph from its segment's
@@ -71,10 +72,11 @@ pub(super) fn check_segment(
 ) -> Result<(Segment, Option<AnnIndex>), SegmentDamage> {
     let data_damage = |what: String| SegmentDamage::Data { file: s.file.clone(), what };
     let path = dir.join(&s.file);
+    let started = std::time::Instant::now();
     if let Some(want) = &s.file_sha256 {
-        match crate::sha256::file(&path) {
+        match super::checksum::of_file_as(&path, want) {
             Ok(got) if &got == want => {}
-            Ok(got) => return Err(data_damage(format!("sha256 {got}, the catalog recorded {want}"))),
+            Ok(got) => return Err(data_damage(format!("checksum {got}, the catalog recorded {want}"))),
             Err(err) => return Err(data_damage(format!("{err:#}"))),
         }
     }
@@ -93,14 +95,19 @@ pub(super) fn check_segment(
             // unverified dump, so the graph is built again from the rows, in memory.
             return rows_graph(&data).map_err(|e| format!("{e:#}"));
         };
-        let got = AnnIndex::sha256(&ann_path).map_err(|e| format!("{e:#}"))?;
+        let got = AnnIndex::checksum_as(&ann_path, want).map_err(|e| format!("{e:#}"))?;
         if &got != want {
-            return Err(format!("sha256 {got}, the catalog recorded {want}"));
+            return Err(format!("checksum {got}, the catalog recorded {want}"));
         }
+        let checked = started.elapsed();
         let ann = AnnIndex::load(&ann_path).map_err(|e| format!("{e:#}"))?;
-        if ann.len() != data.len() {
-            return Err(format!("{} nodes for {} rows", ann.len(), data.len()));
-        }
+        tracing::debug!(
+            segment = %s.file,
+            checksums_ms = checked.as_millis(),
+            graph_load_ms = (started.elapsed() - checked).as_millis(),
+            "segment opened"
+        );
+        ann.check_fits(&data).map_err(|e| format!("{e:#}"))?;
         Ok(ann)
     })();
     match graph {
@@ -127,8 +134,10 @@ pub(super) async fn open_catalog(dir: &Path, writable: bool) -> anyhow::Result<C
     let damaged = |err: anyhow::Error| -> anyhow::Error {
         if is_corrupt_database(&err) { Damaged::new(dir, CATALOG, format!("{err:#}")).into() } else { err }
     };
+    let started = std::time::Instant::now();
     let catalog = Catalog::open(&path, writable).await.map_err(damaged)?;
     let problems = catalog.quick_check().await.map_err(damaged)?;
+    tracing::debug!(open_and_check_ms = started.elapsed().as_millis(), "catalog opened");
     if !problems.is_empty() {
         let shown: Vec<&str> = problems.iter().take(3).map(String::as_str).collect();
         bail!(Damaged::new(dir, CATALOG, format!("SQLite's quick_check: {}", shown.join("; "))));
@@ -155,7 +164,7 @@ pub(super) async fn record_missing_checksums(dir: &Path, catalog: &Catalog) -> a
         if s.ann_dir.is_some() {
             rebuild_graph(dir, catalog, &s, &data).await?;
         } else {
-            catalog.set_segment_checksums(s.id, &crate::sha256::file(&dir.join(&s.file))?, None).await?;
+            catalog.set_segment_checksums(s.id, &super::checksum::of_file(&dir.join(&s.file))?, None).await?;
         }
         tracing::info!(segment = %s.file, "recorded the checksums of a segment sealed before they were kept");
     }
@@ -359,8 +368,8 @@ async fn rebuild_graph(dir: &Path, catalog: &Catalog, s: &SegmentRow, data: &Seg
         fs::remove_dir_all(&path).with_context(|| format!("removing {}", path.display()))?;
     }
     ann.dump(&path)?;
-    let file_sha = crate::sha256::file(&dir.join(&s.file))?;
-    catalog.set_segment_checksums(s.id, &file_sha, Some(&AnnIndex::sha256(&path)?)).await
+    let file_sum = super::checksum::of_file(&dir.join(&s.file))?;
+    catalog.set_segment_checksums(s.id, &file_sum, Some(&AnnIndex::checksum(&path)?)).await
 }
 
 /// Copies every row SQLite can still read from the damaged catalog into a fresh one, and puts the
@@ -552,7 +561,7 @@ mod tests {
         let segment = catalog.segments().await.unwrap().remove(0);
         assert!(segment.file_sha256.is_some() && segment.ann_sha256.is_some(), "{segment:?}");
         catalog.close().await;
-        let graph = dir.path().join(segment.ann_dir.unwrap()).join("ann.hnsw.data");
+        let graph = dir.path().join(segment.ann_dir.unwrap()).join("graph.flat");
         let mut bytes = fs::read(&graph).unwrap();
         let last = bytes.len() - 3;
         bytes[last] ^= 0x10;
@@ -560,6 +569,49 @@ mod tests {
         let err = Gallery::open(dir.path(), Access::ReadOnly, None).await.err().unwrap();
         assert_eq!(damaged_file(&err).as_deref(), Some("segments/seg-000001.ann"), "{err:#}");
         assert!(format!("{err:#}").contains("panoloc gallery verify --repair"), "{err:#}");
+    }
+
+    /// A gallery sealed before the flat graph and BLAKE3: sha256 records and an hnsw_rs dump.
+    /// Start-up checks the dump against its sha256 and loads it; it finds every row itself.
+    #[tokio::test]
+    async fn a_segment_with_an_hnsw_rs_dump_and_sha256_records_still_opens() {
+        let dir = tempfile::tempdir().unwrap();
+        build(dir.path()).await;
+        let catalog = Catalog::open(&dir.path().join(CATALOG), true).await.unwrap();
+        let segment = catalog.segments().await.unwrap().remove(0);
+        let data = Segment::open(&dir.path().join(&segment.file)).unwrap();
+        let rows: Vec<Vec<f32>> = (0..data.len()).map(|r| data.row(r)).collect();
+        let refs: Vec<&[f32]> = rows.iter().map(Vec::as_slice).collect();
+        let ann_dir = dir.path().join(segment.ann_dir.as_ref().unwrap());
+        fs::remove_dir_all(&ann_dir).unwrap();
+        super::super::ann::write_legacy_dump(&refs, &ann_dir);
+        let file_sha = crate::sha256::file(&dir.path().join(&segment.file)).unwrap();
+        catalog
+            .set_segment_checksums(segment.id, &file_sha, Some(&AnnIndex::legacy_sha256(&ann_dir).unwrap()))
+            .await
+            .unwrap();
+        let segment = catalog.segments().await.unwrap().remove(0);
+        catalog.close().await;
+        let encoder = data.encoder().clone();
+        let (data, ann) = check_segment(dir.path(), &segment, &encoder).map_err(|d| d.error(dir.path())).unwrap();
+        let ann = ann.unwrap();
+        for (r, row) in rows.iter().enumerate() {
+            // Some of these rows are equal: the best match must be the query's own vector.
+            let best = ann.search(row, 1, 16, &data)[0].0 as usize;
+            assert_eq!(&rows[best], row, "row {r}: the graph's best is row {best}");
+        }
+        let gallery = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+        assert_eq!(gallery.snapshot().panorama_count(), 3);
+        assert!(gallery.verify().await.unwrap().is_empty());
+        drop(gallery);
+        // The same dump with one byte changed is refused by its sha256.
+        let file = ann_dir.join("ann.hnsw.data");
+        let mut bytes = fs::read(&file).unwrap();
+        let middle = bytes.len() / 2;
+        bytes[middle] ^= 0x01;
+        fs::write(&file, bytes).unwrap();
+        let err = Gallery::open(dir.path(), Access::ReadOnly, None).await.err().unwrap();
+        assert_eq!(damaged_file(&err).as_deref(), Some(segment.ann_dir.as_deref().unwrap()), "{err:#}");
     }
 
     #[tokio::test]

@@ -20,7 +20,20 @@ impl Gallery {
     /// when the head was empty.
     pub async fn seal(&self) -> anyhow::Result<Option<i64>> {
         self.ensure_writable()?;
-        let _seal = self.seal_lock.lock().await;
+        let seal = self.seal_lock.lock().await;
+        self.seal_holding(seal).await
+    }
+
+    /// Seals the head unless a seal or merge is running (it would wait for a merge of minutes):
+    /// the head then stays searchable, exactly, and the next add seals it.
+    pub(super) async fn seal_unless_busy(&self) -> anyhow::Result<Option<i64>> {
+        match self.seal_lock.try_lock() {
+            Ok(seal) => self.seal_holding(seal).await,
+            Err(_) => Ok(None),
+        }
+    }
+
+    async fn seal_holding(&self, _seal: tokio::sync::MutexGuard<'_, ()>) -> anyhow::Result<Option<i64>> {
         let snapshot = self.snapshot();
         let entries: Vec<Arc<HeadEntry>> = snapshot.head().cloned().collect();
         if entries.is_empty() {
@@ -68,8 +81,8 @@ impl Gallery {
                 ann.dump(&ann_path)?;
             }
             // Read back from disk: what start-up will check the files against.
-            let file_sha = crate::sha256::file(&seg_path)?;
-            let ann_sha = ann.as_ref().map(|_| AnnIndex::sha256(&ann_path)).transpose()?;
+            let file_sha = super::checksum::of_file(&seg_path)?;
+            let ann_sha = ann.as_ref().map(|_| AnnIndex::checksum(&ann_path)).transpose()?;
             Ok((Segment::open(&seg_path)?, ann, rows, (file_sha, ann_sha)))
         })
         .await
@@ -99,11 +112,8 @@ impl Gallery {
         let moved: HashSet<i64> = rows.iter().map(|r| r.0).collect();
         let mut purged = Vec::new();
         if !retired.is_empty() {
-            for p in self.catalog.panoramas().await? {
-                if p.state == "deleted" && !moved.contains(&p.id) {
-                    purged.push(p);
-                }
-            }
+            purged = self.catalog.tombstones_only_in(retired).await?;
+            purged.retain(|p| !moved.contains(&p.id));
         }
         let purged_ids: Vec<i64> = purged.iter().map(|p| p.id).collect();
         crate::phase::mark("seal.catalog_commit");
@@ -140,11 +150,35 @@ impl Gallery {
             next.segments.remove(id);
         }
         let files = files.to_vec();
-        next.segments.insert(segment_id, Arc::new(SealedSegment { id: segment_id, data: segment, ann, owners, files }));
+        next.segments.insert(
+            segment_id,
+            Arc::new(SealedSegment {
+                id: segment_id,
+                data: Arc::new(segment),
+                ann: ann.map(Arc::new),
+                owners,
+                files,
+                checksums: (Some(file_sha), ann_sha),
+            }),
+        );
         self.current.store(Arc::new(next));
         drop(_guard);
         self.remove_unreferenced_images(&purged).await?;
         Ok(segment_id)
+    }
+
+    /// Retires segments that hold no live rows, purging the tombstones that had rows only there.
+    pub(super) async fn retire_empty_segments(&self, retired: &[i64]) -> anyhow::Result<()> {
+        let _guard = self.write_lock.lock().await;
+        let dead = self.catalog.tombstones_only_in(retired).await?;
+        self.catalog.retire_segments(retired, &dead.iter().map(|p| p.id).collect::<Vec<_>>()).await?;
+        let mut next = (*self.snapshot()).clone();
+        for id in retired {
+            next.segments.remove(id);
+        }
+        self.current.store(Arc::new(next));
+        drop(_guard);
+        self.remove_unreferenced_images(&dead).await
     }
 
     /// File names for a new segment that no catalog row or file on disk uses yet.

@@ -222,13 +222,7 @@ impl Segment {
                     .map(|(b, q)| f32::from_le_bytes(b.try_into().expect("4 bytes")) * q)
                     .sum()
             }
-            Dtype::F16 => {
-                let mut acc = [0f32; 8];
-                for (i, (b, q)) in bytes.chunks_exact(2).zip(query).enumerate() {
-                    acc[i % 8] += f16::from_le_bytes(b.try_into().expect("2 bytes")).to_f32() * q;
-                }
-                acc.iter().sum()
-            }
+            Dtype::F16 => crate::kernels::half_dot::dot_f16(bytes, query),
         }
     }
 }

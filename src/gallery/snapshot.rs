@@ -75,8 +75,12 @@ impl WindowSpan {
 /// A sealed segment, its graph, and which window each row holds.
 pub struct SealedSegment {
     pub(super) id: i64,
-    pub(super) data: Segment,
-    pub(super) ann: Option<AnnIndex>,
+    /// Shared with later snapshots of a read-only gallery that reload the catalog (`refresh`).
+    pub(super) data: Arc<Segment>,
+    pub(super) ann: Option<Arc<AnnIndex>>,
+    /// The checksums the catalog recorded (file, graph): with the id and files, what tells a
+    /// refresh that a segment it already has open is the one the catalog names.
+    pub(super) checksums: (Option<String>, Option<String>),
     /// (panorama id, window index) per row. Rows of tombstoned panoramas stay until compaction.
     pub(super) owners: Vec<(i64, u32)>,
     /// The segment file and graph directory, removed once compaction has retired the segment.
@@ -90,7 +94,7 @@ impl SegmentView for SealedSegment {
     fn candidates(&self, query: &[f32], k: usize, ef: usize, out: &mut Vec<i64>) {
         match &self.ann {
             Some(ann) if self.owners.len() > ef => {
-                out.extend(ann.search(query, k, ef).into_iter().map(|(row, _)| self.owners[row as usize].0))
+                out.extend(ann.search(query, k, ef, &self.data).into_iter().map(|(row, _)| self.owners[row as usize].0))
             }
             _ => out.extend(self.owners.iter().map(|o| o.0)),
         }

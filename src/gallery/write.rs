@@ -158,7 +158,7 @@ impl Gallery {
         // The batch has committed: a failed seal (a full disk) leaves it in the head, searchable, and
         // must not be reported as a failed add. The next add tries again.
         if head_windows >= self.seal_threshold
-            && let Err(err) = self.seal().await
+            && let Err(err) = self.seal_unless_busy().await
         {
             tracing::warn!(error = %format!("{err:#}"), "sealing the head failed; it stays in the catalog");
         }

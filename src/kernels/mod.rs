@@ -6,6 +6,7 @@
 
 pub(crate) mod dispatch;
 pub(crate) mod gemm;
+pub(crate) mod half_dot;
 pub(crate) mod vector;
 
 pub(crate) use dispatch::dispatched;

@@ -5,6 +5,7 @@
 
 use std::path::Path;
 use std::str::FromStr;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
@@ -93,6 +94,16 @@ pub enum WindowLocation {
     Head { descriptor: Vec<f32> },
 }
 
+/// A sealed panorama's windows: consecutive rows of one segment from `first_row`, in window order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SealedRange {
+    pub panorama_id: i64,
+    pub segment_id: i64,
+    pub first_row: u32,
+    /// Per row, in row order.
+    pub windows: Vec<SealedWindowAngles>,
+}
+
 /// A sealed segment's catalog entry; paths are relative to the gallery directory.
 #[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct SegmentRow {
@@ -100,9 +111,10 @@ pub struct SegmentRow {
     pub file: String,
     pub ann_dir: Option<String>,
     pub row_count: i64,
-    /// sha256 of the segment file; None in a gallery sealed before checksums were recorded.
+    /// Checksum of the segment file (`blake3:<hex>`, or a bare sha256 from before, see
+    /// `gallery::checksum`); None in a gallery sealed before checksums were recorded.
     pub file_sha256: Option<String>,
-    /// sha256 over the graph's files (see `ann::AnnIndex::sha256`).
+    /// Checksum of the graph (see `ann::AnnIndex::checksum`).
     pub ann_sha256: Option<String>,
 }
 
@@ -123,11 +135,26 @@ pub struct RowAssignment {
     pub row: u32,
 }
 
+/// The rows a snapshot is built from, as one transaction saw them (see [`Catalog::read_state`]).
+pub struct CatalogState {
+    pub data_version: i64,
+    pub segments: Vec<SegmentRow>,
+    /// The `windows` rows of live panoramas (the head's), by panorama and window index.
+    pub windows: Vec<WindowRow>,
+    /// Each live sealed panorama's row range, by panorama.
+    pub sealed: Vec<SealedRange>,
+    pub panoramas: Vec<PanoramaRow>,
+}
+
 pub struct Catalog {
     pool: SqlitePool,
     /// Whether `segments` has the checksum columns (a read-only open of a catalog that no writer of
     /// this version has migrated yet lacks them).
     has_checksums: bool,
+    /// Whether `sealed_panoramas` exists (migration 0006); without it, as in a read-only open of an
+    /// older catalog, every sealed window is a `windows` row. Checked again while false: a writer
+    /// may migrate the catalog under a reader that follows it.
+    has_sealed_panoramas: AtomicBool,
 }
 
 impl Catalog {
@@ -263,6 +290,9 @@ impl Catalog {
         // One connection: the gallery has one writer, and SQLite serialises writes anyway.
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
+            // Kept for the process's life: `data_version` is per connection.
+            .idle_timeout(None)
+            .max_lifetime(None)
             .connect_with(options)
             .await
             .with_context(|| format!("opening gallery catalog {}", path.display()))?;
@@ -273,7 +303,20 @@ impl Catalog {
             sqlx::query_scalar("SELECT count(*) FROM pragma_table_info('segments') WHERE name = 'file_sha256'")
                 .fetch_one(&pool)
                 .await?;
-        Ok(Self { pool, has_checksums: has_checksums == 1 })
+        Ok(Self { pool, has_checksums: has_checksums == 1, has_sealed_panoramas: AtomicBool::new(false) })
+    }
+
+    /// Whether the catalog has `sealed_panoramas`; once it has, it always will.
+    async fn has_sealed_panoramas<'e>(&self, on: impl sqlx::SqliteExecutor<'e>) -> anyhow::Result<bool> {
+        if self.has_sealed_panoramas.load(Ordering::Relaxed) {
+            return Ok(true);
+        }
+        let found: i64 =
+            sqlx::query_scalar("SELECT count(*) FROM sqlite_schema WHERE type = 'table' AND name = 'sealed_panoramas'")
+                .fetch_one(on)
+                .await?;
+        self.has_sealed_panoramas.store(found == 1, Ordering::Relaxed);
+        Ok(found == 1)
     }
 
     pub async fn meta(&self, key: &str) -> anyhow::Result<Option<String>> {
@@ -407,19 +450,73 @@ impl Catalog {
 
     /// Every panorama, tombstones included, by id.
     pub async fn panoramas(&self) -> anyhow::Result<Vec<PanoramaRow>> {
-        Ok(sqlx::query_as(&format!("SELECT {PANORAMA_COLUMNS} FROM panoramas ORDER BY id"))
-            .fetch_all(&self.pool)
-            .await?)
+        Self::panoramas_on(&mut *self.pool.acquire().await?).await
     }
 
-    /// The windows of live panoramas, by panorama and window index.
+    async fn panoramas_on(conn: &mut SqliteConnection) -> anyhow::Result<Vec<PanoramaRow>> {
+        Ok(sqlx::query_as(&format!("SELECT {PANORAMA_COLUMNS} FROM panoramas ORDER BY id")).fetch_all(conn).await?)
+    }
+
+    /// Everything a snapshot is built from, read in one transaction, so that a writer committing
+    /// meanwhile (a reader following it) cannot mix two states; with SQLite's `data_version`,
+    /// which changes on this connection whenever another one commits.
+    pub async fn read_state(&self) -> anyhow::Result<CatalogState> {
+        let mut conn = self.pool.acquire().await?;
+        sqlx::query("BEGIN").execute(&mut *conn).await?;
+        let state = async {
+            let data_version: i64 = sqlx::query_scalar("PRAGMA data_version").fetch_one(&mut *conn).await?;
+            let segments = self.segments_on(&mut conn).await?;
+            let windows = Self::head_windows_on(&mut conn).await?;
+            let sealed = self.sealed_ranges_on(&mut conn).await?;
+            let panoramas = Self::panoramas_on(&mut conn).await?;
+            anyhow::Ok(CatalogState { data_version, segments, windows, sealed, panoramas })
+        }
+        .await;
+        // A read transaction: ending it can only fail if the connection is gone.
+        if let Err(err) = sqlx::query("COMMIT").execute(&mut *conn).await {
+            conn.close_on_drop();
+            return Err(state.err().unwrap_or_else(|| err.into()));
+        }
+        state
+    }
+
+    /// SQLite's `data_version` on the pooled connection: it changes when another connection commits.
+    pub async fn data_version(&self) -> anyhow::Result<i64> {
+        Ok(sqlx::query_scalar("PRAGMA data_version").fetch_one(&self.pool).await?)
+    }
+
+    /// The windows of live panoramas, by panorama and window index: the head's rows, and each sealed
+    /// panorama's row range expanded to one entry per window.
     pub async fn live_windows(&self) -> anyhow::Result<Vec<WindowRow>> {
+        self.live_windows_on(&mut *self.pool.acquire().await?).await
+    }
+
+    async fn live_windows_on(&self, conn: &mut SqliteConnection) -> anyhow::Result<Vec<WindowRow>> {
+        let mut out = Self::head_windows_on(conn).await?;
+        for range in self.sealed_ranges_on(conn).await? {
+            for (i, w) in range.windows.iter().enumerate() {
+                out.push(WindowRow {
+                    panorama_id: range.panorama_id,
+                    window_index: w.0,
+                    yaw_deg: w.1,
+                    fov_deg: w.2,
+                    location: WindowLocation::Segment { segment_id: range.segment_id, row: range.first_row + i as u32 },
+                });
+            }
+        }
+        out.sort_by_key(|w| (w.panorama_id, w.window_index));
+        Ok(out)
+    }
+
+    /// The `windows` rows of live panoramas: the head's, and any sealed window migration 0006 left
+    /// there (not contiguous), which is still reported so that opening finds the inconsistency.
+    async fn head_windows_on(conn: &mut SqliteConnection) -> anyhow::Result<Vec<WindowRow>> {
         let rows = sqlx::query(
             "SELECT w.panorama_id, w.window_index, w.yaw_deg, w.fov_deg, w.segment_id, w.row, w.descriptor \
              FROM windows w JOIN panoramas p ON p.id = w.panorama_id WHERE p.state = 'ready' \
              ORDER BY w.panorama_id, w.window_index",
         )
-        .fetch_all(&self.pool)
+        .fetch_all(&mut *conn)
         .await?;
         rows.into_iter()
             .map(|r| {
@@ -442,13 +539,41 @@ impl Catalog {
             .collect()
     }
 
+    /// The row ranges of live sealed panoramas.
+    async fn sealed_ranges_on(&self, conn: &mut SqliteConnection) -> anyhow::Result<Vec<SealedRange>> {
+        if !self.has_sealed_panoramas(&mut *conn).await? {
+            return Ok(Vec::new());
+        }
+        let rows = sqlx::query(
+            "SELECT s.panorama_id, s.segment_id, s.first_row, s.windows FROM sealed_panoramas s \
+             JOIN panoramas p ON p.id = s.panorama_id WHERE p.state = 'ready' ORDER BY s.panorama_id",
+        )
+        .fetch_all(&mut *conn)
+        .await?;
+        rows.into_iter()
+            .map(|r| {
+                let panorama_id: i64 = r.get(0);
+                Ok(SealedRange {
+                    panorama_id,
+                    segment_id: r.get(1),
+                    first_row: sealed_row(r.get(2), 0)?,
+                    windows: parse_sealed_windows(panorama_id, r.get(3))?,
+                })
+            })
+            .collect()
+    }
+
     pub async fn segments(&self) -> anyhow::Result<Vec<SegmentRow>> {
+        self.segments_on(&mut *self.pool.acquire().await?).await
+    }
+
+    async fn segments_on(&self, conn: &mut SqliteConnection) -> anyhow::Result<Vec<SegmentRow>> {
         let sql = if self.has_checksums {
             "SELECT id, file, ann_dir, row_count, file_sha256, ann_sha256 FROM segments ORDER BY id"
         } else {
             "SELECT id, file, ann_dir, row_count, NULL AS file_sha256, NULL AS ann_sha256 FROM segments ORDER BY id"
         };
-        Ok(sqlx::query_as(sql).fetch_all(&self.pool).await?)
+        Ok(sqlx::query_as(sql).fetch_all(conn).await?)
     }
 
     /// Records a segment's checksums (after a seal, a repaired graph, or for a gallery sealed
@@ -475,16 +600,16 @@ impl Catalog {
         Ok(())
     }
 
-    /// Every window stored in segment `id`, live or tombstoned.
+    /// Every window stored in segment `id`, live or tombstoned, by row.
     pub async fn segment_windows(&self, id: i64) -> anyhow::Result<Vec<SegmentWindow>> {
         let rows = sqlx::query(
             "SELECT w.panorama_id, w.window_index, w.row, p.state = 'ready' FROM windows w \
-             JOIN panoramas p ON p.id = w.panorama_id WHERE w.segment_id = ? ORDER BY w.row",
+             JOIN panoramas p ON p.id = w.panorama_id WHERE w.segment_id = ?",
         )
         .bind(id)
         .fetch_all(&self.pool)
         .await?;
-        Ok(rows
+        let mut out: Vec<SegmentWindow> = rows
             .into_iter()
             .map(|r| SegmentWindow {
                 panorama_id: r.get(0),
@@ -492,7 +617,26 @@ impl Catalog {
                 row: r.get::<i64, _>(2) as u32,
                 live: r.get(3),
             })
-            .collect())
+            .collect();
+        let sealed = if self.has_sealed_panoramas(&self.pool).await? {
+            sqlx::query(
+                "SELECT s.panorama_id, s.first_row, s.windows, p.state = 'ready' FROM sealed_panoramas s \
+                 JOIN panoramas p ON p.id = s.panorama_id WHERE s.segment_id = ?",
+            )
+            .bind(id)
+            .fetch_all(&self.pool)
+            .await?
+        } else {
+            Vec::new()
+        };
+        for r in sealed {
+            let (panorama_id, first_row, live): (i64, i64, bool) = (r.get(0), r.get(1), r.get(3));
+            for (i, w) in parse_sealed_windows(panorama_id, r.get(2))?.into_iter().enumerate() {
+                out.push(SegmentWindow { panorama_id, window_index: w.0, row: sealed_row(first_row, i)?, live });
+            }
+        }
+        out.sort_by_key(|w| w.row);
+        Ok(out)
     }
 
     /// Replaces every window of a panorama with `windows` in the head (their descriptors inline),
@@ -502,6 +646,10 @@ impl Catalog {
         let body = async {
             let conn = tx.conn();
             sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(panorama_id).execute(&mut *conn).await?;
+            sqlx::query("DELETE FROM sealed_panoramas WHERE panorama_id = ?")
+                .bind(panorama_id)
+                .execute(&mut *conn)
+                .await?;
             for &(index, yaw, fov, descriptor) in windows {
                 sqlx::query(
                     "INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, descriptor) VALUES (?, ?, ?, ?, ?)",
@@ -529,15 +677,18 @@ impl Catalog {
             let conn = tx.conn();
             sqlx::query(
                 "UPDATE panoramas SET state = 'deleted', updated_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
-                 WHERE state = 'ready' AND id IN (SELECT panorama_id FROM windows WHERE segment_id = ?)",
+                 WHERE state = 'ready' AND (id IN (SELECT panorama_id FROM windows WHERE segment_id = ?1) \
+                 OR id IN (SELECT panorama_id FROM sealed_panoramas WHERE segment_id = ?1))",
             )
             .bind(id)
             .execute(&mut *conn)
             .await?;
             sqlx::query("DELETE FROM windows WHERE segment_id = ?").bind(id).execute(&mut *conn).await?;
+            sqlx::query("DELETE FROM sealed_panoramas WHERE segment_id = ?").bind(id).execute(&mut *conn).await?;
             let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
                 "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
-                 (SELECT 1 FROM windows w WHERE w.panorama_id = p.id)"
+                 (SELECT 1 FROM windows w WHERE w.panorama_id = p.id) AND NOT EXISTS \
+                 (SELECT 1 FROM sealed_panoramas s WHERE s.panorama_id = p.id)"
             ))
             .fetch_all(&mut *conn)
             .await?;
@@ -554,8 +705,9 @@ impl Catalog {
         self.tombstone(id).await.map(|_| ())
     }
 
-    /// Publishes a written segment: registers it, points its windows at their rows, and drops their
-    /// head descriptors, in one transaction. `retired` segments (compaction's inputs) and purged
+    /// Publishes a written segment: registers it, records each panorama's row range (one catalog row
+    /// per panorama), and drops the head's window rows, in one transaction. Each panorama's windows
+    /// must be consecutive rows, in window order. `retired` segments (compaction's inputs) and purged
     /// tombstones go in the same transaction.
     pub async fn publish_segment(
         &self,
@@ -581,20 +733,8 @@ impl Catalog {
             .fetch_one(&mut *conn)
             .await?
             .get(0);
-            for a in rows {
-                let done = sqlx::query(
-                    "UPDATE windows SET segment_id = ?, row = ?, descriptor = NULL \
-                     WHERE panorama_id = ? AND window_index = ?",
-                )
-                .bind(segment_id)
-                .bind(i64::from(a.row))
-                .bind(a.panorama_id)
-                .bind(i64::from(a.window_index))
-                .execute(&mut *conn)
-                .await?;
-                if done.rows_affected() != 1 {
-                    bail!("window {} of panorama {} vanished while sealing", a.window_index, a.panorama_id);
-                }
+            for group in rows.chunk_by(|a, b| a.panorama_id == b.panorama_id) {
+                publish_panorama(conn, segment_id, group).await?;
             }
             purge(conn, purged_panoramas).await?;
             retire(conn, retired).await?;
@@ -621,13 +761,29 @@ impl Catalog {
         tx.finish(body).await
     }
 
+    /// Tombstones with no rows outside the segments `retired` (in other segments or the head): what
+    /// retiring those segments leaves without any row, so it purges them.
+    pub async fn tombstones_only_in(&self, retired: &[i64]) -> anyhow::Result<Vec<PanoramaRow>> {
+        Ok(sqlx::query_as(&format!(
+            "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' \
+             AND NOT EXISTS (SELECT 1 FROM sealed_panoramas s WHERE s.panorama_id = p.id \
+                 AND s.segment_id NOT IN (SELECT value FROM json_each(?1))) \
+             AND NOT EXISTS (SELECT 1 FROM windows w WHERE w.panorama_id = p.id \
+                 AND (w.segment_id IS NULL OR w.segment_id NOT IN (SELECT value FROM json_each(?1))))"
+        ))
+        .bind(serde_json::to_string(retired)?)
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
     /// Removes tombstoned panoramas that hold no segment rows any more (they were in the head).
     pub async fn purge_head_tombstones(&self) -> anyhow::Result<Vec<PanoramaRow>> {
         let mut tx = self.begin_write().await?;
         let body = async {
             let gone: Vec<PanoramaRow> = sqlx::query_as(&format!(
                 "SELECT {PANORAMA_COLUMNS} FROM panoramas p WHERE state = 'deleted' AND NOT EXISTS \
-                 (SELECT 1 FROM windows w WHERE w.panorama_id = p.id AND w.segment_id IS NOT NULL)"
+                 (SELECT 1 FROM windows w WHERE w.panorama_id = p.id AND w.segment_id IS NOT NULL) AND NOT EXISTS \
+                 (SELECT 1 FROM sealed_panoramas s WHERE s.panorama_id = p.id)"
             ))
             .fetch_all(tx.conn())
             .await?;
@@ -658,7 +814,7 @@ impl Catalog {
             .await
             .context("the damaged catalog's schema cannot be read, so none of its rows can be copied")?;
         let mut lost = Vec::new();
-        for table in ["gallery_meta", "panoramas", "segments", "windows", "ingest_jobs"] {
+        for table in ["gallery_meta", "panoramas", "segments", "windows", "sealed_panoramas", "ingest_jobs"] {
             let old_columns: Vec<String> =
                 match sqlx::query_scalar(&format!("SELECT name FROM pragma_table_info('{table}', 'old')"))
                     .fetch_all(&mut *conn)
@@ -721,6 +877,12 @@ impl Catalog {
         sqlx::query("DELETE FROM main.windows WHERE panorama_id NOT IN (SELECT id FROM main.panoramas)")
             .execute(&mut *conn)
             .await?;
+        sqlx::query(
+            "DELETE FROM main.sealed_panoramas WHERE panorama_id NOT IN (SELECT id FROM main.panoramas) \
+             OR segment_id NOT IN (SELECT id FROM main.segments)",
+        )
+        .execute(&mut *conn)
+        .await?;
         sqlx::query("DETACH DATABASE old").execute(&mut *conn).await?;
         sqlx::query("PRAGMA foreign_keys = ON").execute(&mut *conn).await?;
         let settings: i64 =
@@ -740,11 +902,14 @@ impl Catalog {
 
 async fn retire(conn: &mut SqliteConnection, segments: &[i64]) -> anyhow::Result<()> {
     for id in segments {
-        let left: i64 = sqlx::query("SELECT count(*) FROM windows WHERE segment_id = ?")
-            .bind(id)
-            .fetch_one(&mut *conn)
-            .await?
-            .get(0);
+        let left: i64 = sqlx::query(
+            "SELECT (SELECT count(*) FROM windows WHERE segment_id = ?1) + \
+             coalesce((SELECT sum(row_count) FROM sealed_panoramas WHERE segment_id = ?1), 0)",
+        )
+        .bind(id)
+        .fetch_one(&mut *conn)
+        .await?
+        .get(0);
         if left != 0 {
             bail!("segment {id} still holds {left} windows; it cannot be retired");
         }
@@ -756,9 +921,65 @@ async fn retire(conn: &mut SqliteConnection, segments: &[i64]) -> anyhow::Result
 async fn purge(conn: &mut SqliteConnection, panoramas: &[i64]) -> anyhow::Result<()> {
     for id in panoramas {
         sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(id).execute(&mut *conn).await?;
+        sqlx::query("DELETE FROM sealed_panoramas WHERE panorama_id = ?").bind(id).execute(&mut *conn).await?;
         sqlx::query("DELETE FROM panoramas WHERE id = ? AND state = 'deleted'").bind(id).execute(&mut *conn).await?;
     }
     Ok(())
+}
+
+/// Records where one panorama's windows went in segment `segment_id`: their angles come from the
+/// head's rows (a seal), which are dropped, or from its earlier range (a compaction).
+async fn publish_panorama(conn: &mut SqliteConnection, segment_id: i64, rows: &[RowAssignment]) -> anyhow::Result<()> {
+    let panorama_id = rows[0].panorama_id;
+    if rows.iter().enumerate().any(|(i, a)| a.row != rows[0].row + i as u32) {
+        bail!("the windows of panorama {panorama_id} are not consecutive rows of the new segment");
+    }
+    let head: Vec<(i64, f64, f64)> = sqlx::query_as(
+        "SELECT window_index, yaw_deg, fov_deg FROM windows WHERE panorama_id = ? AND segment_id IS NULL \
+         ORDER BY window_index",
+    )
+    .bind(panorama_id)
+    .fetch_all(&mut *conn)
+    .await?;
+    let windows: Vec<SealedWindowAngles> = if head.is_empty() {
+        let stored: Option<String> = sqlx::query_scalar("SELECT windows FROM sealed_panoramas WHERE panorama_id = ?")
+            .bind(panorama_id)
+            .fetch_optional(&mut *conn)
+            .await?;
+        let stored = stored.with_context(|| format!("panorama {panorama_id} vanished while sealing"))?;
+        parse_sealed_windows(panorama_id, stored)?
+    } else {
+        sqlx::query("DELETE FROM windows WHERE panorama_id = ?").bind(panorama_id).execute(&mut *conn).await?;
+        head.into_iter().map(|(index, yaw, fov)| (index as u32, yaw, fov)).collect()
+    };
+    if !windows.iter().map(|w| w.0).eq(rows.iter().map(|a| a.window_index)) {
+        bail!("the windows of panorama {panorama_id} changed while sealing");
+    }
+    sqlx::query(
+        "INSERT INTO sealed_panoramas (panorama_id, segment_id, first_row, row_count, windows) VALUES (?, ?, ?, ?, ?) \
+         ON CONFLICT (panorama_id) DO UPDATE SET segment_id = excluded.segment_id, first_row = excluded.first_row, \
+         row_count = excluded.row_count, windows = excluded.windows",
+    )
+    .bind(panorama_id)
+    .bind(segment_id)
+    .bind(i64::from(rows[0].row))
+    .bind(rows.len() as i64)
+    .bind(serde_json::to_string(&windows)?)
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
+}
+
+/// A sealed window's index, yaw and FoV, as `sealed_panoramas.windows` lists them (in row order).
+/// A sealed window's (index, yaw, FoV), as `sealed_panoramas.windows` lists them.
+pub type SealedWindowAngles = (u32, f64, f64);
+
+fn parse_sealed_windows(panorama_id: i64, json: String) -> anyhow::Result<Vec<SealedWindowAngles>> {
+    serde_json::from_str(&json).with_context(|| format!("the sealed windows of panorama {panorama_id}"))
+}
+
+fn sealed_row(first_row: i64, offset: usize) -> anyhow::Result<u32> {
+    Ok(u32::try_from(first_row + offset as i64)?)
 }
 
 /// A panorama id never used before: above every panorama, every job's reservation and every id
