@@ -10,7 +10,7 @@ use std::time::Instant;
 use clap::Args;
 use panoloc::encoder::Descriptor;
 use panoloc::eval::synthetic::{self, ClusteredVectors, WINDOWS_PER_PANORAMA};
-use panoloc::gallery::{Access, Dtype, Gallery, GraphCodes, MergePolicy};
+use panoloc::gallery::{Access, DEFAULT_EF_CONSTRUCTION, Dtype, Gallery, GraphCodes, MergePolicy};
 use panoloc::search::{self, SearchParams};
 use serde_json::json;
 
@@ -51,6 +51,9 @@ pub struct SearchBenchArgs {
     /// (no copy; with `--f16`, the smallest gallery).
     #[arg(long, default_value = "int8", value_parser = ["int8", "rows"])]
     graph_codes: String,
+    /// Candidates kept per insertion while building each graph (`AnnParams::ef_construction`).
+    #[arg(long, default_value_t = DEFAULT_EF_CONSTRUCTION)]
+    ef_construction: usize,
     /// Also print, as the last line per gallery size, one JSON object with the figures.
     #[arg(long)]
     json: bool,
@@ -131,6 +134,7 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
             // The fill seals itself, so that seals are timed apart from adds.
             gallery.set_seal_threshold(usize::MAX);
             gallery.set_graph_codes(if args.graph_codes == "rows" { GraphCodes::Rows } else { GraphCodes::Int8 });
+            gallery.set_ef_construction(args.ef_construction);
             let start = Instant::now();
             let seal_every = args.seal_threshold.unwrap_or(usize::MAX);
             let filled = synthetic::fill_gallery_timed(
@@ -218,7 +222,7 @@ pub fn run(args: SearchBenchArgs) -> anyhow::Result<()> {
                     "exact_ms_p50": exact.p50(), "top10_equals_exact": agree as f64 / n,
                     "disk_bytes_per_window": disk_per_window, "build_windows_per_s": rows / build_s,
                     "reopen_s": reopen_s,
-                    "dtype": stats.dtype, "graph": args.graph_codes, "ef": args.ef, "segments": stats.segments, "queries": query_rows.len(),
+                    "dtype": stats.dtype, "graph": args.graph_codes, "ef": args.ef, "ef_construction": args.ef_construction, "segments": stats.segments, "queries": query_rows.len(),
                     "ann_ms_p50": ann.p50(), "ann_ms_mean": ann.mean(), "ann_rescore_ms_mean": ann_rescore.mean(),
                     "exact_ms_p99": exact.p99(), "exact_ms_mean": exact.mean(),
                     "build_s": build_s, "add_s": filled.add_s, "seal_s": filled.seal_s,

@@ -42,6 +42,9 @@ pub enum GraphCodes {
     Int8,
 }
 
+/// Candidates kept per insertion by default: the breadth every benchmark in docs/BENCHMARKS.md used.
+pub const DEFAULT_EF_CONSTRUCTION: usize = 200;
+
 /// Graph construction settings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct AnnParams {
@@ -53,7 +56,7 @@ pub struct AnnParams {
 
 impl Default for AnnParams {
     fn default() -> Self {
-        Self { max_connections: 16, ef_construction: 200, codes: GraphCodes::Int8 }
+        Self { max_connections: 16, ef_construction: DEFAULT_EF_CONSTRUCTION, codes: GraphCodes::Int8 }
     }
 }
 
@@ -346,6 +349,24 @@ mod tests {
         }
     }
 
+    /// Every 20th row finds itself first through `loaded`, and its top 10 shares at least 190 of
+    /// 200 neighbours with hnsw_rs's own search of the same dump.
+    fn assert_agrees_with_hnsw_rs(
+        loaded: &AnnIndex,
+        rows: &[Vec<f32>],
+        segment: &Segment,
+        hnsw_search: impl Fn(&[f32]) -> Vec<hnsw_rs::prelude::Neighbour>,
+    ) {
+        let mut agree = 0;
+        for (i, q) in rows.iter().enumerate().step_by(20) {
+            let ours: Vec<u32> = loaded.search(q, 10, 100, segment).iter().map(|f| f.0).collect();
+            let theirs: Vec<u32> = hnsw_search(q).iter().map(|n| n.d_id as u32).collect();
+            assert_eq!(ours[0] as usize, i);
+            agree += ours.iter().filter(|r| theirs.contains(r)).count();
+        }
+        assert!(agree >= 190, "{agree} of 200 neighbours agree with hnsw_rs's search");
+    }
+
     /// A dump in hnsw_rs's own format (galleries sealed before the flat graph) loads, answers as
     /// hnsw_rs itself does, and dumped again (flat) reads back the same.
     #[test]
@@ -360,14 +381,7 @@ mod tests {
         let before = AnnIndex::legacy_sha256(&path).unwrap();
         let legacy = AnnIndex::load(&path).unwrap();
         assert_eq!((legacy.len(), legacy.codes()), (400, GraphCodes::Int8));
-        let mut agree = 0;
-        for (i, q) in rows.iter().enumerate().step_by(20) {
-            let ours: Vec<u32> = legacy.search(q, 10, 100, &segment).iter().map(|f| f.0).collect();
-            let theirs: Vec<u32> = hnsw.search(&quantizer.encode(q), 10, 100).iter().map(|n| n.d_id as u32).collect();
-            assert_eq!(ours[0] as usize, i);
-            agree += ours.iter().filter(|r| theirs.contains(r)).count();
-        }
-        assert!(agree >= 190, "{agree} of 200 neighbours agree with hnsw_rs's search");
+        assert_agrees_with_hnsw_rs(&legacy, &rows, &segment, |q| hnsw.search(&quantizer.encode(q), 10, 100));
         assert_eq!(AnnIndex::checksum_as(&path, &before).unwrap(), before, "loading changes nothing on disk");
         let flat = dir.path().join("flat.ann");
         legacy.dump(&flat).unwrap();
@@ -376,6 +390,30 @@ mod tests {
         for q in rows.iter().step_by(50) {
             assert_eq!(upgraded.search(q, 10, 100, &segment), legacy.search(q, 10, 100, &segment));
         }
+    }
+
+    /// Galleries sealed before int8 codes dumped hnsw_rs graphs over the f32 rows, with no scales
+    /// file: they load as an int8 flat graph (codes fitted to the dumped vectors), answer as
+    /// hnsw_rs did, and stay untouched on disk.
+    #[test]
+    fn a_legacy_f32_hnsw_rs_dump_loads_as_int8_codes() {
+        use hnsw_rs::api::AnnT;
+        let rows = unit_rows(400, 32, 11);
+        let dir = tempfile::tempdir().unwrap();
+        let segment = segment_of(dir.path(), &rows);
+        let path = dir.path().join("legacy-f32.ann");
+        let defaults = AnnParams::default();
+        let hnsw = Hnsw::<f32, DistDot>::new(defaults.max_connections, rows.len(), HNSW_LAYERS, 100, DistDot);
+        let data: Vec<(&[f32], usize)> = rows.iter().enumerate().map(|(i, r)| (r.as_slice(), i)).collect();
+        hnsw.parallel_insert_slice(&data);
+        fs::create_dir_all(&path).unwrap();
+        hnsw.file_dump(&path, BASENAME).unwrap();
+        assert!(AnnIndex::is_legacy(&path) && !path.join(SCALES).exists());
+        let before = AnnIndex::legacy_sha256(&path).unwrap();
+        let legacy = AnnIndex::load(&path).unwrap();
+        assert_eq!((legacy.len(), legacy.codes()), (400, GraphCodes::Int8));
+        assert_agrees_with_hnsw_rs(&legacy, &rows, &segment, |q| hnsw.search(q, 10, 100));
+        assert_eq!(AnnIndex::checksum_as(&path, &before).unwrap(), before, "loading changes nothing on disk");
     }
 
     /// Recall@10 of the int8 graph's own answers (before any re-score) against brute force on

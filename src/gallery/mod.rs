@@ -43,7 +43,7 @@ use anyhow::{Context, ensure};
 use arc_swap::ArcSwap;
 use tokio::sync::Mutex;
 
-pub use ann::GraphCodes;
+pub use ann::{DEFAULT_EF_CONSTRUCTION, GraphCodes};
 pub use catalog::PanoramaMeta;
 pub use compact::CompactReport;
 pub use disk::is_disk_full;
@@ -138,6 +138,12 @@ impl Gallery {
     /// segment's own rows).
     pub fn set_graph_codes(&mut self, codes: GraphCodes) {
         self.ann_params.codes = codes;
+    }
+
+    /// The candidate list kept while inserting into the graphs of segments sealed from now on
+    /// (`DEFAULT_EF_CONSTRUCTION`): smaller builds faster and finds a little less.
+    pub fn set_ef_construction(&mut self, ef_construction: usize) {
+        self.ann_params.ef_construction = ef_construction.max(1);
     }
 
     /// How the windows were encoded (`per-window` or `shared-map`), once the indexer has said.

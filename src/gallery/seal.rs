@@ -201,3 +201,44 @@ pub(super) fn remove_segment_files(files: &[PathBuf]) {
         remove_quietly(&durable::part_path(file));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::synthetic::{self, ClusteredVectors};
+    use crate::gallery::{Access, Dtype};
+
+    /// A sealed head that was most of the catalog is handed back to the filesystem; a small one
+    /// beside many live rows leaves its pages free, and the next head fills them.
+    #[tokio::test]
+    async fn a_seal_shrinks_the_catalog_only_where_the_head_was_most_of_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = synthetic::gallery_config(64, Dtype::F32);
+        let mut gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+        gallery.set_seal_threshold(usize::MAX);
+        let mut vectors = ClusteredVectors::new(3, 64, 40);
+        synthetic::fill_gallery(&gallery, &mut vectors, 500, 0).await.unwrap();
+        let (full, _) = gallery.catalog.page_counts().await.unwrap();
+        gallery.seal().await.unwrap().unwrap();
+        let (sealed, free) = gallery.catalog.page_counts().await.unwrap();
+        assert!(sealed * 3 < full, "8,000 head windows sealed: {full} pages became {sealed}");
+        assert!(free * 10 < sealed, "{free} of {sealed} pages left free after the vacuum");
+
+        // Panorama p's image bytes are p's: the first 500 are duplicates, skipped; 4 are new.
+        synthetic::fill_gallery(&gallery, &mut vectors, 504, 0).await.unwrap();
+        let (small_head, _) = gallery.catalog.page_counts().await.unwrap();
+        gallery.seal().await.unwrap().unwrap();
+        let (after_small, free_small) = gallery.catalog.page_counts().await.unwrap();
+        assert!(
+            after_small >= small_head && free_small > 0,
+            "a small seal keeps its pages free: {after_small} pages, {free_small} free"
+        );
+        synthetic::fill_gallery(&gallery, &mut vectors, 508, 0).await.unwrap();
+        let (refilled, _) = gallery.catalog.page_counts().await.unwrap();
+        assert!(refilled <= after_small + 2, "the next head reuses the free pages: {after_small} -> {refilled} pages");
+
+        drop(gallery);
+        let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+        assert_eq!(reopened.snapshot().panorama_count(), 508);
+    }
+}

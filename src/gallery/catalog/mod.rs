@@ -281,8 +281,8 @@ impl Catalog {
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
         let options = if writable {
-            // Takes effect only when the file is created (before the first table): lets sealing hand
-            // the head's descriptor pages back to the filesystem with `incremental_vacuum`.
+            // Takes effect only when the file is created (before the first table); kept so that every
+            // catalog has the same layout. Sealing shrinks with a plain `VACUUM` (`shrink_after_seal`).
             options.pragma("auto_vacuum", "incremental")
         } else {
             options
@@ -464,11 +464,20 @@ impl Catalog {
         let mut conn = self.pool.acquire().await?;
         sqlx::query("BEGIN").execute(&mut *conn).await?;
         let state = async {
+            let started = std::time::Instant::now();
             let data_version: i64 = sqlx::query_scalar("PRAGMA data_version").fetch_one(&mut *conn).await?;
             let segments = self.segments_on(&mut conn).await?;
             let windows = Self::head_windows_on(&mut conn).await?;
+            let head_read = started.elapsed();
             let sealed = self.sealed_ranges_on(&mut conn).await?;
+            let sealed_read = started.elapsed();
             let panoramas = Self::panoramas_on(&mut conn).await?;
+            tracing::debug!(
+                head_ms = head_read.as_millis(),
+                sealed_ms = (sealed_read - head_read).as_millis(),
+                panoramas_ms = (started.elapsed() - sealed_read).as_millis(),
+                "catalog state read"
+            );
             anyhow::Ok(CatalogState { data_version, segments, windows, sealed, panoramas })
         }
         .await;
@@ -591,6 +600,14 @@ impl Catalog {
             .execute(&self.pool)
             .await?;
         Ok(())
+    }
+
+    /// The file's pages and how many of them are free.
+    pub async fn page_counts(&self) -> anyhow::Result<(i64, i64)> {
+        let mut conn = self.pool.acquire().await?;
+        let pages: i64 = sqlx::query_scalar("PRAGMA page_count").fetch_one(&mut *conn).await?;
+        let free: i64 = sqlx::query_scalar("PRAGMA freelist_count").fetch_one(&mut *conn).await?;
+        Ok((pages, free))
     }
 
     /// Makes the catalog look like one sealed before checksums were kept.
@@ -742,12 +759,27 @@ impl Catalog {
         }
         .await;
         let segment_id = tx.finish(body).await?;
-        // The head's descriptors were most of the file; give their pages back. Committed already,
-        // so a failure here (a full disk) must not report the seal as failed.
-        if let Err(err) = sqlx::query("PRAGMA incremental_vacuum").execute(&self.pool).await {
-            tracing::warn!(%err, "incremental vacuum after sealing failed");
+        // Committed already, so a failure here (a full disk) must not report the seal as failed.
+        if let Err(err) = self.shrink_after_seal().await {
+            tracing::warn!(error = %format!("{err:#}"), "shrinking the catalog after sealing failed");
         }
         Ok(segment_id)
+    }
+
+    /// The sealed head's descriptor pages are free now. Where they are most of the file it is
+    /// rewritten: `VACUUM` costs the live pages (2.5 s after a head of 500,000 windows), where
+    /// `incremental_vacuum` unlinks free pages one at a time (20 s for the same head). Otherwise
+    /// they stay free for the next head to fill, so the file holds at most about twice its live
+    /// pages. Returns whether it vacuumed.
+    pub(super) async fn shrink_after_seal(&self) -> anyhow::Result<bool> {
+        let (pages, free) = self.page_counts().await?;
+        if free * 2 <= pages {
+            return Ok(false);
+        }
+        let started = std::time::Instant::now();
+        sqlx::query("VACUUM").execute(&self.pool).await?;
+        tracing::debug!(pages, free, ms = started.elapsed().as_millis(), "catalog vacuumed after a seal");
+        Ok(true)
     }
 
     /// Drops segments that no window uses any more, with the tombstones `purged_panoramas`.
