@@ -10,9 +10,10 @@ use anyhow::{Context, bail, ensure};
 use arc_swap::ArcSwap;
 use tokio::sync::Mutex;
 
-use super::ann::AnnParams;
+use super::ann::{AnnIndex, AnnParams};
 use super::catalog::{Catalog, PanoramaRow, WindowLocation};
 use super::live::LivePanoramas;
+use super::segment::Segment;
 use super::snapshot::{GalleryConfig, Head, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
 use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGMENTS, remove_quietly};
 use crate::encoder::EncoderId;
@@ -176,16 +177,15 @@ pub(super) async fn load_snapshot(
             .filter(|o| o.files == files && checksums.0.is_some() && o.checksums == checksums);
         match open {
             Some(open) => {
-                let (data, ann) = (Arc::clone(&open.data), open.ann.clone());
-                let owners = vec![(-1, 0); data.len()];
-                segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files, checksums });
+                let segment = unowned_segment(s.id, Arc::clone(&open.data), open.ann.clone(), files, checksums);
+                segments.insert(s.id, segment);
             }
             None => to_open.push((s, files, checksums)),
         }
     }
-    // Checksums and graph loads are most of an open (10^6 windows: 2.3 s and 8.1 s of 11.7 s), so
-    // they hold no async worker. One segment at a time: in the one run that opened two at once, each
-    // load took 1.6-2x as long and the whole was no faster (BENCHMARKS, issue 15).
+    // The checksums are most of an open (10^6 windows: 1 s a segment from the page cache, up to 9 s
+    // from disk), so they hold no async worker. One segment at a time: in the one run that opened
+    // two at once, each took 1.6-2x as long and the whole was no faster (BENCHMARKS, issue 15).
     let opened = {
         let (dir, encoder) = (dir.to_path_buf(), config.encoder.clone());
         tokio::task::spawn_blocking(move || {
@@ -200,9 +200,7 @@ pub(super) async fn load_snapshot(
     };
     for ((s, files, checksums), result) in opened.0.into_iter().zip(opened.1) {
         let (data, ann) = result?;
-        let (data, ann) = (Arc::new(data), ann.map(Arc::new));
-        let owners = vec![(-1, 0); data.len()];
-        segments.insert(s.id, SealedSegment { id: s.id, data, ann, owners, files, checksums });
+        segments.insert(s.id, unowned_segment(s.id, Arc::new(data), ann.map(Arc::new), files, checksums));
     }
     let segments_opened = started.elapsed();
     let mut spans: BTreeMap<i64, WindowSpan> = BTreeMap::new();
@@ -291,6 +289,18 @@ pub(super) async fn load_snapshot(
         head: Head { entries: head.into_iter().map(|(id, e)| (id, Arc::new(e))).collect() },
     };
     Ok((snapshot, state.data_version))
+}
+
+/// A segment whose rows' owners the catalog's rows fill in next.
+fn unowned_segment(
+    id: i64,
+    data: Arc<Segment>,
+    ann: Option<Arc<AnnIndex>>,
+    files: Vec<PathBuf>,
+    checksums: (Option<String>, Option<String>),
+) -> SealedSegment {
+    let owners = vec![(-1, 0); data.len()];
+    SealedSegment { id, data, ann, owners, files, checksums }
 }
 
 /// Removes files under `segments/` and `images/` that the catalog does not name: the leftovers of

@@ -770,16 +770,16 @@ impl Catalog {
     /// rewritten: `VACUUM` costs the live pages (2.5 s after a head of 500,000 windows), where
     /// `incremental_vacuum` unlinks free pages one at a time (20 s for the same head). Otherwise
     /// they stay free for the next head to fill, so the file holds at most about twice its live
-    /// pages. Returns whether it vacuumed.
-    pub(super) async fn shrink_after_seal(&self) -> anyhow::Result<bool> {
+    /// pages.
+    async fn shrink_after_seal(&self) -> anyhow::Result<()> {
         let (pages, free) = self.page_counts().await?;
         if free * 2 <= pages {
-            return Ok(false);
+            return Ok(());
         }
         let started = std::time::Instant::now();
         sqlx::query("VACUUM").execute(&self.pool).await?;
         tracing::debug!(pages, free, ms = started.elapsed().as_millis(), "catalog vacuumed after a seal");
-        Ok(true)
+        Ok(())
     }
 
     /// Drops segments that no window uses any more, with the tombstones `purged_panoramas`.
@@ -1002,8 +1002,7 @@ async fn publish_panorama(conn: &mut SqliteConnection, segment_id: i64, rows: &[
     Ok(())
 }
 
-/// A sealed window's index, yaw and FoV, as `sealed_panoramas.windows` lists them (in row order).
-/// A sealed window's (index, yaw, FoV), as `sealed_panoramas.windows` lists them.
+/// A sealed window's (index, yaw, FoV), as `sealed_panoramas.windows` lists them (in row order).
 pub type SealedWindowAngles = (u32, f64, f64);
 
 fn parse_sealed_windows(panorama_id: i64, json: String) -> anyhow::Result<Vec<SealedWindowAngles>> {
