@@ -123,10 +123,14 @@ impl AnnIndex {
         checksum::of_file(&dir.join(FLAT))
     }
 
-    /// The directory's checksum in the algorithm of `recorded`, to compare with it: a sha256
-    /// record is from before BLAKE3 (a legacy dump's, see [`AnnIndex::legacy_sha256`]).
+    /// The directory's checksum in the algorithm of `recorded`, to compare with it: a bare sha256
+    /// record is a legacy dump's (see [`AnnIndex::legacy_sha256`]), any other its graph file's.
     pub fn checksum_as(dir: &Path, recorded: &str) -> anyhow::Result<String> {
-        if checksum::is_blake3(recorded) { Self::checksum(dir) } else { Self::legacy_sha256(dir) }
+        if checksum::is_sha256(recorded) {
+            Self::legacy_sha256(dir)
+        } else {
+            checksum::of_file_as(&dir.join(FLAT), recorded)
+        }
     }
 
     /// The sha256 recorded for legacy dumps: over the dump's files in a fixed order, each preceded

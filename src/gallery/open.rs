@@ -11,7 +11,7 @@ use arc_swap::ArcSwap;
 use tokio::sync::Mutex;
 
 use super::ann::{AnnIndex, AnnParams};
-use super::catalog::{Catalog, PanoramaRow, WindowLocation};
+use super::catalog::{Catalog, PanoramaRow, SegmentRow, WindowLocation};
 use super::live::LivePanoramas;
 use super::segment::Segment;
 use super::snapshot::{GalleryConfig, Head, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
@@ -165,44 +165,42 @@ pub(super) async fn load_snapshot(
     previous: Option<&Snapshot>,
 ) -> anyhow::Result<(Snapshot, i64)> {
     let started = std::time::Instant::now();
-    let state = catalog.read_state().await?;
+    // The checksums (one core) run beside the catalog's rows (sqlx's worker and this task): at 10^6
+    // windows each was about a second. They check the segments listed just before; one the state
+    // read then names differently (a writer sealed or merged in between) is checked after it.
+    let is_open = |s: &SegmentRow| {
+        let files = segment_files(dir, s);
+        previous.and_then(|p| p.segments.get(&s.id)).filter(|o| {
+            o.files == files && s.file_sha256.is_some() && o.checksums == (s.file_sha256.clone(), s.ann_sha256.clone())
+        })
+    };
+    let listed: Vec<SegmentRow> = catalog.segments().await?.into_iter().filter(|s| is_open(s).is_none()).collect();
+    let checking = open_segments(dir, &config.encoder, listed);
+    let (state, mut checked) = tokio::try_join!(catalog.read_state(), checking)?;
     let mut segments = BTreeMap::new();
-    let mut to_open = Vec::new();
+    let mut late = Vec::new();
     for s in state.segments {
-        let files: Vec<PathBuf> =
-            std::iter::once(dir.join(&s.file)).chain(s.ann_dir.as_ref().map(|a| dir.join(a))).collect();
+        let files = segment_files(dir, &s);
         let checksums = (s.file_sha256.clone(), s.ann_sha256.clone());
-        let open = previous
-            .and_then(|p| p.segments.get(&s.id))
-            .filter(|o| o.files == files && checksums.0.is_some() && o.checksums == checksums);
-        match open {
-            Some(open) => {
-                let segment = unowned_segment(s.id, Arc::clone(&open.data), open.ann.clone(), files, checksums);
-                segments.insert(s.id, segment);
+        if let Some(open) = is_open(&s) {
+            let segment = unowned_segment(s.id, Arc::clone(&open.data), open.ann.clone(), files, checksums);
+            segments.insert(s.id, segment);
+            continue;
+        }
+        match checked.iter().position(|(listed, _)| listed == &s) {
+            Some(i) => {
+                let (data, ann) = checked.swap_remove(i).1.map_err(|d| d.error(dir))?;
+                segments.insert(s.id, unowned_segment(s.id, Arc::new(data), ann.map(Arc::new), files, checksums));
             }
-            None => to_open.push((s, files, checksums)),
+            None => late.push(s),
         }
     }
-    // The checksums are most of an open (10^6 windows: 1 s a segment from the page cache, up to 9 s
-    // from disk), so they hold no async worker. One segment at a time: in the one run that opened
-    // two at once, each took 1.6-2x as long and the whole was no faster (BENCHMARKS, issue 15).
-    let opened = {
-        let (dir, encoder) = (dir.to_path_buf(), config.encoder.clone());
-        tokio::task::spawn_blocking(move || {
-            let opened: Vec<_> = to_open
-                .iter()
-                .map(|(s, _, _)| super::repair::check_segment(&dir, s, &encoder).map_err(|d| d.error(&dir)))
-                .collect();
-            (to_open, opened)
-        })
-        .await
-        .context("the segment-opening thread panicked")?
-    };
-    for ((s, files, checksums), result) in opened.0.into_iter().zip(opened.1) {
-        let (data, ann) = result?;
+    for (s, result) in open_segments(dir, &config.encoder, late).await? {
+        let (data, ann) = result.map_err(|d| d.error(dir))?;
+        let (files, checksums) = (segment_files(dir, &s), (s.file_sha256.clone(), s.ann_sha256.clone()));
         segments.insert(s.id, unowned_segment(s.id, Arc::new(data), ann.map(Arc::new), files, checksums));
     }
-    let segments_opened = started.elapsed();
+    let read = started.elapsed();
     let mut spans: BTreeMap<i64, WindowSpan> = BTreeMap::new();
     let mut head: BTreeMap<i64, HeadEntry> = BTreeMap::new();
     for range in state.sealed {
@@ -278,8 +276,8 @@ pub(super) async fn load_snapshot(
         panoramas.insert(Arc::new(record_from_row(&row, span)?));
     }
     tracing::debug!(
-        segments_ms = segments_opened.as_millis(),
-        catalog_rows_ms = (started.elapsed() - segments_opened).as_millis(),
+        catalog_and_checksums_ms = read.as_millis(),
+        built_from_rows_ms = (started.elapsed() - read).as_millis(),
         "snapshot loaded"
     );
     let snapshot = Snapshot {
@@ -289,6 +287,38 @@ pub(super) async fn load_snapshot(
         head: Head { entries: head.into_iter().map(|(id, e)| (id, Arc::new(e))).collect() },
     };
     Ok((snapshot, state.data_version))
+}
+
+/// A segment's file and graph directory, as a snapshot keeps them.
+fn segment_files(dir: &Path, s: &SegmentRow) -> Vec<PathBuf> {
+    std::iter::once(dir.join(&s.file)).chain(s.ann_dir.as_ref().map(|a| dir.join(a))).collect()
+}
+
+/// A checked and loaded segment, or why it cannot be used.
+type Checked = Result<(Segment, Option<AnnIndex>), super::repair::SegmentDamage>;
+
+/// Checks and loads `rows`' segments on a blocking thread, so no async worker waits on a disk.
+/// One at a time: in the one run that opened two at once (BLAKE3 on both cores), each took
+/// 1.6-2x as long and the whole was no faster (BENCHMARKS, issue 15).
+async fn open_segments(
+    dir: &Path,
+    encoder: &EncoderId,
+    rows: Vec<SegmentRow>,
+) -> anyhow::Result<Vec<(SegmentRow, Checked)>> {
+    if rows.is_empty() {
+        return Ok(Vec::new());
+    }
+    let (dir, encoder) = (dir.to_path_buf(), encoder.clone());
+    tokio::task::spawn_blocking(move || {
+        rows.into_iter()
+            .map(|s| {
+                let checked = super::repair::check_segment(&dir, &s, &encoder);
+                (s, checked)
+            })
+            .collect()
+    })
+    .await
+    .context("the segment-opening thread panicked")
 }
 
 /// A segment whose rows' owners the catalog's rows fill in next.
@@ -372,4 +402,89 @@ pub(super) fn take_lock(dir: &Path) -> anyhow::Result<File> {
         bail!("gallery {} is open for writing by another process", dir.display());
     }
     Ok(file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::synthetic::{self, ClusteredVectors};
+    use crate::gallery::catalog::PanoramaMeta;
+    use crate::gallery::{Dtype, IndexedPanorama};
+    use crate::windows::Coverage;
+
+    /// The snapshot's panoramas are read through rusqlite in one join (`Catalog::read_state`);
+    /// each must equal its row as sqlx reads it, every f64 bit for bit and every text as stored,
+    /// sealed or in the head, and a tombstone must be left out.
+    #[tokio::test]
+    async fn a_reopened_snapshot_holds_each_live_panorama_exactly_as_its_catalog_row() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = synthetic::gallery_config(16, Dtype::F32);
+        let mut gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+        gallery.set_seal_threshold(usize::MAX);
+        let mut vectors = ClusteredVectors::new(5, 16, 4);
+        let (mut ids, mut window_counts) = (Vec::new(), BTreeMap::new());
+        for p in 0..24u32 {
+            // Coordinates with all 53 bits of mantissa in use, which 15 significant digits lose.
+            let lat = (f64::from(p) * 0.731_058_578_630_004_9).sin() * 89.999_999_999_999_97;
+            let lon = (f64::from(p) * 1.618_033_988_749_894_8).cos() * 179.999_999_999_999_94;
+            let meta = PanoramaMeta {
+                external_id: (p % 5 != 0).then(|| format!("pano \"{p}\", é ✓ \n'x'")),
+                position: (p % 7 != 3).then_some((lat, lon)),
+                heading_deg: (p % 4 != 1).then_some(f64::from(p) * 14.999_999_999_999_998 + 0.1),
+                captured_at: (p % 3 == 0).then(|| format!("2019-05-{:02}T10:00:00.123456Z", p + 1)),
+                coverage: (p % 6 == 2).then(|| Coverage::new(180.000_000_000_000_03, 90.000_000_000_000_01).unwrap()),
+            };
+            let bytes = u64::from(p).to_le_bytes();
+            let plan = config.windows.plan_covering(2 * (1000 + p), 1000 + p, meta.coverage).unwrap();
+            let descriptors = vectors.panorama(plan.len());
+            let outcome = gallery
+                .add(IndexedPanorama {
+                    meta,
+                    width: 2 * (1000 + p),
+                    height: 1000 + p,
+                    image_bytes: &bytes,
+                    image_extension: "bin",
+                    image_sha256: crate::sha256::hex(&bytes[..]).unwrap(),
+                    windows: &plan,
+                    descriptors: &descriptors,
+                    reserved_id: None,
+                })
+                .await
+                .unwrap();
+            ids.push(outcome.panorama_id());
+            window_counts.insert(outcome.panorama_id(), plan.len());
+            if p == 15 {
+                gallery.seal().await.unwrap().unwrap();
+            }
+        }
+        let (sealed_gone, head_gone) = (ids[4], ids[20]);
+        assert!(gallery.delete(sealed_gone).await.unwrap() && gallery.delete(head_gone).await.unwrap());
+        gallery.close().await;
+
+        let reopened = Gallery::open(dir.path(), Access::ReadOnly, None).await.unwrap();
+        let snapshot = reopened.snapshot();
+        let rows = reopened.catalog.panoramas().await.unwrap();
+        assert_eq!(rows.len(), 24);
+        let mut sealed = 0;
+        for row in rows {
+            let Some(record) = snapshot.panorama(row.id) else {
+                assert!(row.state == "deleted" && [sealed_gone, head_gone].contains(&row.id), "{row:?} is missing");
+                continue;
+            };
+            assert_ne!(row.id, sealed_gone);
+            assert_eq!(**record, record_from_row(&row, record.windows.clone()).unwrap());
+            let bits = |p: Option<(f64, f64)>| p.map(|(a, b)| (a.to_bits(), b.to_bits()));
+            assert_eq!(bits(record.position), bits(row.lat.zip(row.lon)));
+            assert_eq!(record.heading_deg.map(f64::to_bits), row.heading_deg.map(f64::to_bits));
+            match record.windows {
+                WindowSpan::Segment { count, .. } => {
+                    sealed += 1;
+                    assert_eq!(count as usize, window_counts[&row.id]);
+                }
+                WindowSpan::Head { count } => assert_eq!(count as usize, window_counts[&row.id]),
+                other => panic!("an embedded gallery's panorama has {other:?}"),
+            }
+        }
+        assert_eq!((sealed, snapshot.panorama_count()), (15, 22), "16 sealed and 8 in the head, one of each deleted");
+    }
 }

@@ -3,6 +3,7 @@
 //! Every change that makes something searchable or unsearchable is one transaction here, so the
 //! catalog alone decides what the gallery holds. Files it does not name are garbage from a crash.
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::str::FromStr;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -111,7 +112,7 @@ pub struct SegmentRow {
     pub file: String,
     pub ann_dir: Option<String>,
     pub row_count: i64,
-    /// Checksum of the segment file (`blake3:<hex>`, or a bare sha256 from before, see
+    /// Checksum of the segment file (`xxh3:<hex>`; `blake3:<hex>` or a bare sha256 from before, see
     /// `gallery::checksum`); None in a gallery sealed before checksums were recorded.
     pub file_sha256: Option<String>,
     /// Checksum of the graph (see `ann::AnnIndex::checksum`).
@@ -143,6 +144,7 @@ pub struct CatalogState {
     pub windows: Vec<WindowRow>,
     /// Each live sealed panorama's row range, by panorama.
     pub sealed: Vec<SealedRange>,
+    /// The live panoramas, by id.
     pub panoramas: Vec<PanoramaRow>,
 }
 
@@ -469,13 +471,10 @@ impl Catalog {
             let segments = self.segments_on(&mut conn).await?;
             let windows = Self::head_windows_on(&mut conn).await?;
             let head_read = started.elapsed();
-            let sealed = self.sealed_ranges_on(&mut conn).await?;
-            let sealed_read = started.elapsed();
-            let panoramas = Self::panoramas_on(&mut conn).await?;
+            let (panoramas, sealed) = self.live_panoramas_on(&mut conn).await?;
             tracing::debug!(
                 head_ms = head_read.as_millis(),
-                sealed_ms = (sealed_read - head_read).as_millis(),
-                panoramas_ms = (started.elapsed() - sealed_read).as_millis(),
+                panoramas_ms = (started.elapsed() - head_read).as_millis(),
                 "catalog state read"
             );
             anyhow::Ok(CatalogState { data_version, segments, windows, sealed, panoramas })
@@ -549,6 +548,66 @@ impl Catalog {
     }
 
     /// The row ranges of live sealed panoramas.
+    /// The live panoramas and each sealed one's row range, in one pass over one join. sqlx hands
+    /// rows from its worker thread at 12-38 µs each (62,500 panoramas at 10^6 windows: 1.3-3.6 s
+    /// of a reopen) where SQLite itself reads them at about 1.5, so this query runs through
+    /// rusqlite on the same connection, inside the caller's transaction. It holds this task for
+    /// SQLite's time (about 0.1 s at 10^6 windows). Panoramas cut into the same windows share one
+    /// angle list, parsed once.
+    async fn live_panoramas_on(
+        &self,
+        conn: &mut SqliteConnection,
+    ) -> anyhow::Result<(Vec<PanoramaRow>, Vec<SealedRange>)> {
+        let from = if self.has_sealed_panoramas(&mut *conn).await? {
+            "s.segment_id, s.first_row, s.windows FROM panoramas p LEFT JOIN sealed_panoramas s ON s.panorama_id = p.id"
+        } else {
+            "NULL, NULL, NULL FROM panoramas p"
+        };
+        let sql = format!("SELECT {PANORAMA_COLUMNS}, {from} WHERE p.state = 'ready' ORDER BY p.id");
+        let mut handle = conn.lock_handle().await?;
+        // SAFETY: the lock keeps sqlx's worker off this connection until it is dropped, after the
+        // statement below is finalised; a connection made from a handle does not close it.
+        let db = unsafe { rusqlite::Connection::from_handle(handle.as_raw_handle().as_ptr()) }?;
+        let mut statement = db.prepare(&sql)?;
+        let mut rows = statement.query([])?;
+        let mut parsed: HashMap<String, Vec<SealedWindowAngles>> = HashMap::new();
+        let (mut panoramas, mut sealed) = (Vec::new(), Vec::new());
+        while let Some(r) = rows.next()? {
+            let panorama = PanoramaRow {
+                id: r.get(0)?,
+                external_id: r.get(1)?,
+                lat: r.get(2)?,
+                lon: r.get(3)?,
+                heading_deg: r.get(4)?,
+                captured_at: r.get(5)?,
+                width: r.get(6)?,
+                height: r.get(7)?,
+                image_sha256: r.get(8)?,
+                image_path: r.get(9)?,
+                h_coverage_deg: r.get(10)?,
+                v_coverage_deg: r.get(11)?,
+                state: r.get(12)?,
+                created_at: r.get(13)?,
+                updated_at: r.get(14)?,
+            };
+            if let Some(segment_id) = r.get::<_, Option<i64>>(15)? {
+                let json: String = r.get(17)?;
+                let windows = match parsed.get(&json) {
+                    Some(windows) => windows.clone(),
+                    None => {
+                        let windows = parse_sealed_windows(panorama.id, json.clone())?;
+                        parsed.insert(json, windows.clone());
+                        windows
+                    }
+                };
+                let first_row = sealed_row(r.get(16)?, 0)?;
+                sealed.push(SealedRange { panorama_id: panorama.id, segment_id, first_row, windows });
+            }
+            panoramas.push(panorama);
+        }
+        Ok((panoramas, sealed))
+    }
+
     async fn sealed_ranges_on(&self, conn: &mut SqliteConnection) -> anyhow::Result<Vec<SealedRange>> {
         if !self.has_sealed_panoramas(&mut *conn).await? {
             return Ok(Vec::new());
