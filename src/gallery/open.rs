@@ -165,9 +165,9 @@ pub(super) async fn load_snapshot(
     previous: Option<&Snapshot>,
 ) -> anyhow::Result<(Snapshot, i64)> {
     let started = std::time::Instant::now();
-    // The checksums (one core) run beside the catalog's rows (sqlx's worker and this task): at 10^6
-    // windows each was about a second. They check the segments listed just before; one the state
-    // read then names differently (a writer sealed or merged in between) is checked after it.
+    // The checksums (a blocking thread) run beside the catalog read (this task); at 10^6 windows each
+    // segment's took about a second with BLAKE3. They check the segments listed just before; one the
+    // state read then names differently (a writer sealed or merged in between) is checked after it.
     let is_open = |s: &SegmentRow| {
         let files = segment_files(dir, s);
         previous.and_then(|p| p.segments.get(&s.id)).filter(|o| {
