@@ -547,13 +547,12 @@ impl Catalog {
             .collect()
     }
 
-    /// The row ranges of live sealed panoramas.
     /// The live panoramas and each sealed one's row range, in one pass over one join. sqlx hands
     /// rows from its worker thread at 12-38 µs each (62,500 panoramas at 10^6 windows: 1.3-3.6 s
     /// of a reopen) where SQLite itself reads them at about 1.5, so this query runs through
     /// rusqlite on the same connection, inside the caller's transaction. It holds this task for
-    /// SQLite's time (about 0.1 s at 10^6 windows). Panoramas cut into the same windows share one
-    /// angle list, parsed once.
+    /// SQLite's time (0.24 s at 10^6 windows, with the decoding). Panoramas cut into the same windows
+    /// share one angle list, parsed once.
     async fn live_panoramas_on(
         &self,
         conn: &mut SqliteConnection,
@@ -608,6 +607,7 @@ impl Catalog {
         Ok((panoramas, sealed))
     }
 
+    /// The row ranges of live sealed panoramas.
     async fn sealed_ranges_on(&self, conn: &mut SqliteConnection) -> anyhow::Result<Vec<SealedRange>> {
         if !self.has_sealed_panoramas(&mut *conn).await? {
             return Ok(Vec::new());
