@@ -426,7 +426,7 @@ mod tests {
         for p in 0..24u32 {
             // Coordinates with all 53 bits of mantissa in use, which 15 significant digits lose.
             let lat = (f64::from(p) * 0.731_058_578_630_004_9).sin() * 89.999_999_999_999_97;
-            let lon = (f64::from(p) * 1.618_033_988_749_894_8).cos() * 179.999_999_999_999_94;
+            let lon = (f64::from(p) * 1.618_033_988_749_895).cos() * 179.999_999_999_999_94;
             let meta = PanoramaMeta {
                 external_id: (p % 5 != 0).then(|| format!("pano \"{p}\", é ✓ \n'x'")),
                 position: (p % 7 != 3).then_some((lat, lon)),
@@ -472,7 +472,7 @@ mod tests {
                 continue;
             };
             assert_ne!(row.id, sealed_gone);
-            assert_eq!(**record, record_from_row(&row, record.windows.clone()).unwrap());
+            assert_eq!(**record, record_from_row(&row, record.windows).unwrap());
             let bits = |p: Option<(f64, f64)>| p.map(|(a, b)| (a.to_bits(), b.to_bits()));
             assert_eq!(bits(record.position), bits(row.lat.zip(row.lon)));
             assert_eq!(record.heading_deg.map(f64::to_bits), row.heading_deg.map(f64::to_bits));
