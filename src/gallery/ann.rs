@@ -1,8 +1,8 @@
-//! A segment's HNSW graph: built by hnsw_rs, kept and searched as a [`FlatGraph`] file that is
-//! mapped at start (`super::graph`), next to the segment.
+//! A segment's HNSW graph: built by [`super::hnsw`], kept and searched as a [`FlatGraph`] file
+//! that is mapped at start (`super::graph`), next to the segment.
 //!
-//! Rows are unit vectors and similarity is their dot. hnsw_rs cannot delete: tombstoned rows stay
-//! in the graph and the search layer filters them out until compaction rebuilds the segment.
+//! Rows are unit vectors and similarity is their dot. A graph is never edited: tombstoned rows stay
+//! in it and the search layer filters them out until compaction rebuilds the segment.
 //!
 //! The graph walks either on int8 codes of the rows ([`Quantizer`], fitted per segment, a quarter
 //! of f32's bytes) or on the segment's own rows (no second copy at all, the choice for f16 rows).
@@ -20,8 +20,9 @@ use hnsw_rs::prelude::{DistDot, Distance, Hnsw};
 
 use super::checksum;
 use super::graph::{FlatGraph, Links, Scorer};
+use super::hnsw::{self, NodeDistance};
 use super::quant::{QuantDot, Quantizer};
-use super::segment::Segment;
+use super::segment::{self, Segment};
 use crate::durable;
 
 /// The flat graph's file in a graph directory.
@@ -31,6 +32,7 @@ const BASENAME: &str = "ann";
 /// A legacy int8 dump's scales; its absence marked an f32 dump.
 const SCALES: &str = "ann.q8scales";
 /// hnsw_rs's (private) `NB_LAYER_MAX`: it refuses to dump a graph built with any other layer count.
+#[cfg(test)]
 const HNSW_LAYERS: usize = 16;
 
 /// What the graph's distance work runs on.
@@ -48,7 +50,7 @@ pub const DEFAULT_EF_CONSTRUCTION: usize = 200;
 /// Graph construction settings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct AnnParams {
-    /// Links per node and upper layer, twice that on layer 0 (hnsw_rs exits the process above 256).
+    /// Links per node and upper layer, twice that on layer 0 (at most 256, as hnsw_rs allowed).
     pub max_connections: usize,
     pub ef_construction: usize,
     pub codes: GraphCodes,
@@ -72,19 +74,15 @@ impl AnnIndex {
             bail!("HNSW max connections must be in 1..=256, got {}", params.max_connections);
         }
         ensure!(!rows.is_empty(), "a graph needs rows");
+        ensure!(rows.len() < u32::MAX as usize, "{} rows are more than a graph numbers", rows.len());
         let (m, n, ef) = (params.max_connections, rows.len(), params.ef_construction);
         let bytes = match params.codes {
-            GraphCodes::Rows => {
-                let hnsw = Hnsw::new(m, n, HNSW_LAYERS, ef, DistDot);
-                let data: Vec<(&[f32], usize)> = rows.iter().enumerate().map(|(i, r)| (*r, i)).collect();
-                hnsw.parallel_insert_slice(&data);
-                FlatGraph::encode(&export(&hnsw, false)?.0, None)?
-            }
+            GraphCodes::Rows => FlatGraph::encode(&hnsw::build(n, m, ef, &RowDistance(rows)), None)?,
             GraphCodes::Int8 => {
-                let (hnsw, quantizer, codes) = int8_hnsw(rows, m, ef)?;
-                let links = export(&hnsw, false)?.0;
-                drop(hnsw);
-                FlatGraph::encode(&links, Some((&quantizer, &codes)))?
+                let quantizer = Quantizer::fit(rows)?;
+                let codes: Vec<i8> = rows.iter().flat_map(|r| quantizer.encode(r)).collect();
+                let distance = CodeDistance { dist: quantizer.distance(), codes: &codes, dim: quantizer.dim() };
+                FlatGraph::encode(&hnsw::build(n, m, ef, &distance), Some((&quantizer, &codes)))?
             }
         };
         Ok(Self { graph: FlatGraph::from_bytes(bytes)? })
@@ -209,10 +207,58 @@ pub(super) fn write_legacy_dump(rows: &[&[f32]], dir: &Path) -> (Hnsw<'static, i
     (hnsw, quantizer)
 }
 
+/// `1 - dot` of two rows: the build's distance where the graph walks on the rows themselves.
+struct RowDistance<'a>(&'a [&'a [f32]]);
+
+impl NodeDistance for RowDistance<'_> {
+    fn distance(&self, a: u32, b: u32) -> f32 {
+        1.0 - segment::dot(self.0[a as usize], self.0[b as usize])
+    }
+
+    fn prefetch(&self, node: u32) {
+        hnsw::prefetch(bytemuck_f32(self.0[node as usize]));
+    }
+}
+
+/// The int8 codes' distance ([`QuantDot`]) between two rows: the build's where the graph keeps codes.
+struct CodeDistance<'a> {
+    dist: QuantDot,
+    /// Row-major, `dim` a row.
+    codes: &'a [i8],
+    dim: usize,
+}
+
+impl CodeDistance<'_> {
+    fn code(&self, node: u32) -> &[i8] {
+        let at = node as usize * self.dim;
+        &self.codes[at..at + self.dim]
+    }
+}
+
+impl NodeDistance for CodeDistance<'_> {
+    fn distance(&self, a: u32, b: u32) -> f32 {
+        self.dist.eval(self.code(a), self.code(b))
+    }
+
+    fn prefetch(&self, node: u32) {
+        let code = self.code(node);
+        // SAFETY: i8 and u8 have the same size, alignment and every bit pattern valid.
+        hnsw::prefetch(unsafe { std::slice::from_raw_parts(code.as_ptr().cast::<u8>(), code.len()) });
+    }
+}
+
+/// The bytes of an f32 slice, to prefetch.
+fn bytemuck_f32(values: &[f32]) -> &[u8] {
+    // SAFETY: any f32 is four initialised bytes; u8 has alignment 1.
+    unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values)) }
+}
+
 /// hnsw_rs's graph over int8 codes, the quantiser fitted to the rows, and the codes.
+#[cfg(test)]
 type Int8Build = (Hnsw<'static, i8, QuantDot>, Quantizer, Vec<Vec<i8>>);
 
-/// hnsw_rs's graph over int8 codes of `rows` (quantiser fitted to them), inserted on the rayon pool.
+/// hnsw_rs's graph over int8 codes of `rows` (quantiser fitted to them), as legacy dumps were built.
+#[cfg(test)]
 fn int8_hnsw(rows: &[&[f32]], max_connections: usize, ef_construction: usize) -> anyhow::Result<Int8Build> {
     let quantizer = Quantizer::fit(rows)?;
     let codes: Vec<Vec<i8>> = rows.iter().map(|r| quantizer.encode(r)).collect();
@@ -281,13 +327,13 @@ fn load_legacy(dir: &Path) -> anyhow::Result<AnnIndex> {
                 let refs: Vec<&[f32]> = vectors.iter().map(Vec::as_slice).collect();
                 let fitted = Quantizer::fit(&refs)?;
                 let codes: Vec<Vec<i8>> = refs.iter().map(|r| fitted.encode(r)).collect();
-                FlatGraph::encode(&links, Some((&fitted, &codes)))
+                FlatGraph::encode(&links, Some((&fitted, &codes.concat())))
             }
             Some(quantizer) => {
                 let hnsw = loader.load_hnsw::<i8, QuantDot>()?;
                 hnsw.get_distance().bind(quantizer)?;
                 let (links, codes) = export(&hnsw, true)?;
-                FlatGraph::encode(&links, Some((quantizer, &codes)))
+                FlatGraph::encode(&links, Some((quantizer, &codes.concat())))
             }
         }
     }));

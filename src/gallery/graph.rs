@@ -1,7 +1,7 @@
 //! A segment's HNSW graph as one flat file that is mapped, not rebuilt: opening it costs a
 //! parse of its upper layers, not a reload of every node (hnsw_rs's reload took 3.5-4.6 s for a
-//! 500,000-row segment). hnsw_rs still builds the graph (`super::ann`); this module holds its
-//! links and searches them.
+//! 500,000-row segment). `super::hnsw` builds the graph (hnsw_rs did, and its old dumps still
+//! convert to this format); this module holds its links and searches them.
 //!
 //! Layout (little endian, every field 4-byte aligned):
 //!
@@ -38,10 +38,10 @@ use super::quant::Quantizer;
 const MAGIC: &[u8; 8] = b"PANOHNSW";
 const VERSION: u32 = 1;
 const HEADER_LEN: usize = 64;
-/// Far above what any build makes (hnsw_rs caps links at 2 x 256); a header that says more is damaged.
+/// Far above what any build makes (links are capped at 2 x 256); a header that says more is damaged.
 const MAX_SLOTS: usize = 1024;
-/// hnsw_rs's layer count.
-const MAX_LEVEL: usize = 16;
+/// The builders' layer count (hnsw_rs's and `super::hnsw`'s).
+const MAX_LEVEL: usize = super::hnsw::MAX_LEVELS;
 
 /// A graph's links, as a builder hands them over: per node (row order) its links per level.
 pub struct Links {
@@ -96,8 +96,9 @@ fn padded(n: usize) -> usize {
 }
 
 impl FlatGraph {
-    /// Lays out `links`, and the nodes' int8 codes with their scales where given, in the file format.
-    pub fn encode(links: &Links, codes: Option<(&Quantizer, &[Vec<i8>])>) -> anyhow::Result<Vec<u8>> {
+    /// Lays out `links`, and the nodes' int8 codes (row-major) with their scales where given, in the
+    /// file format.
+    pub fn encode(links: &Links, codes: Option<(&Quantizer, &[i8])>) -> anyhow::Result<Vec<u8>> {
         let n = links.per_node.len();
         ensure!(n > 0 && (links.entry as usize) < n, "a graph needs nodes and an entry among them");
         let m0 = links.per_node.iter().map(|l| l.first().map_or(0, Vec::len)).max().unwrap_or(0).max(1);
@@ -117,13 +118,10 @@ impl FlatGraph {
         }
         out.extend_from_slice(&(upper_nodes as u64).to_le_bytes());
         out.resize(HEADER_LEN, 0);
-        if let Some((quantizer, rows)) = codes {
-            ensure!(rows.len() == n, "{} code rows for {n} nodes", rows.len());
+        if let Some((quantizer, codes)) = codes {
+            ensure!(codes.len() == n * code_dim, "{} codes for {n} nodes of {code_dim}", codes.len());
             quantizer.scales().iter().for_each(|s| out.extend_from_slice(&s.to_le_bytes()));
-            for row in rows {
-                ensure!(row.len() == code_dim, "a code row of {} values, expected {code_dim}", row.len());
-                out.extend(row.iter().map(|&c| c as u8));
-            }
+            out.extend(codes.iter().map(|&c| c as u8));
             out.resize(padded(out.len()), 0);
         }
         let block = |out: &mut Vec<u8>, ids: &[u32], slots: usize| {
@@ -401,7 +399,7 @@ mod tests {
             (0..10).map(|i| (0..4).map(|d| ((i * 3 + d) % 7) as f32 / 7.0 - 0.4).collect()).collect();
         let refs: Vec<&[f32]> = rows.iter().map(Vec::as_slice).collect();
         let quantizer = Quantizer::fit(&refs).unwrap();
-        let codes: Vec<Vec<i8>> = refs.iter().map(|r| quantizer.encode(r)).collect();
+        let codes: Vec<i8> = refs.iter().flat_map(|r| quantizer.encode(r)).collect();
         let graph = FlatGraph::from_bytes(FlatGraph::encode(&ring(10), Some((&quantizer, &codes))).unwrap()).unwrap();
         assert_eq!(graph.code_dim(), 4);
         let query = rows[6].clone();

@@ -18,6 +18,7 @@ mod checksum;
 mod compact;
 mod disk;
 mod graph;
+mod hnsw;
 mod jobs;
 mod live;
 mod merge;

@@ -127,7 +127,7 @@ impl Distance<i8> for QuantDot {
 
 dispatched! {
     /// `Σ w[d] a[d] b[d]` over sixteen independent partial sums, so the compiler vectorises it
-    /// (the graph's hot loop: every distance hnsw_rs takes).
+    /// (the graph build's hot loop: every distance it takes).
     fn weighted_dot(w: &[f32], a: &[i8], b: &[i8]) -> f32 {
         const LANES: usize = 16;
         let n = w.len().min(a.len()).min(b.len());

@@ -75,7 +75,15 @@ impl Gallery {
             }
             writer.finish()?;
             let refs: Vec<&[f32]> = rows.iter().map(|r| r.2.as_slice()).collect();
+            let started = std::time::Instant::now();
             let ann = if refs.is_empty() { None } else { Some(AnnIndex::build(&refs, params)?) };
+            let build_s = started.elapsed().as_secs_f64();
+            tracing::debug!(
+                rows = refs.len(),
+                build_s,
+                inserts_per_s = refs.len() as f64 / build_s,
+                "segment graph built"
+            );
             if let Some(ann) = &ann {
                 crate::phase::mark("seal.graph_write");
                 ann.dump(&ann_path)?;
