@@ -2,10 +2,10 @@
 //! on the rayon pool. It hands its links to [`super::graph::FlatGraph`], which keeps and searches them.
 //!
 //! hnsw_rs built the graphs before. Its insertion allocates an `Arc` for every candidate it keeps,
-//! hashes every node it visits and bumps shared reference counts from both cores; it inserted
-//! 1,641 rows a second into a 500,000-row segment (docs/BENCHMARKS.md). Here a node's links are
-//! plain ids with their distances behind one small lock per node, the visited set is an epoch-marked
-//! array per worker, and every heap holds `(distance, id)` pairs.
+//! hashes every node it visits and bumps shared reference counts from both cores: sealing 10^6
+//! rows into two segments took 424 s with it and 205 s with this builder (docs/BENCHMARKS.md). Here
+//! a node's links are plain ids with their distances behind one small lock per node, the visited set
+//! is an epoch-marked array per worker, and every heap holds `(distance, id)` pairs.
 //!
 //! Levels are drawn from a fixed seed, so the layer structure is the same on every build; the
 //! links themselves depend on the order the two cores insert in, as with any parallel HNSW.
