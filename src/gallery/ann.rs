@@ -216,7 +216,7 @@ impl NodeDistance for RowDistance<'_> {
     }
 
     fn prefetch(&self, node: u32) {
-        hnsw::prefetch(bytemuck_f32(self.0[node as usize]));
+        hnsw::prefetch(self.0[node as usize]);
     }
 }
 
@@ -241,16 +241,8 @@ impl NodeDistance for CodeDistance<'_> {
     }
 
     fn prefetch(&self, node: u32) {
-        let code = self.code(node);
-        // SAFETY: i8 and u8 have the same size, alignment and every bit pattern valid.
-        hnsw::prefetch(unsafe { std::slice::from_raw_parts(code.as_ptr().cast::<u8>(), code.len()) });
+        hnsw::prefetch(self.code(node));
     }
-}
-
-/// The bytes of an f32 slice, to prefetch.
-fn bytemuck_f32(values: &[f32]) -> &[u8] {
-    // SAFETY: any f32 is four initialised bytes; u8 has alignment 1.
-    unsafe { std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values)) }
 }
 
 /// hnsw_rs's graph over int8 codes, the quantiser fitted to the rows, and the codes.

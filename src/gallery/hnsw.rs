@@ -30,17 +30,21 @@ pub trait NodeDistance: Sync {
     fn prefetch(&self, _node: u32) {}
 }
 
-/// Starts loading `bytes` into the cache. A segment's codes are hundreds of MB, so most nodes a
+/// Starts loading `values` into the cache. A segment's codes are hundreds of MB, so most nodes a
 /// search reaches are in no cache: loading a node's neighbours together, before their distances are
 /// taken, overlaps the misses instead of paying them one after another.
-pub fn prefetch(bytes: &[u8]) {
+pub fn prefetch<T>(values: &[T]) {
     #[cfg(target_arch = "x86_64")]
-    for line in bytes.chunks(64) {
-        // SAFETY: prefetching is a hint; it reads nothing and faults on no address.
-        unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(line.as_ptr().cast()) };
+    {
+        let start = values.as_ptr().cast::<i8>();
+        for offset in (0..std::mem::size_of_val(values)).step_by(64) {
+            // SAFETY: prefetching is a hint; it reads nothing and faults on no address. `offset`
+            // stays within `values`, so the pointer arithmetic does too.
+            unsafe { std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(start.add(offset)) };
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = bytes;
+    let _ = values;
 }
 
 /// A node and its distance from some other node, ordered by distance, then id.
@@ -293,6 +297,7 @@ impl<D: NodeDistance> Builder<'_, D> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::graph::{FlatGraph, Scorer};
     use super::*;
 
     /// Squared Euclidean distance over points in the plane: easy to reason about.
@@ -316,35 +321,10 @@ mod tests {
         Plane((0..n).map(|_| [rng.next_f64() as f32, rng.next_f64() as f32]).collect())
     }
 
-    /// Greedy-then-best-first search over `links` for the `k` nodes nearest node `q`.
-    fn search(links: &Links, points: &Plane, q: u32, k: usize, ef: usize) -> Vec<u32> {
-        let d = |id: u32| points.squared(q, id);
-        let mut at = links.entry;
-        for level in (1..links.per_node[at as usize].len()).rev() {
-            while let Some(&next) = links.per_node[at as usize][level].iter().find(|&&nb| d(nb) < d(at)) {
-                at = next;
-            }
-        }
-        let mut seen = vec![false; links.per_node.len()];
-        seen[at as usize] = true;
-        let mut candidates = BinaryHeap::from([Reverse(Near { dist: d(at), id: at })]);
-        let mut found = BinaryHeap::from([Near { dist: d(at), id: at }]);
-        while let Some(Reverse(c)) = candidates.pop() {
-            if found.len() >= ef && c.dist > found.peek().unwrap().dist {
-                break;
-            }
-            for &nb in &links.per_node[c.id as usize][0] {
-                if !std::mem::replace(&mut seen[nb as usize], true) {
-                    let near = Near { dist: d(nb), id: nb };
-                    candidates.push(Reverse(near));
-                    found.push(near);
-                    if found.len() > ef {
-                        found.pop();
-                    }
-                }
-            }
-        }
-        found.into_sorted_vec().into_iter().take(k).map(|n| n.id).collect()
+    /// The `k` nodes nearest node `q`, by the flat graph's own search.
+    fn search(graph: &FlatGraph, points: &Plane, q: u32, k: usize, ef: usize) -> Vec<u32> {
+        let similarity = |id: u32| -points.squared(q, id);
+        graph.search(&[], k, ef, Scorer::Rows(&similarity)).into_iter().map(|(id, _)| id).collect()
     }
 
     #[test]
@@ -387,12 +367,13 @@ mod tests {
         }
         assert!(seen.iter().all(|&s| s), "{} nodes unreachable", seen.iter().filter(|&&s| !s).count());
         // Recall@10 of the graph's search against brute force, for 200 nodes as queries.
+        let graph = FlatGraph::from_bytes(FlatGraph::encode(&links, None).unwrap()).unwrap();
         let mut hits = 0;
         for q in (0..5_000u32).step_by(25) {
             let mut exact: Vec<Near> = (0..5_000u32).map(|id| Near { dist: points.squared(q, id), id }).collect();
             exact.sort_unstable();
             let truth: Vec<u32> = exact.iter().take(10).map(|n| n.id).collect();
-            let got = search(&links, &points, q, 10, 40);
+            let got = search(&graph, &points, q, 10, 40);
             hits += truth.iter().filter(|t| got.contains(t)).count();
         }
         let recall = hits as f64 / 2_000.0;
