@@ -180,25 +180,21 @@ pub(super) async fn load_snapshot(
     let mut segments = BTreeMap::new();
     let mut late = Vec::new();
     for s in state.segments {
-        let files = segment_files(dir, &s);
-        let checksums = (s.file_sha256.clone(), s.ann_sha256.clone());
         if let Some(open) = is_open(&s) {
-            let segment = unowned_segment(s.id, Arc::clone(&open.data), open.ann.clone(), files, checksums);
-            segments.insert(s.id, segment);
+            segments.insert(s.id, unowned_segment(dir, &s, Arc::clone(&open.data), open.ann.clone()));
             continue;
         }
         match checked.iter().position(|(listed, _)| listed == &s) {
             Some(i) => {
                 let (data, ann) = checked.swap_remove(i).1.map_err(|d| d.error(dir))?;
-                segments.insert(s.id, unowned_segment(s.id, Arc::new(data), ann.map(Arc::new), files, checksums));
+                segments.insert(s.id, unowned_segment(dir, &s, Arc::new(data), ann.map(Arc::new)));
             }
             None => late.push(s),
         }
     }
     for (s, result) in open_segments(dir, &config.encoder, late).await? {
         let (data, ann) = result.map_err(|d| d.error(dir))?;
-        let (files, checksums) = (segment_files(dir, &s), (s.file_sha256.clone(), s.ann_sha256.clone()));
-        segments.insert(s.id, unowned_segment(s.id, Arc::new(data), ann.map(Arc::new), files, checksums));
+        segments.insert(s.id, unowned_segment(dir, &s, Arc::new(data), ann.map(Arc::new)));
     }
     let read = started.elapsed();
     let mut spans: BTreeMap<i64, WindowSpan> = BTreeMap::new();
@@ -321,16 +317,12 @@ async fn open_segments(
     .context("the segment-opening thread panicked")
 }
 
-/// A segment whose rows' owners the catalog's rows fill in next.
-fn unowned_segment(
-    id: i64,
-    data: Arc<Segment>,
-    ann: Option<Arc<AnnIndex>>,
-    files: Vec<PathBuf>,
-    checksums: (Option<String>, Option<String>),
-) -> SealedSegment {
+/// The catalog row `row`'s segment, opened as `data` and `ann`, with its files and checksums as
+/// the row names them; the catalog's panorama rows fill in its rows' owners next.
+fn unowned_segment(dir: &Path, row: &SegmentRow, data: Arc<Segment>, ann: Option<Arc<AnnIndex>>) -> SealedSegment {
     let owners = vec![(-1, 0); data.len()];
-    SealedSegment { id, data, ann, owners, files, checksums }
+    let checksums = (row.file_sha256.clone(), row.ann_sha256.clone());
+    SealedSegment { id: row.id, data, ann, owners, files: segment_files(dir, row), checksums }
 }
 
 /// Removes files under `segments/` and `images/` that the catalog does not name: the leftovers of

@@ -392,7 +392,7 @@ impl Catalog {
     async fn insert_one(
         conn: &mut SqliteConnection,
         panorama: &NewPanorama,
-        windows: &[(u32, f64, f64, &[f32])],
+        windows: &[WindowInsert<'_>],
     ) -> anyhow::Result<PanoramaRow> {
         let meta = &panorama.meta;
         let (lat, lon) = meta.position.unzip();
@@ -423,18 +423,7 @@ impl Catalog {
             Some(true) => ConstraintViolation("a live panorama already has this image or external id").into(),
             _ => anyhow::Error::from(e),
         })?;
-        for &(index, yaw, fov, descriptor) in windows {
-            sqlx::query(
-                "INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, descriptor) VALUES (?, ?, ?, ?, ?)",
-            )
-            .bind(inserted.id)
-            .bind(i64::from(index))
-            .bind(yaw)
-            .bind(fov)
-            .bind(f32s_to_blob(descriptor))
-            .execute(&mut *conn)
-            .await?;
-        }
+        insert_head_windows(conn, inserted.id, windows).await?;
         Ok(inserted)
     }
 
@@ -726,18 +715,7 @@ impl Catalog {
                 .bind(panorama_id)
                 .execute(&mut *conn)
                 .await?;
-            for &(index, yaw, fov, descriptor) in windows {
-                sqlx::query(
-                    "INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, descriptor) VALUES (?, ?, ?, ?, ?)",
-                )
-                .bind(panorama_id)
-                .bind(i64::from(index))
-                .bind(yaw)
-                .bind(fov)
-                .bind(f32s_to_blob(descriptor))
-                .execute(&mut *conn)
-                .await?;
-            }
+            insert_head_windows(conn, panorama_id, windows).await?;
             anyhow::Ok(())
         }
         .await;
@@ -1092,8 +1070,36 @@ async fn allocate_panorama_id(conn: &mut SqliteConnection) -> anyhow::Result<i64
     Ok(id)
 }
 
+/// Windows bound into one INSERT: 5 parameters each, far under SQLite's 32,766.
+const WINDOWS_PER_INSERT: usize = 64;
+
+/// Inserts a panorama's head windows, their descriptors inline, one statement per chunk of
+/// windows: sqlx's round trip to its worker thread, not SQLite, was most of a window's cost
+/// (adds of 10^6 windows 117 s instead of 155).
+async fn insert_head_windows(
+    conn: &mut SqliteConnection,
+    panorama_id: i64,
+    windows: &[WindowInsert<'_>],
+) -> anyhow::Result<()> {
+    for chunk in windows.chunks(WINDOWS_PER_INSERT) {
+        let mut sql =
+            String::from("INSERT INTO windows (panorama_id, window_index, yaw_deg, fov_deg, descriptor) VALUES ");
+        sql.push_str(&vec!["(?, ?, ?, ?, ?)"; chunk.len()].join(", "));
+        let mut insert = sqlx::query(&sql);
+        for &(index, yaw, fov, descriptor) in chunk {
+            insert = insert.bind(panorama_id).bind(i64::from(index)).bind(yaw).bind(fov).bind(f32s_to_blob(descriptor));
+        }
+        insert.execute(&mut *conn).await?;
+    }
+    Ok(())
+}
+
 fn f32s_to_blob(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+    let mut blob = Vec::with_capacity(values.len() * 4);
+    for v in values {
+        blob.extend_from_slice(&v.to_le_bytes());
+    }
+    blob
 }
 
 fn blob_to_f32s(blob: &[u8]) -> anyhow::Result<Vec<f32>> {
@@ -1101,4 +1107,62 @@ fn blob_to_f32s(blob: &[u8]) -> anyhow::Result<Vec<f32>> {
         bail!("descriptor blob of {} bytes is not a whole number of f32s", blob.len());
     }
     Ok(blob.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes"))).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn head_descriptors(state: &CatalogState, panorama_id: i64) -> Vec<(u32, f64, f64, Vec<f32>)> {
+        state
+            .windows
+            .iter()
+            .filter(|w| w.panorama_id == panorama_id)
+            .map(|w| match &w.location {
+                WindowLocation::Head { descriptor } => (w.window_index, w.yaw_deg, w.fov_deg, descriptor.clone()),
+                WindowLocation::Segment { .. } => panic!("a head window was stored as sealed"),
+            })
+            .collect()
+    }
+
+    /// Windows are inserted several to a statement: a panorama with more than one statement's
+    /// worth must come back whole, in order and bit for bit, when inserted and when replaced.
+    #[tokio::test]
+    async fn head_windows_spanning_several_statements_come_back_whole_and_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let catalog = Catalog::open(&dir.path().join("catalog.sqlite"), true).await.unwrap();
+        let windows_of = |n: usize, salt: f32| -> Vec<(u32, f64, f64, Vec<f32>)> {
+            (0..n)
+                .map(|i| {
+                    let yaw = i as f64 * 360.0 / n as f64 + 1e-9;
+                    (
+                        i as u32,
+                        yaw,
+                        60.0 + i as f64 * 0.25,
+                        (0..7).map(|d| salt + i as f32 * 0.1 - d as f32 / 3.0).collect(),
+                    )
+                })
+                .collect()
+        };
+        let long = windows_of(2 * WINDOWS_PER_INSERT + 3, 0.5);
+        let panorama = NewPanorama {
+            meta: PanoramaMeta::default(),
+            width: 2048,
+            height: 1024,
+            image_sha256: "a".repeat(64),
+            image_path: "images/a.bin".into(),
+            reserved_id: None,
+        };
+        let refs: Vec<WindowInsert<'_>> = long.iter().map(|(i, y, f, d)| (*i, *y, *f, d.as_slice())).collect();
+        let inserted = catalog.insert_panoramas(&[(&panorama, &refs)]).await.unwrap();
+        let Ok(Inserted::Added(row)) = &inserted[0] else { panic!("not added: {:?}", inserted[0].as_ref().err()) };
+        let state = catalog.read_state().await.unwrap();
+        assert_eq!(head_descriptors(&state, row.id), long);
+
+        let replacement = windows_of(WINDOWS_PER_INSERT + 1, -2.0);
+        let refs: Vec<WindowInsert<'_>> = replacement.iter().map(|(i, y, f, d)| (*i, *y, *f, d.as_slice())).collect();
+        catalog.replace_windows_in_head(row.id, &refs).await.unwrap();
+        let state = catalog.read_state().await.unwrap();
+        assert_eq!(head_descriptors(&state, row.id), replacement);
+    }
 }
