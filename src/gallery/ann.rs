@@ -76,9 +76,9 @@ impl AnnIndex {
         ensure!(!rows.is_empty(), "a graph needs rows");
         ensure!(rows.len() < u32::MAX as usize, "{} rows are more than a graph numbers", rows.len());
         let (m, n, ef) = (params.max_connections, rows.len(), params.ef_construction);
-        // Links are chosen on int8 codes in both modes: a third of the bytes of f32 rows to read per
-        // distance, which made a graph over 384-d rows build at 6,000 inserts a second, not 3,500.
-        // A graph that walks on the rows then leaves the codes out of its file.
+        // Links are chosen on int8 codes in both modes: a quarter of the bytes of f32 rows to read per
+        // distance (500,000 rows of 384-d: about 7,000 inserts a second instead of 3,600). A graph
+        // that walks on the rows then leaves the codes out of its file.
         let quantizer = Quantizer::fit(rows)?;
         let codes: Vec<i8> = rows.iter().flat_map(|r| quantizer.encode(r)).collect();
         let distance = CodeDistance { dist: quantizer.distance(), codes: &codes, dim: quantizer.dim() };

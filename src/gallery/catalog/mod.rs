@@ -1075,7 +1075,7 @@ const WINDOWS_PER_INSERT: usize = 64;
 
 /// Inserts a panorama's head windows, their descriptors inline, one statement per chunk of
 /// windows: sqlx's round trip to its worker thread, not SQLite, was most of a window's cost
-/// (adds of 10^6 windows 117 s instead of 155).
+/// (adds of 10^6 windows 117 s instead of 141).
 async fn insert_head_windows(
     conn: &mut SqliteConnection,
     panorama_id: i64,
