@@ -9,7 +9,7 @@
 # From ../shared/data/gallery (never copied into the repo) it writes OUT_DIR/tune.csv (the first 100
 # odd-numbered panoramas: the tuning gallery and its queries) and OUT_DIR/fit.csv (the last 50 odd
 # ones, disjoint from tune.csv: what vocabularies and whitenings are fitted on). Every row indexes
-# tune.csv with gnomonic 60° N = 16 windows and is evaluated on each query set that exists:
+# tune.csv with gnomonic 60° N = 16 windows (one bank) and is evaluated on each query set that exists:
 # OUT_DIR/q (synthetic, `make-queries --seed 1 --per-panorama 2`, always made) and OUT_DIR/q-hard,
 # OUT_DIR/q-neighbour (made when `make-queries --protocol` exists; 8 views per eligible panorama).
 # Vocabularies (OUT_DIR/vocab) and whitenings (OUT_DIR/pca) are fitted when missing. A finished
@@ -35,6 +35,7 @@ rows=(
     "vlad32-b8-value-pca512|@PCA(8,value,512,1)"
     "vlad32-b7-value-pca512|@PCA(7,value,512,1)"
     "vlad32-b8-value-pca512-nowhite|@PCA(8,value,512,0)"
+    "vlad32-b7-value-pca384|@PCA(7,value,384,1)"
 )
 if [ "${1:-}" = "--list" ]; then
     for r in "${rows[@]}"; do printf '%-32s %s\n' "${r%%|*}" "${r#*|}"; done
@@ -125,7 +126,8 @@ pca_flags() { # block facet dims power
     file="$out/pca/b$1-$2-k32-pca$3-p$4.safetensors"
     if [ ! -f "$file" ]; then
         # shellcheck disable=SC2086
-        "$bin" vocab whiten --panoramas "$out/fit.csv" $base --dims "$3" --power "$4" --out "$file" \
+        "$bin" vocab whiten --panoramas "$out/fit.csv" $base --fov 60 --window-count 16 --banks none \
+            --dims "$3" --power "$4" --out "$file" \
             >"$out/logs/pca-b$1-$2-$3-$4.log" 2>&1
     fi
     echo "$base --whiten $file"
@@ -156,7 +158,7 @@ for name in "$@"; do
         echo "$(date -u +%H:%M:%S) $name: index $flags" >&2
         rm -rf "$gallery"
         # shellcheck disable=SC2086 # the flags are words on purpose
-        if ! "$bin" index --gallery "$gallery" "$out/tune.csv" --fov 60 --window-count 16 $flags \
+        if ! "$bin" index --gallery "$gallery" "$out/tune.csv" --fov 60 --window-count 16 --banks none $flags \
             >"$out/logs/$name.index.log" 2>&1; then
             echo "$name: index FAILED (see $out/logs/$name.index.log)" >&2
             continue
