@@ -114,6 +114,11 @@ done
 
 vocab_flags() { # block facet
     local file="$out/vocab/b$1-$2-k32.safetensors"
+    local shipped="$here/../src/encoder/vocab/dinov2-s14-b$1v-k32.safetensors"
+    # The shipped vocabularies are the pin (a refit on another CPU may differ in its last bits).
+    if [ ! -f "$file" ] && [ "$2" = value ] && [ -f "$shipped" ]; then
+        cp "$shipped" "$file"
+    fi
     if [ ! -f "$file" ]; then
         "$bin" vocab fit --panoramas "$out/fit.csv" --model dinov2-s14 --block "$1" --facet "$2" -k 32 \
             --out "$file" >"$out/logs/vocab-b$1-$2.log" 2>&1
