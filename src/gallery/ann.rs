@@ -79,8 +79,7 @@ impl AnnIndex {
         // Links are chosen on int8 codes in both modes: a quarter of the bytes of f32 rows to read per
         // distance (500,000 rows of 384-d: about 7,000 inserts a second instead of 3,600). A graph
         // that walks on the rows then leaves the codes out of its file.
-        let quantizer = Quantizer::fit(rows)?;
-        let codes: Vec<i8> = rows.iter().flat_map(|r| quantizer.encode(r)).collect();
+        let (quantizer, codes) = int8_codes(rows)?;
         let distance = CodeDistance { dist: quantizer.distance(), codes: &codes, dim: quantizer.dim() };
         let links = hnsw::build(n, m, ef, &distance);
         let stored = match params.codes {
@@ -210,6 +209,13 @@ pub(super) fn write_legacy_dump(rows: &[&[f32]], dir: &Path) -> (Hnsw<'static, i
     (hnsw, quantizer)
 }
 
+/// A quantiser fitted to `rows` and their int8 codes, row-major.
+fn int8_codes(rows: &[&[f32]]) -> anyhow::Result<(Quantizer, Vec<i8>)> {
+    let quantizer = Quantizer::fit(rows)?;
+    let codes = rows.iter().flat_map(|r| quantizer.encode(r)).collect();
+    Ok((quantizer, codes))
+}
+
 /// The int8 codes' distance ([`QuantDot`]) between two rows: the build's.
 struct CodeDistance<'a> {
     dist: QuantDot,
@@ -307,9 +313,8 @@ fn load_legacy(dir: &Path) -> anyhow::Result<AnnIndex> {
                 let hnsw = loader.load_hnsw::<f32, DistDot>()?;
                 let (links, vectors) = export(&hnsw, true)?;
                 let refs: Vec<&[f32]> = vectors.iter().map(Vec::as_slice).collect();
-                let fitted = Quantizer::fit(&refs)?;
-                let codes: Vec<Vec<i8>> = refs.iter().map(|r| fitted.encode(r)).collect();
-                FlatGraph::encode(&links, Some((&fitted, &codes.concat())))
+                let (fitted, codes) = int8_codes(&refs)?;
+                FlatGraph::encode(&links, Some((&fitted, &codes)))
             }
             Some(quantizer) => {
                 let hnsw = loader.load_hnsw::<i8, QuantDot>()?;
