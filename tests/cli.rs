@@ -141,6 +141,68 @@ fn index_then_localize_json_and_text_then_verify() {
     refuses_other_window_settings(&["--gallery".as_ref(), gallery.as_os_str()]);
 }
 
+/// `index --reduce D` fits a whitening on a new gallery's first panoramas, names it in the
+/// gallery's encoder id, keeps it when more is indexed, and refuses another D. A fit without enough
+/// windows fails before a gallery is created.
+#[test]
+fn index_reduce_fits_the_gallery_whitening_once_and_keeps_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let gallery = dir.path().join("g");
+    let panoramas = common::geovisio_panoramas();
+    let index = |extra: &[&str], inputs: &[std::path::PathBuf]| {
+        panoloc()
+            .args(["index", "--model", "mobilenetv2", "--window-count", "8", "--banks", "none", "--json", "--gallery"])
+            .arg(&gallery)
+            .args(extra)
+            .args(inputs)
+            .output()
+            .unwrap()
+    };
+    // 3 panoramas of 8 windows: 24 samples cannot fit 64 dimensions.
+    let out = index(&["--reduce", "64", "--reduce-sample", "24"], &panoramas[..3]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("needs more than 64 samples"), "{out:?}");
+    assert!(!gallery.exists(), "a failed fit creates no gallery");
+
+    let out = index(&["--reduce", "16", "--reduce-sample", "24"], &panoramas[..3]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("24 windows of 3 panoramas"), "{stderr}");
+    let stats = |gallery: &std::path::Path| -> serde_json::Value {
+        let out = panoloc().args(["gallery", "stats", "--gallery"]).arg(gallery).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).unwrap()
+    };
+    let encoder = stats(&gallery)["encoder"].as_str().unwrap().to_string();
+    assert!(encoder.starts_with("mobilenetv2/mean+pca16-"), "{encoder}");
+    assert_eq!(stats(&gallery)["bytes"]["segments"].as_u64().map(|b| b > 0), Some(true));
+
+    // More panoramas with the same flags: the table is kept, not refitted.
+    let out = index(&["--reduce", "16"], &panoramas[3..]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("reduced to"), "no second fit");
+    let after = stats(&gallery);
+    assert_eq!(after["encoder"], encoder.as_str());
+    assert_eq!(after["panoramas"], 5);
+    let out = index(&["--reduce", "8"], &panoramas[..1]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not of mobilenetv2"), "{out:?}");
+
+    // Queries are reduced by the gallery's table: a photo finds its places at 16 dimensions.
+    let out = panoloc()
+        .args(["localize", "--json", "--top-n", "2", "--gallery"])
+        .arg(&gallery)
+        .arg(geovisio("e1.jpg"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let answer: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(answer[0]["encoder"], encoder.as_str());
+    assert_eq!(answer[0]["results"].as_array().map(Vec::len), Some(2));
+    let out = panoloc().args(["gallery", "verify", "--gallery"]).arg(&gallery).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stdout));
+}
+
 /// A gallery (the `store` flags) refuses to be extended with other window settings.
 fn refuses_other_window_settings(store: &[&std::ffi::OsStr]) {
     let out = panoloc().args(["index", "--window-count", "8"]).args(store).arg(geovisio("1.jpg")).output().unwrap();

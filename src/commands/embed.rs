@@ -80,30 +80,9 @@ pub fn parse_readout(value: &str) -> Result<Readout, String> {
 
 impl EncoderArgs {
     pub fn config(&self) -> anyhow::Result<EncoderConfig> {
-        let model = match &self.model {
-            Some(name) => ModelKind::from_name(name)?,
-            None => EncoderConfig::DEFAULT_MODEL,
-        };
-        let mut config = EncoderConfig::default_for(model);
-        // `vlad` / `vlad32` choose the vocabulary (--vocab, or the one that ships);
-        // `vlad32-1a2b3c4d` names one by hash. DINOv2 without --aggregator means VLAD.
-        let vlad_k = match &self.aggregator {
-            Some(name) => name.strip_prefix("vlad").filter(|rest| !rest.contains('-')).map(str::to_string),
-            None => (model == ModelKind::Dinov2S14).then(String::new),
-        };
-        if vlad_k.is_some() && model == ModelKind::Dinov2S14 {
-            config.block = Some(EncoderConfig::VLAD_BLOCK);
-            config.facet = Facet::Value;
-        }
-        if let Some(Readout(block)) = self.block {
-            config.block = block;
-        }
-        if let Some(facet) = &self.facet {
-            config.facet = Facet::parse(facet)?;
-        }
+        let (mut config, vlad_k) = self.resolve_readout()?;
         config.aggregator = match (vlad_k, &self.aggregator) {
             (Some(k), _) => {
-                let k = if k.is_empty() { EncoderConfig::VLAD_K } else { k.parse().context("--aggregator vladK")? };
                 let vocab = vlad::choose(&config.readout(), k, self.vocab.as_deref())?;
                 Aggregator::Vlad { k, vocab: vocab.hash }
             }
@@ -119,12 +98,64 @@ impl EncoderArgs {
         if let Some(head) = self.head.install()? {
             config.whiten = Some(head);
         }
+        self.apply_preprocess(&mut config)?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The encoder that `vocab fit` samples patch features from: the model, block and facet
+    /// resolved as [`Self::config`] resolves them for VLAD, but no vocabulary looked up (the fit
+    /// makes one, so for a readout that ships none there is nothing to find yet).
+    pub fn patch_feature_config(&self) -> anyhow::Result<EncoderConfig> {
+        if self.aggregator.is_some() || self.vocab.is_some() || self.whiten.is_some() || self.head.head.is_some() {
+            bail!(
+                "vocab fit reads the backbone's patch features: leave out --aggregator, --vocab, --whiten and --head"
+            );
+        }
+        let (mut config, _) = self.resolve_readout()?;
+        config.aggregator = Aggregator::Mean;
+        self.apply_preprocess(&mut config)?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// The model, block and facet, with the VLAD size when VLAD is the aggregator (`vlad` /
+    /// `vlad32` / no --aggregator on DINOv2; `vlad32-1a2b3c4d` names its vocabulary by hash and is
+    /// parsed as any other aggregator).
+    fn resolve_readout(&self) -> anyhow::Result<(EncoderConfig, Option<usize>)> {
+        let model = match &self.model {
+            Some(name) => ModelKind::from_name(name)?,
+            None => EncoderConfig::DEFAULT_MODEL,
+        };
+        let mut config = EncoderConfig::default_for(model);
+        let vlad_k = match &self.aggregator {
+            Some(name) => name.strip_prefix("vlad").filter(|rest| !rest.contains('-')).map(str::to_string),
+            None => (model == ModelKind::Dinov2S14).then(String::new),
+        };
+        if vlad_k.is_some() && model == ModelKind::Dinov2S14 {
+            config.block = Some(EncoderConfig::VLAD_BLOCK);
+            config.facet = Facet::Value;
+        }
+        if let Some(Readout(block)) = self.block {
+            config.block = block;
+        }
+        if let Some(facet) = &self.facet {
+            config.facet = Facet::parse(facet)?;
+        }
+        let vlad_k = match vlad_k {
+            Some(k) if k.is_empty() => Some(EncoderConfig::VLAD_K),
+            Some(k) => Some(k.parse().context("--aggregator vladK")?),
+            None => None,
+        };
+        Ok((config, vlad_k))
+    }
+
+    fn apply_preprocess(&self, config: &mut EncoderConfig) -> anyhow::Result<()> {
         let (w, h) = self.size.split_once('x').context("--size must look like 224x224")?;
         config.preprocess.width = w.parse().context("--size width")?;
         config.preprocess.height = h.parse().context("--size height")?;
         config.preprocess.center_crop = self.center_crop;
-        config.validate()?;
-        Ok(config)
+        Ok(())
     }
 }
 
@@ -203,7 +234,7 @@ pub fn run(args: EmbedArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use clap::Parser;
-    use panoloc::encoder::EncoderConfig;
+    use panoloc::encoder::{Aggregator, EncoderConfig};
 
     use super::EncoderArgs;
 
@@ -236,6 +267,23 @@ mod tests {
             config(&["--block", "8", "--aggregator", "vlad"]).id().0,
             "dinov2-s14.b8v/vlad32-4a1a9a15/224x224+crop/bilinear"
         );
+    }
+
+    #[test]
+    fn vocab_fit_reads_the_vlad_readout_of_any_block_without_a_vocabulary() {
+        let flags =
+            |argv: &[&str]| Flags::try_parse_from(std::iter::once("panoloc").chain(argv.iter().copied())).unwrap();
+        // Block 6 ships no vocabulary: `config` must refuse it, the fit must not need one.
+        assert!(flags(&["--block", "6"]).encoder.config().is_err());
+        let fit = flags(&["--model", "dinov2-s14", "--block", "6"]).encoder.patch_feature_config().unwrap();
+        assert_eq!(fit.readout(), "dinov2-s14.b6v");
+        assert_eq!(fit.aggregator, Aggregator::Mean);
+        assert_eq!(flags(&[]).encoder.patch_feature_config().unwrap().readout(), "dinov2-s14.b7v");
+        let token = flags(&["--block", "8", "--facet", "token"]).encoder.patch_feature_config().unwrap();
+        assert_eq!(token.readout(), "dinov2-s14.b8");
+        for explicit in [&["--aggregator", "vlad"][..], &["--aggregator", "gem"], &["--whiten", "w.safetensors"]] {
+            assert!(flags(explicit).encoder.patch_feature_config().is_err(), "{explicit:?}");
+        }
     }
 
     #[test]

@@ -7,8 +7,8 @@ use anyhow::bail;
 use candle_core::Device;
 use clap::{Args, Subcommand};
 use panoloc::encoder::vlad::{self, Vocabulary, VocabularyInfo};
-use panoloc::encoder::whiten::{self, Whitening, WhiteningInfo};
-use panoloc::encoder::{Aggregator, Encoder, ProjectionKind};
+use panoloc::encoder::whiten::Whitening;
+use panoloc::encoder::{Encoder, ProjectionKind};
 use panoloc::indexer;
 use panoloc::weights;
 
@@ -98,41 +98,24 @@ fn whiten(args: WhitenArgs) -> anyhow::Result<()> {
     sources.truncate(args.limit);
     let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let started = std::time::Instant::now();
-    let data = indexer::fit::window_descriptors(&encoder, &windows, &sources)?;
-    let samples = data.len() / encoder.dim();
-    let (mean, projection) = whiten::fit_pca(&data, encoder.dim(), args.dims, args.power)?;
-    let info = WhiteningInfo {
-        input: config.id().0,
-        fitted_with: format!(
-            "PCA to {} dimensions, power {}; {samples} windows of {} panoramas, windows {:?}",
-            args.dims,
-            args.power,
-            sources.len(),
-            windows
-        ),
-    };
-    let bytes = Whitening::to_bytes(&mean, &projection, &info)?;
+    let bytes = indexer::fit::fit_whitening(&encoder, &windows, &sources, args.dims, args.power)?;
     panoloc::durable::write_atomic(&args.out, |file| Ok(std::io::Write::write_all(file, &bytes)?))?;
     let whitening = Whitening::install(ProjectionKind::Pca, &args.out)?;
-    eprintln!("fitted on {samples} windows in {:.1} s", started.elapsed().as_secs_f64());
+    eprintln!("{} in {:.1} s", whitening.info.fitted_with, started.elapsed().as_secs_f64());
     if args.json {
         let answer = serde_json::json!({
             "file": args.out, "hash": whitening.hash.to_string(), "dims": whitening.out_dim,
-            "flag": format!("--whiten {}", args.out.display()), "input": info.input, "fitted_with": info.fitted_with,
+            "flag": format!("--whiten {}", args.out.display()), "input": whitening.info.input, "fitted_with": whitening.info.fitted_with,
         });
         println!("{answer}");
     } else {
-        println!("{}  +pca{}-{}  {}", args.out.display(), whitening.out_dim, whitening.hash, info.input);
+        println!("{}  +pca{}-{}  {}", args.out.display(), whitening.out_dim, whitening.hash, whitening.info.input);
     }
     Ok(())
 }
 
 fn fit(args: FitArgs) -> anyhow::Result<()> {
-    let mut config = args.encoder.config()?;
-    if matches!(config.aggregator, Aggregator::Vlad { .. }) {
-        bail!("vocab fit reads the backbone's patch features; leave --aggregator out");
-    }
-    config.aggregator = Aggregator::Mean;
+    let config = args.encoder.patch_feature_config()?;
     let windows = args.windows.gallery_config(&config)?.windows;
     let mut sources = indexer::discover(&args.panoramas, None)?;
     sources.truncate(args.limit);

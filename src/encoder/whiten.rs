@@ -74,8 +74,13 @@ impl Whitening {
     /// Copies a table file into the tables directory under its kind and hash and returns it.
     pub fn install(kind: ProjectionKind, path: &Path) -> anyhow::Result<Self> {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let whitening = Self::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
-        install_bytes(kind.name(), whitening.hash, &bytes)?;
+        Self::install_bytes(kind, &bytes).with_context(|| format!("reading {}", path.display()))
+    }
+
+    /// Writes a table's bytes into the tables directory under its kind and hash and returns it.
+    pub fn install_bytes(kind: ProjectionKind, bytes: &[u8]) -> anyhow::Result<Self> {
+        let whitening = Self::from_bytes(bytes)?;
+        install_bytes(kind.name(), whitening.hash, bytes)?;
         Ok(whitening)
     }
 

@@ -5,6 +5,7 @@ use anyhow::Context;
 use rayon::prelude::*;
 
 use super::SourcePanorama;
+use crate::encoder::whiten::{self, WhiteningInfo};
 use crate::encoder::{Encoder, Features, preprocess};
 use crate::rng::Rng;
 use crate::windows::WindowConfig;
@@ -73,4 +74,30 @@ pub fn panorama_window_descriptors(
 ) -> anyhow::Result<Vec<Vec<f32>>> {
     let crops = windows_of(source, windows)?;
     Ok(encoder.encode_images(&crops)?.into_par_iter().map(|d| d.values).collect())
+}
+
+/// A PCA(-whitening) to `dims` dimensions fitted on the descriptors of every window of `sources`,
+/// as a table file's bytes (see [`crate::encoder::whiten`]). `encoder` must not whiten already.
+/// Shared by `vocab whiten` (on a training split) and `index --reduce` (on a new gallery's first
+/// panoramas), so the two fit the same way.
+pub fn fit_whitening(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    sources: &[SourcePanorama],
+    dims: usize,
+    power: f64,
+) -> anyhow::Result<Vec<u8>> {
+    anyhow::ensure!(encoder.config().whiten.is_none(), "a whitening is fitted on unwhitened descriptors");
+    let data = window_descriptors(encoder, windows, sources)?;
+    let samples = data.len() / encoder.dim();
+    let (mean, projection) = whiten::fit_pca(&data, encoder.dim(), dims, power)
+        .with_context(|| format!("{samples} windows of {} panoramas to fit on", sources.len()))?;
+    let info = WhiteningInfo {
+        input: encoder.config().id().0,
+        fitted_with: format!(
+            "PCA to {dims} dimensions, power {power}; {samples} windows of {} panoramas, windows {windows:?}",
+            sources.len(),
+        ),
+    };
+    whiten::Whitening::to_bytes(&mean, &projection, &info)
 }
