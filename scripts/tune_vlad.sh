@@ -37,7 +37,8 @@ rows=(
     "vlad32-b8-value-pca512-nowhite|@PCA(8,value,512,0)"
     "vlad32-b7-value-pca384|@PCA(7,value,384,1)"
     "vlad32-b7-value-pca384-p05|@PCA(7,value,384,0.5)"
-    "vlad32-b7-value-pca384-p075|@PCA(7,value,384,0.75)"
+    "vlad32-b7-value-reduce384|--model dinov2-s14 --block 7 --facet value --reduce 384 --reduce-sample 1600"
+    "vlad32-b7-value-reduce384-p05|--model dinov2-s14 --block 7 --facet value --reduce 384 --reduce-sample 1600 --reduce-power 0.5"
 )
 if [ "${1:-}" = "--list" ]; then
     for r in "${rows[@]}"; do printf '%-32s %s\n' "${r%%|*}" "${r#*|}"; done

@@ -175,6 +175,14 @@ fn index_reduce_fits_the_gallery_whitening_once_and_keeps_it() {
     };
     let encoder = stats(&gallery)["encoder"].as_str().unwrap().to_string();
     assert!(encoder.starts_with("mobilenetv2/mean+pca16-"), "{encoder}");
+    // The gallery carries its table, so it opens on a machine whose home never saw the fit.
+    let hash = encoder["mobilenetv2/mean+pca16-".len()..].split('/').next().unwrap();
+    let table = format!("pca-{hash}.safetensors");
+    let carried: Vec<String> = std::fs::read_dir(gallery.join("tables"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(carried, std::slice::from_ref(&table));
     assert_eq!(stats(&gallery)["bytes"]["segments"].as_u64().map(|b| b > 0), Some(true));
 
     // More panoramas with the same flags: the table is kept, not refitted.
@@ -188,14 +196,21 @@ fn index_reduce_fits_the_gallery_whitening_once_and_keeps_it() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not of mobilenetv2"), "{out:?}");
 
-    // Queries are reduced by the gallery's table: a photo finds its places at 16 dimensions.
+    // Queries are reduced by the gallery's table: a photo finds its places at 16 dimensions, here
+    // from another home (the models and demo data shared, no tables).
+    let other_home = dir.path().join("other-home");
+    std::fs::create_dir(&other_home).unwrap();
+    std::os::unix::fs::symlink(panoloc::home::models_dir(), other_home.join("models")).unwrap();
+    std::os::unix::fs::symlink(panoloc::home::data_dir(), other_home.join("data")).unwrap();
     let out = panoloc()
+        .env("PANOLOC_HOME", &other_home)
         .args(["localize", "--json", "--top-n", "2", "--gallery"])
         .arg(&gallery)
         .arg(geovisio("e1.jpg"))
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(other_home.join("tables").join(&table).exists(), "opening the gallery installed its table");
     let answer: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(answer[0]["encoder"], encoder.as_str());
     assert_eq!(answer[0]["results"].as_array().map(Vec::len), Some(2));

@@ -12,6 +12,7 @@ pub mod mobilenetv2;
 pub mod ops;
 pub mod preprocess;
 mod shared_map;
+pub mod tables;
 pub mod vlad;
 pub mod whiten;
 

@@ -30,6 +30,11 @@ use crate::rng::Rng;
 const BUILTIN_VOCABULARIES: &[&[u8]] =
     &[include_bytes!("vocab/dinov2-s14-b8v-k32.safetensors"), include_bytes!("vocab/dinov2-s14-b7v-k32.safetensors")];
 
+/// Whether the vocabulary of this hash is compiled in.
+pub(crate) fn is_builtin_vocabulary(hash: TableHash) -> bool {
+    BUILTIN_VOCABULARIES.iter().any(|bytes| TableHash::of(bytes) == hash)
+}
+
 /// The first 32 bits of a pinned file's sha256, written as 8 hex digits in encoder ids.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct TableHash(pub u32);

@@ -4,7 +4,7 @@
 //! trained by `panoloc train` is the same table under another kind (`+head512-1a2b3c4d`).
 //!
 //! The fit works on the n x n Gram matrix of the centred samples (n is far below D for VLAD) and
-//! diagonalises it by cyclic Jacobi rotations, so it needs no linear-algebra library.
+//! diagonalises it with nalgebra.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -19,6 +19,11 @@ use super::vlad::{TableHash, install_bytes, normalise, read_f32, read_info, reso
 
 /// The whitenings that ship with panoloc, compiled in.
 const BUILTIN_WHITENINGS: &[&[u8]] = &[];
+
+/// Whether the table of this kind and hash is compiled in.
+pub(crate) fn is_builtin(kind: ProjectionKind, hash: TableHash) -> bool {
+    kind == ProjectionKind::Pca && BUILTIN_WHITENINGS.iter().any(|bytes| TableHash::of(bytes) == hash)
+}
 
 /// What a whitening was fitted on.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -149,59 +154,13 @@ pub fn fit_pca(data: &[f32], dim: usize, out_dim: usize, power: f64) -> anyhow::
 }
 
 /// Eigenvalues and eigenvectors (rows of the returned [n * n]) of a symmetric row-major matrix,
-/// by cyclic Jacobi rotations.
-fn symmetric_eigen(mut a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
-    let mut v = vec![0f64; n * n];
-    (0..n).for_each(|i| v[i * n + i] = 1.0);
-    let scale: f64 = a.iter().map(|x| x * x).sum::<f64>().max(1e-300);
-    for _sweep in 0..60 {
-        let off: f64 = (0..n)
-            .flat_map(|i| (0..n).filter(move |&j| j != i).map(move |j| (i, j)))
-            .map(|(i, j)| a[i * n + j].powi(2))
-            .sum();
-        if off <= 1e-24 * scale {
-            break;
-        }
-        for p in 0..n {
-            for q in p + 1..n {
-                let apq = a[p * n + q];
-                if apq.abs() <= 1e-300 {
-                    continue;
-                }
-                let (app, aqq) = (a[p * n + p], a[q * n + q]);
-                let theta = (aqq - app) / (2.0 * apq);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                // Rows p and q, then their mirror in columns p and q.
-                let (head, tail) = a.split_at_mut(q * n);
-                let (row_p, row_q) = (&mut head[p * n..(p + 1) * n], &mut tail[..n]);
-                for (x, y) in row_p.iter_mut().zip(row_q.iter_mut()) {
-                    let (xp, yq) = (*x, *y);
-                    *x = c * xp - s * yq;
-                    *y = s * xp + c * yq;
-                }
-                row_p[p] = app - t * apq;
-                row_q[q] = aqq + t * apq;
-                row_p[q] = 0.0;
-                row_q[p] = 0.0;
-                for k in 0..n {
-                    if k != p && k != q {
-                        a[k * n + p] = a[p * n + k];
-                        a[k * n + q] = a[q * n + k];
-                    }
-                }
-                let (head, tail) = v.split_at_mut(q * n);
-                for (x, y) in head[p * n..(p + 1) * n].iter_mut().zip(tail[..n].iter_mut()) {
-                    let (vp, vq) = (*x, *y);
-                    *x = c * vp - s * vq;
-                    *y = s * vp + c * vq;
-                }
-            }
-        }
-    }
-    ((0..n).map(|i| a[i * n + i]).collect(), v)
+/// by nalgebra's Householder tridiagonalisation and implicit QR. It replaced cyclic Jacobi, whose
+/// column updates stride the matrix: at n = 1,600 (a gallery's 100 panoramas of 16 windows)
+/// Jacobi had not finished after 15 minutes.
+fn symmetric_eigen(a: Vec<f64>, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let eigen = nalgebra::DMatrix::from_row_slice(n, n, &a).symmetric_eigen();
+    // Column-major storage: eigenvector j (column j) is the j-th run of n values.
+    (eigen.eigenvalues.iter().copied().collect(), eigen.eigenvectors.as_slice().to_vec())
 }
 
 #[cfg(test)]
@@ -210,8 +169,8 @@ mod tests {
     use crate::rng::Rng;
 
     #[test]
-    fn jacobi_reconstructs_a_symmetric_matrix() {
-        let n = 7;
+    fn the_eigen_decomposition_reconstructs_a_symmetric_matrix() {
+        let n = 40;
         let mut rng = Rng::new(3);
         let mut a = vec![0f64; n * n];
         for i in 0..n {

@@ -66,6 +66,9 @@ use catalog::Catalog;
 pub const DEFAULT_DIR: &str = "gallery";
 const CATALOG: &str = "catalog.sqlite";
 const SEGMENTS: &str = "segments";
+/// The tables (vocabulary, whitening, head) the encoder id names, carried with the gallery
+/// (`encoder::tables`).
+const TABLES: &str = "tables";
 const IMAGES: &str = "images";
 const LOCK: &str = "LOCK";
 /// Catalog meta key of the gallery's own confidence calibration.
@@ -184,9 +187,16 @@ impl Gallery {
         self.catalog.close().await;
         let dir = self.dir.clone();
         drop(self);
-        for name in
-            [CATALOG, "catalog.sqlite-wal", "catalog.sqlite-shm", SEGMENTS, IMAGES, crate::rerank::store::DIR, LOCK]
-        {
+        for name in [
+            CATALOG,
+            "catalog.sqlite-wal",
+            "catalog.sqlite-shm",
+            SEGMENTS,
+            IMAGES,
+            TABLES,
+            crate::rerank::store::DIR,
+            LOCK,
+        ] {
             remove_quietly(&dir.join(name));
         }
         // Best effort: a mount point (a Docker volume) cannot be removed, and an empty directory

@@ -15,8 +15,9 @@ use super::catalog::{Catalog, PanoramaRow, SegmentRow, WindowLocation};
 use super::live::LivePanoramas;
 use super::segment::Segment;
 use super::snapshot::{GalleryConfig, Head, HeadEntry, PanoramaRecord, SealedSegment, Snapshot, WindowSpan};
-use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGMENTS, remove_quietly};
-use crate::encoder::EncoderId;
+use super::{Access, CATALOG, DEFAULT_SEAL_THRESHOLD, Gallery, IMAGES, LOCK, SEGMENTS, TABLES, remove_quietly};
+use crate::encoder::tables::{carry_into, install_carried};
+use crate::encoder::{EncoderConfig, EncoderId};
 
 impl Gallery {
     /// For a read-only gallery beside a writer: loads what the writer has committed since this view
@@ -87,6 +88,7 @@ impl Gallery {
             sweep_leftovers(dir, &catalog).await?;
             super::repair::record_missing_checksums(dir, &catalog).await?;
         }
+        sync_tables(dir, &config, access);
         let (snapshot, data_version) =
             load_snapshot(dir, &catalog, Arc::new(config), None).await.map_err(|e| damaged_catalog(dir, e))?;
         Ok(Self {
@@ -102,6 +104,27 @@ impl Gallery {
             seen_data_version: std::sync::atomic::AtomicI64::new(data_version),
             _lock_file: lock_file,
         })
+    }
+}
+
+/// Keeps the gallery's copy of its encoder's tables (`encoder::tables`): a writer copies in any the
+/// home has and the gallery lacks (galleries made before they carried tables get them here), and
+/// every opener installs into the home what the gallery carries. Neither stops the open: a table
+/// that is still missing fails later, where the encoder is loaded, with what to do about it.
+fn sync_tables(dir: &Path, config: &GalleryConfig, access: Access) {
+    let tables = dir.join(TABLES);
+    if access == Access::Write {
+        let carried = EncoderConfig::from_id(&config.encoder).and_then(|encoder| carry_into(&tables, &encoder));
+        if let Err(err) = carried {
+            tracing::warn!(gallery = %dir.display(), error = %format!("{err:#}"), "could not copy its tables into the gallery");
+        }
+    }
+    match install_carried(&tables) {
+        Ok(0) => {}
+        Ok(installed) => tracing::info!(installed, gallery = %dir.display(), "installed the gallery's tables"),
+        Err(err) => {
+            tracing::warn!(gallery = %dir.display(), error = %format!("{err:#}"), "could not install its tables")
+        }
     }
 }
 

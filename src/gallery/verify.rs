@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use super::segment::Dtype;
 use super::snapshot::WindowSpan;
-use super::{CATALOG, Gallery, IMAGES, SEGMENTS};
+use super::{CATALOG, Gallery, IMAGES, SEGMENTS, TABLES};
 
 impl Gallery {
     /// Counts and sizes, from the current snapshot and the files on disk.
@@ -29,6 +29,7 @@ impl Gallery {
             bytes.ann += s.files.iter().skip(1).map(|f| tree_size(f)).sum::<u64>();
         }
         bytes.images = tree_size(&self.dir.join(IMAGES));
+        bytes.tables = tree_size(&self.dir.join(TABLES));
         let windows = snapshot.live_window_count();
         Ok(GalleryStats {
             encoder: snapshot.config().encoder.0.clone(),
@@ -127,6 +128,8 @@ pub struct DiskBytes {
     pub segments: u64,
     pub ann: u64,
     pub images: u64,
+    /// The vocabulary and whitening or head the gallery carries (`encoder::tables`).
+    pub tables: u64,
 }
 
 fn tree_size(path: &Path) -> u64 {

@@ -709,6 +709,8 @@ impl Store for PgStore {
             segments: u64::try_from(row.try_get::<i64, _>("segments")?)?,
             ann: u64::try_from(row.try_get::<i64, _>("ann")?)?,
             images: u64::try_from(row.try_get::<i64, _>("images")?)?,
+            // The tables stay in $PANOLOC_HOME/tables: a Postgres gallery carries none.
+            tables: 0,
         };
         let config = view.config();
         Ok(GalleryStats {
