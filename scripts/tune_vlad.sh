@@ -39,6 +39,8 @@ rows=(
     "vlad32-b7-value-pca384-p05|@PCA(7,value,384,0.5)"
     "vlad32-b7-value-reduce384|--model dinov2-s14 --block 7 --facet value --reduce 384 --reduce-sample 1600"
     "vlad32-b7-value-reduce384-p05|--model dinov2-s14 --block 7 --facet value --reduce 384 --reduce-sample 1600 --reduce-power 0.5"
+    "vlad32-b7-value-reduce384-p025|--model dinov2-s14 --block 7 --facet value --reduce 384 --reduce-sample 1600 --reduce-power 0.25"
+    "vlad32-b7-value-reduce384-p05-s1024|--model dinov2-s14 --block 7 --facet value --reduce 384 --reduce-power 0.5"
 )
 if [ "${1:-}" = "--list" ]; then
     for r in "${rows[@]}"; do printf '%-32s %s\n' "${r%%|*}" "${r#*|}"; done

@@ -54,8 +54,9 @@ pub struct IndexArgs {
     #[arg(long, value_name = "D")]
     reduce: Option<usize>,
     /// How far `--reduce` whitens: each axis is scaled by variance^(-power/2); 1 whitens, 0 is
-    /// plain PCA.
-    #[arg(long, default_value_t = 1.0, requires = "reduce")]
+    /// plain PCA. 0.5 was best on the odd split (docs/RESULTS.md, "Whitenings fitted when a gallery
+    /// is created").
+    #[arg(long, default_value_t = 0.5, requires = "reduce")]
     reduce_power: f64,
     /// About how many windows `--reduce` fits on, taken whole panoramas at a time from the first
     /// inputs (more than D; the fit's cost grows with the cube of this number).
