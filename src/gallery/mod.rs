@@ -172,8 +172,8 @@ impl Gallery {
     }
 
     /// Closes a gallery that was created by this run and received nothing (every input failed),
-    /// and removes what creating it wrote: the catalog, `segments/`, `images/`, `local/`, `LOCK`,
-    /// and `dir` itself when that leaves it empty and it can go (a volume's mount point stays).
+    /// and removes what creating it wrote: the catalog, `segments/`, `images/`, `tables/`, `local/`,
+    /// `LOCK`, and `dir` itself when that leaves it empty and it can go (a volume's mount point stays).
     /// Otherwise the next run would find an empty gallery whose settings (encoder, windows) nobody
     /// chose, and refuse other ones. Refuses a gallery that holds a panorama or a job.
     pub async fn discard_empty(self) -> anyhow::Result<()> {
