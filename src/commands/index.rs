@@ -145,12 +145,7 @@ fn reduced_encoder(
     }
     let dir = &args.store.dir.gallery;
     if Gallery::exists(dir) {
-        let existing = runtime()?.block_on(async {
-            let gallery = Gallery::open(dir, Access::ReadOnly, None).await?;
-            let encoder = gallery.config().encoder;
-            gallery.close().await;
-            anyhow::Ok(encoder)
-        })?;
+        let existing = runtime()?.block_on(Gallery::stored_config(dir))?.encoder;
         let kept = EncoderConfig::from_id(&existing)?;
         return match kept.whiten {
             Some(table)

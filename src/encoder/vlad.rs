@@ -32,7 +32,12 @@ const BUILTIN_VOCABULARIES: &[&[u8]] =
 
 /// Whether the vocabulary of this hash is compiled in.
 pub(crate) fn is_builtin_vocabulary(hash: TableHash) -> bool {
-    BUILTIN_VOCABULARIES.iter().any(|bytes| TableHash::of(bytes) == hash)
+    builtin_table(BUILTIN_VOCABULARIES, hash).is_some()
+}
+
+/// The compiled-in table of this hash, if one of `builtin` is.
+pub(crate) fn builtin_table<'a>(builtin: &[&'a [u8]], hash: TableHash) -> Option<&'a [u8]> {
+    builtin.iter().copied().find(|bytes| TableHash::of(bytes) == hash)
 }
 
 /// The first 32 bits of a pinned file's sha256, written as 8 hex digits in encoder ids.
@@ -167,7 +172,7 @@ pub(crate) fn read_info(bytes: &[u8]) -> anyhow::Result<String> {
 /// The bytes of the pinned table `hash`: one of `builtin`, or `tables_dir()/{kind}-{hash}.safetensors`
 /// if its sha256 still matches.
 pub(crate) fn resolve_bytes(builtin: &[&[u8]], kind: &str, hash: TableHash) -> anyhow::Result<Vec<u8>> {
-    if let Some(bytes) = builtin.iter().find(|b| TableHash::of(b) == hash) {
+    if let Some(bytes) = builtin_table(builtin, hash) {
         return Ok(bytes.to_vec());
     }
     let path = tables_dir().join(format!("{kind}-{hash}.safetensors"));

@@ -15,14 +15,14 @@ use safetensors::{Dtype, tensor::TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::ProjectionKind;
-use super::vlad::{TableHash, install_bytes, normalise, read_f32, read_info, resolve_bytes};
+use super::vlad::{TableHash, builtin_table, install_bytes, normalise, read_f32, read_info, resolve_bytes};
 
 /// The whitenings that ship with panoloc, compiled in.
 const BUILTIN_WHITENINGS: &[&[u8]] = &[];
 
 /// Whether the table of this kind and hash is compiled in.
 pub(crate) fn is_builtin(kind: ProjectionKind, hash: TableHash) -> bool {
-    kind == ProjectionKind::Pca && BUILTIN_WHITENINGS.iter().any(|bytes| TableHash::of(bytes) == hash)
+    kind == ProjectionKind::Pca && builtin_table(BUILTIN_WHITENINGS, hash).is_some()
 }
 
 /// What a whitening was fitted on.

@@ -107,6 +107,17 @@ impl Gallery {
     }
 }
 
+impl Gallery {
+    /// The settings the gallery in `dir` was created with, read from its catalog alone (no segment
+    /// or graph is loaded): what `index --reduce` checks before it opens the gallery to write.
+    pub async fn stored_config(dir: &Path) -> anyhow::Result<GalleryConfig> {
+        let catalog = super::repair::open_catalog(dir, false).await?;
+        let config = read_config(&catalog).await;
+        catalog.close().await;
+        config
+    }
+}
+
 /// Keeps the gallery's copy of its encoder's tables (`encoder::tables`): a writer copies in any the
 /// home has and the gallery lacks (galleries made before they carried tables get them here), and
 /// every opener installs into the home what the gallery carries. Neither stops the open: a table
