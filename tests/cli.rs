@@ -141,6 +141,105 @@ fn index_then_localize_json_and_text_then_verify() {
     refuses_other_window_settings(&["--gallery".as_ref(), gallery.as_os_str()]);
 }
 
+/// `train --trainable gem` on MobileNetV2's feature maps: the exponent learns from p = 3 and
+/// `embed --head` names the trained value in the id.
+#[test]
+fn a_trained_gem_exponent_is_named_by_its_value() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = panoloc()
+        .args(["train", "--trainable", "gem", "--model", "mobilenetv2", "--aggregator", "gem", "--window-count", "4"])
+        .args(["--synthetic-queries", "2", "--epochs", "2", "--val-fraction", "0", "--negatives", "2", "--lr", "0.1"])
+        .args(["--train-positive-dist", "0", "--train-negative-dist", "0", "--out"])
+        .arg(&run)
+        .arg("--panoramas")
+        .args(common::geovisio_panoramas())
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let named = stdout.split_whitespace().nth(1).unwrap().to_string();
+    let p: f32 = named.strip_prefix("gem").and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("{stdout}"));
+    assert!(p > 0.0 && p != 3.0, "the exponent moved from 3: {stdout}");
+    let best = run.join("best.safetensors");
+    let embed = |extra: &[&str]| {
+        panoloc().arg("embed").args(extra).arg("--head").arg(&best).arg(geovisio("e1.jpg")).output().unwrap()
+    };
+    let out = embed(&["--model", "mobilenetv2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(line["encoder"], format!("mobilenetv2/{named}/224x224+crop/bilinear").as_str());
+    let out = embed(&[]);
+    assert!(!out.status.success(), "trained on MobileNetV2, refused on DINOv2");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("trained on mobilenetv2"), "{out:?}");
+}
+
+/// `train --trainable netvlad` on the demo panoramas, then its checkpoint everywhere: `embed`
+/// names the layer by hash, `index --head` builds a gallery of it, and `localize` answers from it,
+/// refusing another checkpoint. (One epoch: this checks the plumbing, not what training gains.)
+#[test]
+fn a_trained_netvlad_layer_is_used_by_embed_index_and_localize() {
+    let dir = tempfile::tempdir().unwrap();
+    let panoramas = common::geovisio_panoramas();
+    let run = dir.path().join("run");
+    let out = panoloc()
+        .args(["train", "--trainable", "netvlad", "--window-count", "4", "--synthetic-queries", "2"])
+        .args(["--epochs", "1", "--val-fraction", "0", "--negatives", "2", "--batch", "4", "--init-samples", "8"])
+        .args(["--train-positive-dist", "0", "--train-negative-dist", "0", "--out"])
+        .arg(&run)
+        .arg("--panoramas")
+        .args(&panoramas)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let named = stdout.split_whitespace().nth(1).unwrap().to_string();
+    assert!(named.starts_with("netvlad32-") && named.len() == "netvlad32-".len() + 8, "{stdout}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("NetVLAD starts from vocabulary 03e5c0b4"));
+    let best = run.join("best.safetensors");
+    let encoder = format!("dinov2-s14.b7v/{named}/224x224+crop/bilinear");
+
+    let out = panoloc().arg("embed").arg("--head").arg(&best).arg(geovisio("e1.jpg")).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(line["encoder"], encoder.as_str());
+    assert_eq!(line["descriptor"].as_array().unwrap().len(), 32 * 384);
+    let out = panoloc().args(["embed", "--aggregator", "vlad", "--head"]).arg(&best).arg(geovisio("e1.jpg")).output();
+    let out = out.unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("leave --aggregator and --vocab out"), "{out:?}");
+
+    let gallery = dir.path().join("g");
+    let out = panoloc()
+        .args(["index", "--window-count", "4", "--banks", "none", "--head"])
+        .arg(&best)
+        .arg("--gallery")
+        .arg(&gallery)
+        .args(&panoramas[..2])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let carried = gallery.join("tables").join(format!("netvlad-{}.safetensors", &named["netvlad32-".len()..]));
+    assert!(carried.exists(), "the gallery carries its layer");
+    let localize = |head: Option<&std::path::Path>| {
+        let mut command = panoloc();
+        command.args(["localize", "--json", "--top-n", "2", "--gallery"]).arg(&gallery);
+        if let Some(head) = head {
+            command.arg("--head").arg(head);
+        }
+        command.arg(geovisio("e1.jpg")).output().unwrap()
+    };
+    let out = localize(Some(&best));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let answers: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(answers[0]["encoder"], encoder.as_str(), "{answers}");
+    assert!(!answers[0]["results"].as_array().unwrap().is_empty(), "{answers}");
+    // The untrained start is another layer, so a gallery of the trained one refuses it.
+    let out = localize(Some(&run.join("start.safetensors")));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("does not name the trained"), "{out:?}");
+}
+
 /// `index --reduce D` fits a whitening on a new gallery's first panoramas, names it in the
 /// gallery's encoder id, keeps it when more is indexed, and refuses another D. A fit without enough
 /// windows fails before a gallery is created.

@@ -79,8 +79,8 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
     };
     let gallery_config = store.config();
     let encoder_config = EncoderConfig::from_id(&gallery_config.encoder)?;
-    if let Some(head) = config.head {
-        encoder_config.ensure_head(head)?;
+    if let Some(trained) = &config.head {
+        trained.ensure_in(&encoder_config)?;
     }
     let encoder = tokio::task::spawn_blocking(move || {
         Encoder::load(encoder_config, weights::var_builder(encoder_config.model, &Device::Cpu)?)

@@ -97,7 +97,7 @@ pub struct ServeConfig {
     pub job_lease: Duration,
     /// The trained head (`serve --head`) the gallery must have been built with; the server
     /// refuses to start on a gallery that names none or another.
-    pub head: Option<crate::encoder::WhitenRef>,
+    pub head: Option<crate::encoder::trained::Trained>,
 }
 
 impl ServeConfig {

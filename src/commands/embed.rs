@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use clap::{Args, ValueEnum};
+use panoloc::encoder::trained::Trained;
 use panoloc::encoder::whiten::Whitening;
 use panoloc::encoder::{Aggregator, Encoder, EncoderConfig, EncoderId, Facet, ProjectionKind, preprocess, vlad};
 use panoloc::weights::{self, ModelKind};
@@ -95,8 +96,12 @@ impl EncoderArgs {
         if let Some(path) = &self.whiten {
             config.whiten = Some(Whitening::install(ProjectionKind::Pca, path)?.reference(ProjectionKind::Pca));
         }
-        if let Some(head) = self.head.install()? {
-            config.whiten = Some(head);
+        if let Some(trained) = self.head.install()? {
+            // A GeM exponent takes the readout the other flags give (`--aggregator gem` reads block 8).
+            if matches!(trained, Trained::NetVlad { .. }) && (self.aggregator.is_some() || self.vocab.is_some()) {
+                bail!("a NetVLAD checkpoint is the aggregator: leave --aggregator and --vocab out");
+            }
+            trained.apply(&mut config)?;
         }
         self.apply_preprocess(&mut config)?;
         config.validate()?;
@@ -159,28 +164,28 @@ impl EncoderArgs {
     }
 }
 
-/// `--head FILE`: a linear head trained by `panoloc train` (its `best.safetensors`), applied after
-/// the aggregator in place of a whitening. The file is copied into $PANOLOC_HOME/tables, and the
-/// encoder id names it by hash (`+head512-1a2b3c4d`), so galleries and queries of two heads never meet.
+/// `--head FILE`: what `panoloc train` wrote (its `best.safetensors`): a linear head applied after
+/// the aggregator in place of a whitening, or a NetVLAD layer in place of VLAD. The file is copied
+/// into $PANOLOC_HOME/tables, and the encoder id names it by hash (`+head512-1a2b3c4d`,
+/// `netvlad32-1a2b3c4d`), so galleries and queries of two checkpoints never meet.
 #[derive(Args, Clone, Default)]
 pub struct HeadArg {
-    /// A head trained by `panoloc train` (its best.safetensors), named by hash in the encoder id
+    /// A checkpoint trained by `panoloc train` (its best.safetensors), named by hash in the encoder id
     #[arg(long)]
     pub head: Option<PathBuf>,
 }
 
 impl HeadArg {
-    /// Installs the head, if one was given, and returns how an encoder id names it.
-    pub fn install(&self) -> anyhow::Result<Option<panoloc::encoder::WhitenRef>> {
-        let Some(path) = &self.head else { return Ok(None) };
-        Ok(Some(Whitening::install(ProjectionKind::Head, path)?.reference(ProjectionKind::Head)))
+    /// Installs the checkpoint, if one was given, and returns how an encoder id names it.
+    pub fn install(&self) -> anyhow::Result<Option<Trained>> {
+        self.head.as_deref().map(Trained::install).transpose()
     }
 
-    /// For commands that take their encoder from a gallery: installs the head (so its hash
-    /// resolves here) and refuses a gallery built without it or with another head.
+    /// For commands that take their encoder from a gallery: installs the checkpoint (so its hash
+    /// resolves here) and refuses a gallery built without it or with another.
     pub fn check_gallery(&self, gallery_encoder: &EncoderId) -> anyhow::Result<()> {
-        if let Some(head) = self.install()? {
-            EncoderConfig::from_id(gallery_encoder)?.ensure_head(head)?;
+        if let Some(trained) = self.install()? {
+            trained.ensure_in(&EncoderConfig::from_id(gallery_encoder)?)?;
         }
         Ok(())
     }

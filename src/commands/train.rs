@@ -1,29 +1,41 @@
-//! `panoloc train --panoramas INPUT... --out run/`: trains a linear head with PanoVPR's window
-//! triplet loss (see `panoloc::train`); `--head run/best.safetensors` then uses it everywhere.
+//! `panoloc train --panoramas INPUT... --out run/`: trains a linear head or a NetVLAD layer with
+//! PanoVPR's window triplet loss (see `panoloc::train`); `--head run/best.safetensors` then uses
+//! it everywhere.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
-use panoloc::encoder::Encoder;
+use panoloc::encoder::netvlad::{self, NetVlad};
+use panoloc::encoder::trained::GemExponent;
+use panoloc::encoder::vlad::Vocabulary;
 use panoloc::encoder::whiten::{self, Whitening, WhiteningInfo};
+use panoloc::encoder::{Aggregator, Encoder};
 use panoloc::eval::queries::Protocol;
 use panoloc::eval::query_set::QuerySetOptions;
 use panoloc::indexer;
 use panoloc::rng::Rng;
-use panoloc::train::data::{self, QueryInput, TrainingData};
-use panoloc::train::{self, TrainOptions};
+use panoloc::train::data::{self, Cached, QueryInput, TrainingData};
+use panoloc::train::gem::GemLayer;
+use panoloc::train::head::LinearHead;
+use panoloc::train::netvlad::NetVladLayer;
+use panoloc::train::{self, Model, TrainOptions};
 use panoloc::weights;
 
 use super::embed::EncoderArgs;
 use super::gallery_args::WindowArgs;
 
-/// What learns. Only the head on a frozen backbone and aggregator is implemented.
-#[derive(Clone, Copy, ValueEnum)]
+/// What learns, on a frozen backbone.
+#[derive(Clone, Copy, PartialEq, ValueEnum)]
 enum Trainable {
-    /// A linear projection + L2 after the aggregator, initialised from a PCA-whitening.
+    /// A linear projection + L2 after the frozen aggregator, initialised from a PCA-whitening.
     Head,
+    /// A NetVLAD layer in place of VLAD (its centres and soft assignment), initialised from the
+    /// VLAD vocabulary the encoder flags name.
+    Netvlad,
+    /// GeM's exponent p, starting from the encoder flags' GeM (`--aggregator gem`: p = 3).
+    Gem,
 }
 
 #[derive(Args)]
@@ -54,21 +66,28 @@ pub struct TrainArgs {
     query_seed: u64,
     #[arg(long, value_enum, default_value_t = Trainable::Head)]
     trainable: Trainable,
-    /// The table the head starts from: a whitening of the encoder's output (`vocab whiten`) or an
-    /// earlier head. Without it, a PCA-whitening is fitted on a sample of training windows.
+    /// The table training starts from. A head: a whitening of the encoder's output (`vocab
+    /// whiten`) or an earlier head; without it, a PCA-whitening is fitted on a sample of training
+    /// windows. NetVLAD: an earlier layer; without it, the VLAD vocabulary with NetVLAD's α. GeM:
+    /// an earlier exponent; without it, the --aggregator's.
     #[arg(long)]
     init: Option<PathBuf>,
-    /// Without --init: the head's output dimensions and the windows sampled for its PCA.
+    /// Without --init: the head's output dimensions.
     #[arg(long, default_value_t = 512)]
     dims: usize,
+    /// Without --init: the training windows sampled for the head's PCA or NetVLAD's α.
     #[arg(long, default_value_t = 800)]
     init_samples: usize,
+    /// Without --init, NetVLAD's start: how many times its nearest centre outweighs the second,
+    /// on average over the sampled patches (100, as NetVLAD's authors start; larger is nearer hard VLAD).
+    #[arg(long, default_value_t = 100.0)]
+    init_ratio: f32,
     #[arg(long, default_value_t = 30)]
     epochs: usize,
-    /// Adam's learning rate (1e-4 barely moved the head in an epoch on the odd split; see
-    /// docs/RESULTS.md "Training (issue 14)").
-    #[arg(long, default_value_t = 1e-3)]
-    lr: f64,
+    /// Adam's learning rate; default 1e-3 for a head (1e-4 barely moved it in an epoch on the odd
+    /// split; see docs/RESULTS.md "Training (issue 14)"), 1e-4 for NetVLAD.
+    #[arg(long)]
+    lr: Option<f64>,
     /// Queries per step. A batch of 64 shares most of its panoramas, so an epoch costs about a
     /// third of what batches of 16 cost.
     #[arg(long, default_value_t = 64)]
@@ -110,10 +129,20 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let Trainable::Head = args.trainable;
     let config = args.encoder.config()?;
     if config.whiten.is_some() {
-        bail!("the head is trained on the aggregator's output: leave --whiten/--head out and give the start as --init");
+        bail!("training runs on the aggregator's output: leave --whiten/--head out and give the start as --init");
+    }
+    match (args.trainable, config.aggregator) {
+        (Trainable::Head, _)
+        | (Trainable::Netvlad, Aggregator::Vlad { .. })
+        | (Trainable::Gem, Aggregator::Gem { .. }) => {}
+        (Trainable::Netvlad, other) => {
+            bail!("--trainable netvlad starts from VLAD's vocabulary; the encoder's aggregator is {}", other.id())
+        }
+        (Trainable::Gem, other) => {
+            bail!("--trainable gem learns GeM's exponent; give --aggregator gem (the encoder's is {})", other.id())
+        }
     }
     let windows = args.windows.gallery_config(&config)?.windows;
     let sources = indexer::discover(&args.panoramas, None)?;
@@ -140,8 +169,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let cache = args.cache.clone().unwrap_or_else(|| args.out.join("cache"));
+    let cached = match args.trainable {
+        Trainable::Head => Cached::Descriptors,
+        Trainable::Netvlad | Trainable::Gem => Cached::Patches,
+    };
     let started = std::time::Instant::now();
-    let data = data::prepare(&encoder, &windows, &sources, &inputs, &cache, true)?;
+    let data = data::prepare(&encoder, &windows, &sources, &inputs, cached, &cache, true)?;
     eprintln!(
         "{} panoramas x {} windows and {} queries ready in {:.0} s",
         data.places.len(),
@@ -150,16 +183,45 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64()
     );
     let init = match &args.init {
-        Some(path) => {
-            Whitening::from_bytes(&std::fs::read(path).with_context(|| format!("reading {}", path.display()))?)
-                .with_context(|| format!("reading {}", path.display()))?
-        }
-        None => fit_init(&data, args.dims, args.init_samples, args.seed)?,
+        Some(path) => Some(std::fs::read(path).with_context(|| format!("reading {}", path.display()))?),
+        None => None,
     };
+    let model: Box<dyn Model> = match (args.trainable, config.aggregator) {
+        (Trainable::Head, _) => {
+            let table = match &init {
+                Some(bytes) => Whitening::from_bytes(bytes).context("reading --init")?,
+                None => fit_init(&data, args.dims, args.init_samples, args.seed)?,
+            };
+            Box::new(LinearHead::from_table(&table, &Device::Cpu)?)
+        }
+        (Trainable::Netvlad, Aggregator::Vlad { vocab, .. }) => {
+            let table = match &init {
+                Some(bytes) => NetVlad::from_bytes(bytes).context("reading --init")?,
+                None => {
+                    let vocabulary = Vocabulary::resolve(vocab)?;
+                    netvlad_start(&data, &vocabulary, args.init_samples, args.init_ratio, args.seed)?
+                }
+            };
+            Box::new(NetVladLayer::from_table(&table, &Device::Cpu)?)
+        }
+        (Trainable::Gem, Aggregator::Gem { p }) => {
+            let p = match &init {
+                Some(bytes) => GemExponent::from_bytes(bytes).context("reading --init")?.p,
+                None => p,
+            };
+            Box::new(GemLayer::new(p, config.readout(), &Device::Cpu)?)
+        }
+        _ => unreachable!("checked above"),
+    };
+    let learning_rate = args.lr.unwrap_or(match args.trainable {
+        Trainable::Head => 1e-3,
+        Trainable::Netvlad => 1e-4,
+        Trainable::Gem => 1e-2,
+    });
     let options = TrainOptions {
         out: args.out.clone(),
         epochs: args.epochs,
-        learning_rate: args.lr,
+        learning_rate,
         batch: args.batch,
         margin: args.margin,
         negatives: args.negatives,
@@ -175,8 +237,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let started = std::time::Instant::now();
-    let summary = train::train(&data, &init, &options)?;
-    let best = Whitening::from_bytes(&std::fs::read(&summary.best)?)?;
+    let summary = train::train(&data, model.as_ref(), &options)?;
+    let best = std::fs::read(&summary.best)?;
     eprintln!(
         "trained {} epochs in {:.0} s on {} queries of {} panoramas ({} validation queries of {} held-out panoramas, \
          {} queries without a positive skipped)",
@@ -188,11 +250,20 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         summary.val_panoramas,
         summary.skipped_queries
     );
+    let named = match args.trainable {
+        Trainable::Head => {
+            let head = Whitening::from_bytes(&best)?;
+            format!("+head{}-{}", head.out_dim, head.hash)
+        }
+        Trainable::Netvlad => {
+            let layer = NetVlad::from_bytes(&best)?;
+            Aggregator::NetVlad { k: layer.k, layer: layer.hash }.id()
+        }
+        Trainable::Gem => Aggregator::Gem { p: GemExponent::from_bytes(&best)?.p }.id(),
+    };
     println!(
-        "{}  +head{}-{}  best epoch {} (validation R@1 {:.2}, R@5 {:.2})",
+        "{}  {named}  best epoch {} (validation R@1 {:.2}, R@5 {:.2})",
         summary.best.display(),
-        best.out_dim,
-        best.hash,
         summary.state.best_epoch,
         summary.state.best_r1,
         summary.state.best_r5
@@ -200,8 +271,34 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// A PCA-whitening (power 1) of up to `samples` training windows drawn with `seed`.
-fn fit_init(data: &TrainingData, dims: usize, samples: usize, seed: u64) -> anyhow::Result<Whitening> {
+/// NetVLAD's start: `vocabulary`'s centres, with the α at which a patch's nearest centre
+/// outweighs its second `ratio` times on average over up to `samples` training windows.
+fn netvlad_start(
+    data: &TrainingData,
+    vocabulary: &Vocabulary,
+    samples: usize,
+    ratio: f32,
+    seed: u64,
+) -> anyhow::Result<NetVlad> {
+    let order = sampled_windows(data, samples, seed);
+    let patches: Vec<f32> =
+        order.iter().flat_map(|&w| data.windows[w * data.dim..(w + 1) * data.dim].iter().copied()).collect();
+    let alpha = netvlad::initial_alpha(&patches, vocabulary, ratio)?;
+    eprintln!(
+        "NetVLAD starts from vocabulary {} with α {alpha:.2} ({} training windows)",
+        vocabulary.hash,
+        order.len()
+    );
+    let fitted_with = format!(
+        "NetVLAD start: vocabulary {}, α {alpha} (first/second assignment {ratio} on {} training windows, seed {seed})",
+        vocabulary.hash,
+        order.len()
+    );
+    NetVlad::from_vocabulary(vocabulary, alpha, fitted_with)
+}
+
+/// Up to `samples` window indices drawn with `seed`.
+fn sampled_windows(data: &TrainingData, samples: usize, seed: u64) -> Vec<usize> {
     let windows = data.windows.len() / data.dim;
     let mut order: Vec<usize> = (0..windows).collect();
     let mut rng = Rng::new(seed);
@@ -209,6 +306,12 @@ fn fit_init(data: &TrainingData, dims: usize, samples: usize, seed: u64) -> anyh
         order.swap(i, rng.below(i + 1));
     }
     order.truncate(samples);
+    order
+}
+
+/// A PCA-whitening (power 1) of up to `samples` training windows drawn with `seed`.
+fn fit_init(data: &TrainingData, dims: usize, samples: usize, seed: u64) -> anyhow::Result<Whitening> {
+    let order = sampled_windows(data, samples, seed);
     let rows: Vec<f32> =
         order.iter().flat_map(|&w| data.windows[w * data.dim..(w + 1) * data.dim].iter().copied()).collect();
     eprintln!("fitting the initial PCA-whitening to {dims} dimensions on {} windows", order.len());

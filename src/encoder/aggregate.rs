@@ -8,7 +8,7 @@ use super::Features;
 use super::vlad::TableHash;
 
 /// Clamp floor before GeM's power, so negative activations (ViT tokens) cannot produce NaN.
-const GEM_EPS: f32 = 1e-6;
+pub const GEM_EPS: f32 = 1e-6;
 
 /// How a backbone's features become a global descriptor.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -24,6 +24,9 @@ pub enum Aggregator {
     /// VLAD over the patch features with the `k`-centre vocabulary of hash `vocab` (see
     /// [`super::vlad`]); the encoder holds the vocabulary, so [`Aggregator::apply`] refuses it.
     Vlad { k: usize, vocab: TableHash },
+    /// NetVLAD's soft assignment over `k` centres, the trained layer of hash `layer` (see
+    /// [`super::netvlad`]); like VLAD, the encoder holds the table.
+    NetVlad { k: usize, layer: TableHash },
 }
 
 impl Aggregator {
@@ -42,12 +45,12 @@ impl Aggregator {
                     Self::ClsGem { p }
                 } else if let Some(p) = other.strip_prefix("gem").and_then(exponent) {
                     Self::Gem { p }
+                } else if let Some((k, hash)) = other.strip_prefix("netvlad").and_then(|rest| rest.split_once('-')) {
+                    Self::NetVlad { k: centre_count(k, "netvlad")?, layer: TableHash::parse(hash)? }
                 } else if let Some((k, hash)) = other.strip_prefix("vlad").and_then(|rest| rest.split_once('-')) {
-                    let k = k.parse().ok().filter(|&k| k > 0);
-                    let k = k.ok_or_else(|| anyhow::anyhow!("VLAD needs a centre count, e.g. vlad32-1a2b3c4d"))?;
-                    Self::Vlad { k, vocab: TableHash::parse(hash)? }
+                    Self::Vlad { k: centre_count(k, "vlad")?, vocab: TableHash::parse(hash)? }
                 } else {
-                    bail!("unknown aggregator {other:?}; use mean, gem, cls, cls+gem or vlad")
+                    bail!("unknown aggregator {other:?}; use mean, gem, cls, cls+gem, vlad or netvladK-HASH")
                 }
             }
         })
@@ -62,6 +65,7 @@ impl Aggregator {
             Self::Cls => "cls".into(),
             Self::ClsGem { p } => format!("cls+gem{}", gem(p)),
             Self::Vlad { k, vocab } => format!("vlad{k}-{vocab}"),
+            Self::NetVlad { k, layer } => format!("netvlad{k}-{layer}"),
         }
     }
 
@@ -69,9 +73,14 @@ impl Aggregator {
     pub fn dim(&self, channels: usize) -> usize {
         match self {
             Self::ClsGem { .. } => 2 * channels,
-            Self::Vlad { k, .. } => k * channels,
+            Self::Vlad { k, .. } | Self::NetVlad { k, .. } => k * channels,
             _ => channels,
         }
+    }
+
+    /// Whether this is VLAD or NetVLAD: patch features of a transformer, through a table.
+    pub fn is_vlad(&self) -> bool {
+        matches!(self, Self::Vlad { .. } | Self::NetVlad { .. })
     }
 
     /// Whether this aggregator needs a class token (CNN feature maps have none).
@@ -93,10 +102,20 @@ impl Aggregator {
             (Self::Cls | Self::ClsGem { .. }, Features::Map(_)) => {
                 bail!("aggregator {} needs a class token; CNN backbones have none", self.id())
             }
-            (Self::Vlad { .. }, _) => bail!("aggregator {} needs its vocabulary: encode through an Encoder", self.id()),
+            (Self::Vlad { .. } | Self::NetVlad { .. }, _) => {
+                bail!("aggregator {} needs its table: encode through an Encoder", self.id())
+            }
         };
         l2_normalise(&pooled)
     }
+}
+
+/// The K of `vladK-HASH` or `netvladK-HASH`.
+fn centre_count(k: &str, name: &str) -> anyhow::Result<usize> {
+    k.parse()
+        .ok()
+        .filter(|&k| k > 0)
+        .ok_or_else(|| anyhow::anyhow!("{name} needs a centre count, e.g. {name}32-1a2b3c4d"))
 }
 
 /// Which axis of a [B, X, Y] tensor GeM averages over.
@@ -219,7 +238,13 @@ mod tests {
         let vlad = Aggregator::parse("vlad32-1a2b3c4d").unwrap();
         assert_eq!(vlad, Aggregator::Vlad { k: 32, vocab: TableHash(0x1a2b_3c4d) });
         assert_eq!((vlad.id().as_str(), vlad.dim(384)), ("vlad32-1a2b3c4d", 32 * 384));
-        for bad in ["vlad", "vlad32", "vlad0-1a2b3c4d", "vlad32-1a2b", "vladx-1a2b3c4d"] {
+        let netvlad = Aggregator::parse("netvlad32-0000abcd").unwrap();
+        assert_eq!(netvlad, Aggregator::NetVlad { k: 32, layer: TableHash(0xabcd) });
+        assert_eq!((netvlad.id().as_str(), netvlad.dim(384)), ("netvlad32-0000abcd", 32 * 384));
+        assert!(netvlad.is_vlad() && vlad.is_vlad() && !Aggregator::Mean.is_vlad());
+        for bad in
+            ["vlad", "vlad32", "vlad0-1a2b3c4d", "vlad32-1a2b", "vladx-1a2b3c4d", "netvlad32", "netvlad-1a2b3c4d"]
+        {
             assert!(Aggregator::parse(bad).is_err(), "{bad}");
         }
     }

@@ -9,10 +9,12 @@ mod dense;
 pub mod dinov2;
 pub mod efficientnet_lite0;
 pub mod mobilenetv2;
+pub mod netvlad;
 pub mod ops;
 pub mod preprocess;
 mod shared_map;
 pub mod tables;
+pub mod trained;
 pub mod vlad;
 pub mod whiten;
 
@@ -36,6 +38,17 @@ pub enum Features {
     Tokens { cls: Tensor, patches: Tensor, grid: (usize, usize) },
     /// A CNN feature map [B, C, H, W].
     Map(Tensor),
+}
+
+impl Features {
+    /// The features per position, [B, positions, channels]: a transformer's patch tokens, or a CNN
+    /// map's columns in row-major order. What GeM, VLAD and NetVLAD pool over.
+    pub fn per_position(&self) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Tokens { patches, .. } => Ok(patches.clone()),
+            Self::Map(map) => map.flatten_from(2)?.transpose(1, 2)?.contiguous(),
+        }
+    }
 }
 
 /// A network that maps an ImageNet-normalised RGB batch [B, 3, H, W] to features.
@@ -166,8 +179,8 @@ impl EncoderConfig {
                 if self.facet != Facet::Token {
                     bail!("--facet applies to transformers only, not {}", self.model);
                 }
-                if matches!(self.aggregator, Aggregator::Vlad { .. }) {
-                    bail!("VLAD runs on transformer patch features, not on {}", self.model);
+                if self.aggregator.is_vlad() {
+                    bail!("{} runs on transformer patch features, not on {}", self.aggregator.id(), self.model);
                 }
                 if width < 32 || height < 32 {
                     bail!("{} needs an input of at least 32x32, got {width}x{height}", self.model);
@@ -262,6 +275,20 @@ impl EncoderConfig {
         Ok(config)
     }
 
+    /// The backbone's features per image as [`Features::per_position`] lays them out:
+    /// (positions, channels).
+    pub fn position_shape(&self) -> (usize, usize) {
+        let (width, height) = (self.preprocess.width as usize, self.preprocess.height as usize);
+        match self.model {
+            ModelKind::Dinov2S14 => {
+                let side = dinov2::PATCH_SIZE;
+                ((width / side) * (height / side), 384)
+            }
+            // Five stride-2 stages, each rounding up.
+            ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => (width.div_ceil(32) * height.div_ceil(32), 1280),
+        }
+    }
+
     /// The descriptor length.
     pub fn dim(&self) -> usize {
         let channels = match self.model {
@@ -272,16 +299,6 @@ impl EncoderConfig {
             Some(w) => w.dims,
             None => self.aggregator.dim(channels),
         }
-    }
-
-    /// Refuses this configuration unless its table after the aggregator is `head`: a gallery built
-    /// with one trained head never answers queries encoded with another (or with none).
-    pub fn ensure_head(&self, head: WhitenRef) -> anyhow::Result<()> {
-        if self.whiten != Some(head) {
-            let named = format!("+{}{}-{}", head.kind.name(), head.dims, head.hash);
-            bail!("the gallery's encoder is {}, which does not name the head {named}", self.id());
-        }
-        Ok(())
     }
 
     /// This configuration without its whitening: what a whitening table is fitted on.
@@ -318,6 +335,8 @@ pub struct Encoder {
     backbone: Box<dyn Backbone>,
     /// VLAD's centres, when the aggregator is VLAD.
     vocabulary: Option<Arc<vlad::Vocabulary>>,
+    /// The trained layer, when the aggregator is NetVLAD.
+    netvlad: Option<Arc<netvlad::NetVlad>>,
     whitening: Option<Arc<whiten::Whitening>>,
     device: Device,
 }
@@ -344,6 +363,21 @@ impl Encoder {
             }
             _ => None,
         };
+        let netvlad = match config.aggregator {
+            Aggregator::NetVlad { k, layer } => {
+                let table = netvlad::NetVlad::resolve(layer)?;
+                if table.k != k || table.info.readout != config.readout() {
+                    bail!(
+                        "NetVLAD layer {layer} has {} centres on {}, not {k} on {}",
+                        table.k,
+                        table.info.readout,
+                        config.readout()
+                    );
+                }
+                Some(table)
+            }
+            _ => None,
+        };
         let whitening = match config.whiten {
             Some(WhitenRef { kind, dims, hash }) => {
                 let whitening = whiten::Whitening::resolve(kind, hash)?;
@@ -366,7 +400,7 @@ impl Encoder {
             ModelKind::MobileNetV2 => Box::new(mobilenetv2::MobileNetV2::load(weights)?),
             ModelKind::EfficientNetLite0 => Box::new(efficientnet_lite0::EfficientNetLite0::load(weights)?),
         };
-        Ok(Self { config, id: config.id(), backbone, vocabulary, whitening, device })
+        Ok(Self { config, id: config.id(), backbone, vocabulary, netvlad, whitening, device })
     }
 
     pub fn config(&self) -> &EncoderConfig {
@@ -430,14 +464,22 @@ impl Encoder {
     }
 
     fn aggregate(&self, features: &Features, batch: &Tensor) -> anyhow::Result<Tensor> {
-        let descriptors = match (&self.vocabulary, features) {
-            (Some(vocabulary), Features::Tokens { patches, .. }) => {
+        let descriptors = match (&self.vocabulary, &self.netvlad, features) {
+            (Some(vocabulary), _, Features::Tokens { patches, .. }) => {
                 let (images, _, channels) = patches.dims3()?;
                 if channels != vocabulary.dim {
                     bail!("vocabulary {} is {}-d, the features are {channels}-d", vocabulary.hash, vocabulary.dim);
                 }
                 let rows = vlad::vlad_batch(&dense::flat(patches)?, images, vocabulary);
                 Tensor::from_vec(rows, (images, vocabulary.k * vocabulary.dim), batch.device())?
+            }
+            (_, Some(layer), Features::Tokens { patches, .. }) => {
+                let (images, _, channels) = patches.dims3()?;
+                if channels != layer.dim {
+                    bail!("NetVLAD layer {} is {}-d, the features are {channels}-d", layer.hash, layer.dim);
+                }
+                let rows = layer.aggregate_batch(&dense::flat(patches)?, images);
+                Tensor::from_vec(rows, (images, layer.k * layer.dim), batch.device())?
             }
             _ => self.config.aggregator.apply(features)?,
         };
@@ -452,6 +494,19 @@ impl Encoder {
             }
             None => Ok(descriptors),
         }
+    }
+
+    /// Each image's backbone features per position, [positions * channels] (see
+    /// [`Features::per_position`]), before any aggregator: what training caches for NetVLAD or GeM.
+    pub fn position_features(&self, images: &[RgbImage]) -> anyhow::Result<Vec<Vec<f32>>> {
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let batch = self.config.preprocess.batch(images, &self.device)?;
+        let features = self.backbone.forward_features(&batch).context("backbone forward pass")?.per_position()?;
+        let (n, positions, channels) = features.dims3()?;
+        let flat = dense::flat(&features)?;
+        Ok(flat.chunks(positions * channels).take(n).map(<[f32]>::to_vec).collect())
     }
 
     /// The backbone's raw features, for callers that pool regions themselves.
@@ -548,7 +603,15 @@ mod tests {
         h.whiten = Some(WhitenRef { kind: ProjectionKind::Head, dims: 512, hash: vlad::TableHash(0xdead_beef) });
         assert_eq!(h.id().0, "dinov2-s14.b7v/vlad32-1a2b3c4d+head512-deadbeef/224x224/bilinear");
         assert_ne!(h.id(), w.id(), "a trained head is not the whitening it started from");
-        assert!(h.ensure_head(h.whiten.unwrap()).is_ok() && w.ensure_head(h.whiten.unwrap()).is_err());
+        let trained = trained::Trained::Head(h.whiten.unwrap());
+        assert!(trained.ensure_in(&h).is_ok() && trained.ensure_in(&w).is_err());
+        let mut n = v;
+        n.aggregator = Aggregator::NetVlad { k: 32, layer: vlad::TableHash(0xfeed_f00d) };
+        assert_eq!(n.id().0, "dinov2-s14.b7v/netvlad32-feedf00d/224x224/bilinear");
+        assert_eq!(n.dim(), 32 * 384);
+        let layer = trained::Trained::NetVlad { k: 32, layer: vlad::TableHash(0xfeed_f00d) };
+        assert!(layer.ensure_in(&n).is_ok() && layer.ensure_in(&v).is_err() && trained.ensure_in(&n).is_err());
+        configs.push(n);
         configs.push(h);
         let mut g = EncoderConfig::default_for(ModelKind::Dinov2S14);
         g.aggregator = Aggregator::ClsGem { p: 3.0 };

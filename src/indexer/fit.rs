@@ -76,6 +76,16 @@ pub fn panorama_window_descriptors(
     Ok(encoder.encode_images(&crops)?.into_par_iter().map(|d| d.values).collect())
 }
 
+/// The backbone's features per position [positions * channels] of each window of one panorama,
+/// in window order: what the aggregator pools (training caches them for NetVLAD or GeM).
+pub fn panorama_window_features(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    source: &SourcePanorama,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    encoder.position_features(&windows_of(source, windows)?)
+}
+
 /// A PCA(-whitening) to `dims` dimensions fitted on the descriptors of every window of `sources`,
 /// as a table file's bytes (see [`crate::encoder::whiten`]). `encoder` must not whiten already.
 /// Shared by `vocab whiten` (on a training split) and `index --reduce` (on a new gallery's first

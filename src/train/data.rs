@@ -1,6 +1,7 @@
-//! The training data, encoded once and cached on disk: with a frozen backbone and aggregator, a
-//! window's or a query's descriptor never changes, so an epoch of the head reads them back instead
-//! of running DINOv2 again (an epoch then costs seconds, not the hour of encoding).
+//! The training data, encoded once and cached on disk: with a frozen backbone, a window's or a
+//! query's descriptor (for a head) or patch features (for NetVLAD) never change, so an epoch reads
+//! them back instead of running DINOv2 again (an epoch then costs seconds to minutes, not the hour
+//! of encoding).
 //!
 //! The caches are safetensors files named by a digest of what decides their content (the encoder
 //! id, the window plan, and each input file's path and size), so another configuration or another
@@ -16,7 +17,7 @@ use crate::encoder::{Encoder, EncoderId, preprocess};
 use crate::eval::query_set::{QuerySetOptions, write_query_set};
 use crate::eval::{self, QueryTruth};
 use crate::indexer::SourcePanorama;
-use crate::indexer::fit::panorama_window_descriptors;
+use crate::indexer::fit::{panorama_window_descriptors, panorama_window_features};
 use crate::progress::{Progress, Unit};
 use crate::windows::WindowConfig;
 
@@ -30,11 +31,23 @@ pub enum QueryInput {
     Listed(PathBuf),
 }
 
-/// Everything an epoch reads: the panoramas' places and window descriptors, and the queries'
-/// ground truth and descriptors, all from one encoder.
+/// What is cached per window and per query: what the trained part takes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cached {
+    /// The encoder's descriptor (a head trains on it).
+    Descriptors,
+    /// The backbone's features per position, [positions, channels] (NetVLAD and GeM train on them).
+    Patches,
+}
+
+/// Everything an epoch reads: the panoramas' places and windows' cached items, and the queries'
+/// ground truth and cached items, all from one encoder.
 pub struct TrainingData {
     pub encoder: EncoderId,
+    /// The values of one cached item (a window's or a query's).
     pub dim: usize,
+    /// Their shape: [dim] for descriptors, [positions, channels] for patch features.
+    pub item_shape: Vec<usize>,
     pub places: Vec<PanoramaPlace>,
     pub windows_per_panorama: usize,
     /// [panoramas * windows_per_panorama * dim], row-major.
@@ -56,13 +69,14 @@ impl TrainingData {
     }
 }
 
-/// Encodes (or reads back from `dir`) the windows of `sources` and the queries of `inputs`.
-/// Every panorama must have the same number of windows (full 360° panoramas do).
+/// Encodes (or reads back from `dir`) the windows of `sources` and the queries of `inputs`, as
+/// `what` says. Every panorama must have the same number of windows (full 360° panoramas do).
 pub fn prepare(
     encoder: &Encoder,
     windows: &WindowConfig,
     sources: &[SourcePanorama],
     inputs: &[QueryInput],
+    what: Cached,
     dir: &Path,
     progress: bool,
 ) -> anyhow::Result<TrainingData> {
@@ -70,17 +84,35 @@ pub fn prepare(
         bail!("no training panoramas");
     }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let dim = encoder.dim();
+    let item_shape = match what {
+        Cached::Descriptors => vec![encoder.dim()],
+        Cached::Patches => {
+            let (positions, channels) = encoder.config().position_shape();
+            vec![positions, channels]
+        }
+    };
+    let dim: usize = item_shape.iter().product();
+    // Patch features do not depend on the aggregator, but the cache is one encoder's all the same.
+    let (stem, kind) = match what {
+        Cached::Descriptors => ("", ""),
+        Cached::Patches => ("patches-", "\npatches"),
+    };
     let inputs_key = files_key(sources.iter().map(|s| s.path.as_path()))?;
-    let window_key = format!("{}\n{windows:?}\n{inputs_key}", encoder.id());
+    let window_key = format!("{}{kind}\n{windows:?}\n{inputs_key}", encoder.id());
     let bar = Progress::new("encoding windows", sources.len() as u64, Unit::Items("panoramas"), progress);
     let mut per_panorama = None;
-    let windows_flat = cached(&dir.join("windows"), &window_key, dim, || {
+    let windows_flat = cached(&dir.join(format!("{stem}windows")), &window_key, dim, || {
         let mut out = Vec::new();
         for source in sources {
-            let rows = panorama_window_descriptors(encoder, windows, source)
-                .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
+            let rows = match what {
+                Cached::Descriptors => panorama_window_descriptors(encoder, windows, source),
+                Cached::Patches => panorama_window_features(encoder, windows, source),
+            }
+            .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
             check_window_count(&mut per_panorama, rows.len(), source)?;
+            if let Some(row) = rows.iter().find(|r| r.len() != dim) {
+                bail!("{} gives {} values a window, not {item_shape:?}", encoder.id(), row.len());
+            }
             rows.iter().for_each(|r| out.extend_from_slice(r));
             bar.inc(1);
         }
@@ -109,16 +141,21 @@ pub fn prepare(
             q.file.display()
         );
     }
-    let query_key = format!("{}\n{}", encoder.id(), files_key(queries.iter().map(|q| q.file.as_path()))?);
+    let query_key = format!("{}{kind}\n{}", encoder.id(), files_key(queries.iter().map(|q| q.file.as_path()))?);
     let bar = Progress::new("encoding queries", queries.len() as u64, Unit::Items("queries"), progress);
-    let query_descriptors = cached(&dir.join("queries"), &query_key, dim, || {
+    let query_descriptors = cached(&dir.join(format!("{stem}queries")), &query_key, dim, || {
         let mut out = Vec::new();
         for chunk in queries.chunks(8) {
             let images = chunk
                 .iter()
                 .map(|q| preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS))
                 .collect::<anyhow::Result<Vec<_>>>()?;
-            encoder.encode_images(&images)?.iter().for_each(|d| out.extend_from_slice(&d.values));
+            match what {
+                Cached::Descriptors => {
+                    encoder.encode_images(&images)?.iter().for_each(|d| out.extend_from_slice(&d.values))
+                }
+                Cached::Patches => encoder.position_features(&images)?.iter().for_each(|p| out.extend_from_slice(p)),
+            }
             bar.inc(chunk.len() as u64);
         }
         Ok(out)
@@ -131,6 +168,7 @@ pub fn prepare(
     Ok(TrainingData {
         encoder: encoder.id().clone(),
         dim,
+        item_shape,
         places,
         windows_per_panorama,
         windows: windows_flat,

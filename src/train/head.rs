@@ -5,6 +5,8 @@
 
 use candle_core::{Device, Tensor, Var};
 
+use super::Model;
+use super::data::TrainingData;
 use crate::encoder::whiten::{Whitening, WhiteningInfo};
 
 pub struct LinearHead {
@@ -34,20 +36,61 @@ impl LinearHead {
         projected.broadcast_div(&norms)
     }
 
-    /// What the optimiser updates: the projection only.
-    pub fn trainable(&self) -> Vec<Var> {
-        vec![self.weight.clone()]
-    }
-
     pub fn weight(&self) -> &Var {
         &self.weight
     }
+}
+
+impl Model for LinearHead {
+    fn forward(&self, descriptors: &Tensor) -> candle_core::Result<Tensor> {
+        self.project(descriptors)
+    }
+
+    /// The projection only: the mean stays the initial table's.
+    fn trainable(&self) -> Vec<Var> {
+        vec![self.weight.clone()]
+    }
 
     /// The head as a table file, with `fitted_with` saying how it was trained.
-    pub fn to_table_bytes(&self, fitted_with: String) -> anyhow::Result<Vec<u8>> {
+    fn to_bytes(&self, fitted_with: String) -> anyhow::Result<Vec<u8>> {
         let mean = self.mean.flatten_all()?.to_vec1::<f32>()?;
         let projection = self.weight.as_tensor().t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         Whitening::to_bytes(&mean, &projection, &WhiteningInfo { input: self.input.clone(), fitted_with })
+    }
+
+    fn load(&self, bytes: &[u8]) -> anyhow::Result<()> {
+        let table = Whitening::from_bytes(bytes)?;
+        let (in_dim, out_dim) = self.weight.as_tensor().dims2()?;
+        let mean = self.mean.flatten_all()?.to_vec1::<f32>()?;
+        if table.info.input != self.input || (table.in_dim, table.out_dim) != (in_dim, out_dim) || table.mean != mean {
+            anyhow::bail!(
+                "the checkpoint maps {} ({}-d) to {} dimensions from another start, not this run's {} ({in_dim}-d) \
+                 to {out_dim}: resume with the same --init",
+                table.info.input,
+                table.in_dim,
+                table.out_dim,
+                self.input
+            );
+        }
+        let restored = Self::from_table(&table, self.weight.device())?;
+        Ok(self.weight.set(restored.weight.as_tensor())?)
+    }
+
+    fn name(&self) -> &'static str {
+        "head"
+    }
+
+    fn check_data(&self, data: &TrainingData) -> anyhow::Result<()> {
+        let in_dim = self.weight.as_tensor().dim(0)?;
+        if self.input != data.encoder.0 || data.item_shape != [in_dim] {
+            anyhow::bail!(
+                "the initial table maps {} ({in_dim}-d); the training data is {} ({:?})",
+                self.input,
+                data.encoder,
+                data.item_shape
+            );
+        }
+        Ok(())
     }
 }
 
@@ -100,7 +143,7 @@ mod tests {
         head.weight().set(&moved).unwrap();
         let rows = draw(5 * dim);
         let here = head.project(&Tensor::from_slice(&rows, (5, dim), &Device::Cpu).unwrap()).unwrap();
-        let saved = Whitening::from_bytes(&head.to_table_bytes("test".into()).unwrap()).unwrap();
+        let saved = Whitening::from_bytes(&head.to_bytes("test".into()).unwrap()).unwrap();
         assert_eq!(saved.info.input, "x");
         let loaded = saved.apply(&rows);
         for (a, b) in here.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().zip(&loaded) {
@@ -109,5 +152,14 @@ mod tests {
         let reloaded = LinearHead::from_table(&saved, &Device::Cpu).unwrap();
         let again = reloaded.project(&Tensor::from_slice(&rows, (5, dim), &Device::Cpu).unwrap()).unwrap();
         assert_eq!(again.to_vec2::<f32>().unwrap(), here.to_vec2::<f32>().unwrap());
+        // --resume loads it into a head that started from the same table, and refuses another start.
+        let resumed = LinearHead::from_table(&table, &Device::Cpu).unwrap();
+        resumed.load(&head.to_bytes("test".into()).unwrap()).unwrap();
+        let again = resumed.project(&Tensor::from_slice(&rows, (5, dim), &Device::Cpu).unwrap()).unwrap();
+        assert_eq!(again.to_vec2::<f32>().unwrap(), here.to_vec2::<f32>().unwrap());
+        let other = Whitening::from_bytes(&Whitening::to_bytes(&draw(dim), &draw(out * dim), &info).unwrap()).unwrap();
+        assert!(
+            LinearHead::from_table(&other, &Device::Cpu).unwrap().load(&head.to_bytes(String::new()).unwrap()).is_err()
+        );
     }
 }

@@ -13,6 +13,12 @@ pub const DEFAULT_MARGIN: f64 = 0.1;
 /// whole batch; it is floored just above zero before the square root, whose gradient is infinite
 /// at zero. The minimum passes its gradient to the argmin window only (ties share it).
 pub fn window_distances(queries: &Tensor, windows: &Tensor) -> candle_core::Result<Tensor> {
+    every_window_distance(queries, windows)?.min(D::Minus1)
+}
+
+/// ||q - y[w]|| for every query, panorama and window: `queries` [B, d], `windows` [P, W, d] →
+/// [B, P, W]. Its argmin over the last axis is each pair's nearest window.
+pub fn every_window_distance(queries: &Tensor, windows: &Tensor) -> candle_core::Result<Tensor> {
     let (panoramas, per, dim) = windows.dims3()?;
     let batch = queries.dim(0)?;
     let flat = windows.reshape((panoramas * per, dim))?;
@@ -20,7 +26,18 @@ pub fn window_distances(queries: &Tensor, windows: &Tensor) -> candle_core::Resu
     let query_norms = queries.sqr()?.sum_keepdim(1)?;
     let window_norms = flat.sqr()?.sum(1)?.unsqueeze(0)?;
     let squared = query_norms.broadcast_add(&window_norms)?.sub(&(dots * 2.0)?)?;
-    squared.maximum(1e-12)?.sqrt()?.reshape((batch, panoramas, per))?.min(D::Minus1)
+    squared.maximum(1e-12)?.sqrt()?.reshape((batch, panoramas, per))
+}
+
+/// ||q_b - y[b, m]|| for each query and its own rows: `queries` [B, d], `rows` [B, M, d] → [B, M].
+///
+/// A training step gives each query its panoramas' nearest windows only (found first without a
+/// graph): d(q, y) is the distance to that window, and the minimum's gradient reaches no other, so
+/// the loss and its gradient are those of [`window_distances`] while the trainable part runs on
+/// one window per panorama instead of all of them.
+pub fn pair_distances(queries: &Tensor, rows: &Tensor) -> candle_core::Result<Tensor> {
+    let diff = rows.broadcast_sub(&queries.unsqueeze(1)?)?;
+    diff.sqr()?.sum(D::Minus1)?.maximum(1e-12)?.sqrt()
 }
 
 /// The loss of a batch and what it is made of.
@@ -81,6 +98,39 @@ mod tests {
             assert!((d[0][p] - want).abs() < 1e-5, "panorama {p}: {} against {want}", d[0][p]);
         }
         assert!((d[0][0] - 0.5).abs() < 1e-5 && (d[0][1] - 2.0).abs() < 1e-5, "{d:?}");
+    }
+
+    #[test]
+    fn the_nearest_windows_alone_give_the_same_loss_and_gradient() {
+        let dev = Device::Cpu;
+        let windows = candle_core::Var::new(
+            &[[[0.0f32, 1.0], [0.9, 0.1], [0.2, 0.2]], [[-1.0, 0.0], [0.0, -1.0], [0.5, 0.5]]],
+            &dev,
+        )
+        .unwrap();
+        let q = Tensor::new(&[[1.0f32, 0.0], [0.1, 1.0]], &dev).unwrap();
+        let positive = Tensor::new(&[0u32, 1], &dev).unwrap();
+        let negatives = Tensor::new(&[[1u32], [0]], &dev).unwrap();
+        let full = window_distances(&q, windows.as_tensor()).unwrap();
+        let full_loss = triplet_loss(&full, &positive, &negatives, 5.0).unwrap().mean().unwrap();
+        let full_grad = full_loss.backward().unwrap().get(windows.as_tensor()).unwrap().to_vec3::<f32>().unwrap();
+        // The nearest windows, found without a graph, then gathered: positive first, then negative.
+        let nearest = every_window_distance(&q, &windows.as_tensor().detach()).unwrap().argmin(D::Minus1).unwrap();
+        let nearest = nearest.to_vec2::<u32>().unwrap();
+        assert_eq!(nearest, [[1, 2], [0, 2]]);
+        let flat = windows.as_tensor().reshape((6, 2)).unwrap();
+        let rows: Vec<u32> = vec![nearest[0][0], 3 + nearest[0][1], 3 + nearest[1][1], nearest[1][0]];
+        let chosen = flat.index_select(&Tensor::new(rows.as_slice(), &dev).unwrap(), 0).unwrap().reshape((2, 2, 2));
+        let pairs = pair_distances(&q, &chosen.unwrap()).unwrap();
+        let first = Tensor::new(&[0u32, 0], &dev).unwrap();
+        let rest = Tensor::new(&[[1u32], [1]], &dev).unwrap();
+        let pair_loss = triplet_loss(&pairs, &first, &rest, 5.0).unwrap().mean().unwrap();
+        let (a, b) = (full_loss.to_scalar::<f32>().unwrap(), pair_loss.to_scalar::<f32>().unwrap());
+        assert!((a - b).abs() < 1e-6, "{a} against {b}");
+        let pair_grad = pair_loss.backward().unwrap().get(windows.as_tensor()).unwrap().to_vec3::<f32>().unwrap();
+        for (x, y) in full_grad.iter().flatten().flatten().zip(pair_grad.iter().flatten().flatten()) {
+            assert!((x - y).abs() < 1e-5, "{full_grad:?} against {pair_grad:?}");
+        }
     }
 
     #[test]

@@ -1,35 +1,53 @@
-//! Training (issue 14): PanoVPR's window-based triplet loss with partial mining, on a linear head
-//! over the frozen backbone and aggregator (`--trainable head`).
+//! Training (issue 14): PanoVPR's window-based triplet loss with partial mining, on what sits
+//! above the frozen backbone: a linear head after the aggregator (`--trainable head`), a NetVLAD
+//! layer in place of VLAD (`--trainable netvlad`) or GeM's exponent (`--trainable gem`).
 //!
 //! The pieces, each in its own file: [`data`] encodes the windows and queries once and caches them
-//! on disk; [`split`] holds whole places apart for validation; [`mining`] labels positives and
-//! negatives by geography and mines the hardest with the current model; [`loss`] is the paper's
-//! loss; [`head`] is the trained table; [`curves`] is the CSV log and its SVG. [`train`] is the
-//! loop that joins them: refresh the mining cache, one pass of Adam over the triplets, validation
-//! Recall@1/5, checkpoints and early stopping.
+//! on disk (descriptors for a head, patch features for NetVLAD); [`split`] holds whole places apart
+//! for validation; [`mining`] labels positives and negatives by geography and mines the hardest
+//! with the current model; [`loss`] is the paper's loss; [`head`], [`netvlad`] and [`gem`] are the
+//! trained [`Model`]s; [`curves`] is the CSV log and its SVG. [`train`] is the loop that joins them:
+//! refresh the mining cache, one pass of Adam over the triplets, validation Recall@1/5,
+//! checkpoints and early stopping.
 
 pub mod curves;
 pub mod data;
+pub mod gem;
 pub mod head;
 pub mod loss;
 pub mod mining;
+pub mod netvlad;
 pub mod split;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{D, DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use serde::{Deserialize, Serialize};
 
 use self::curves::EpochRecord;
 use self::data::TrainingData;
-use self::head::LinearHead;
 use self::mining::{QueryLabels, Triplet};
-use crate::encoder::whiten::Whitening;
 use crate::progress::{Progress, Unit};
 use crate::rng::Rng;
+
+/// What learns: it maps a batch of cached inputs [n, item shape...] (descriptors, or patch
+/// features) to L2-normalised descriptors [n, d], and is saved as the table the encoder applies.
+pub trait Model {
+    fn forward(&self, inputs: &Tensor) -> candle_core::Result<Tensor>;
+    /// The variables the optimiser updates; everything else is frozen.
+    fn trainable(&self) -> Vec<Var>;
+    /// The checkpoint file of the current values, `fitted_with` saying how they were trained.
+    fn to_bytes(&self, fitted_with: String) -> anyhow::Result<Vec<u8>>;
+    /// Sets the values from a checkpoint of the same model (`--resume`); refuses any other.
+    fn load(&self, bytes: &[u8]) -> anyhow::Result<()>;
+    /// `--trainable`'s name for it.
+    fn name(&self) -> &'static str;
+    /// Refuses training data it cannot take (another encoder's, or another shape).
+    fn check_data(&self, data: &TrainingData) -> anyhow::Result<()>;
+}
 
 /// The training run's knobs (`panoloc train`'s flags).
 #[derive(Debug, Clone)]
@@ -183,19 +201,12 @@ fn roles(data: &TrainingData, options: &TrainOptions) -> Roles {
     roles
 }
 
-/// Trains a head on `data`, starting from `init` (a whitening of the same descriptors), writing
-/// `last.safetensors`, `best.safetensors`, `state.json`, `log.csv` and `curves.svg` into `options.out`.
-pub fn train(data: &TrainingData, init: &Whitening, options: &TrainOptions) -> anyhow::Result<TrainSummary> {
+/// Trains `model` (already at its start) on `data`, writing `start.safetensors` (the untrained
+/// model), `last.safetensors`, `best.safetensors`, `state.json`, `log.csv` and `curves.svg` into
+/// `options.out`.
+pub fn train(data: &TrainingData, model: &dyn Model, options: &TrainOptions) -> anyhow::Result<TrainSummary> {
     options.validate()?;
-    if init.info.input != data.encoder.0 || init.in_dim != data.dim {
-        bail!(
-            "the initial table maps {} ({}-d); the training data is {} ({}-d)",
-            init.info.input,
-            init.in_dim,
-            data.encoder,
-            data.dim
-        );
-    }
+    model.check_data(data)?;
     let out = &options.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (state_path, last_path, best_path, log_path) =
@@ -213,19 +224,11 @@ pub fn train(data: &TrainingData, init: &Whitening, options: &TrainOptions) -> a
         val_panoramas = roles.val_panoramas,
         "split by place"
     );
-    let (mut state, head) = if options.resume && state_path.exists() {
+    let mut state = if options.resume && state_path.exists() {
         let state: RunState = serde_json::from_slice(&std::fs::read(&state_path)?).context("reading state.json")?;
-        let last = Whitening::from_bytes(&std::fs::read(&last_path).context("reading last.safetensors")?)?;
-        if last.info.input != init.info.input || last.in_dim != init.in_dim || last.out_dim != init.out_dim {
-            bail!(
-                "--resume: {} maps {} to {} dimensions, not this run's {}",
-                last_path.display(),
-                last.info.input,
-                last.out_dim,
-                init.info.input
-            );
-        }
-        (state, LinearHead::from_table(&last, &device)?)
+        let last = std::fs::read(&last_path).context("reading last.safetensors")?;
+        model.load(&last).with_context(|| format!("--resume from {}", last_path.display()))?;
+        state
     } else {
         if options.resume {
             tracing::warn!("--resume: no state.json in {}; starting afresh", out.display());
@@ -233,14 +236,17 @@ pub fn train(data: &TrainingData, init: &Whitening, options: &TrainOptions) -> a
         for stale in [&state_path, &log_path] {
             let _ = std::fs::remove_file(stale);
         }
-        (RunState::default(), LinearHead::from_table(init, &device)?)
+        // The untrained start, for comparing against the same configuration untrained.
+        let start = model.to_bytes(format!("the start of a panoloc train --trainable {} run", model.name()))?;
+        crate::durable::write_atomic(&out.join("start.safetensors"), |f| Ok(std::io::Write::write_all(f, &start)?))?;
+        RunState::default()
     };
     // Adam's moments are not checkpointed: a resumed run restarts them from zero.
     let mut optimiser = AdamW::new(
-        head.trainable(),
+        model.trainable(),
         ParamsAdamW { lr: options.learning_rate, weight_decay: 0.0, ..Default::default() },
     )?;
-    let run = Run { data, options, roles: &roles, head: &head, device: &device };
+    let run = Run { data, options, roles: &roles, model, device: &device };
     if state.epoch == 0 && !log_path.exists() {
         // Epoch 0: the untrained head, so the curves start where training did.
         let started = Instant::now();
@@ -257,7 +263,7 @@ pub fn train(data: &TrainingData, init: &Whitening, options: &TrainOptions) -> a
             seconds: started.elapsed().as_secs_f64(),
         };
         let paths = Checkpoints { best: &best_path, last: &last_path, state: &state_path, log: &log_path };
-        finish_epoch(&mut state, &record, &head, options, &paths, true)?;
+        finish_epoch(&mut state, &record, model, options, &paths, true)?;
     }
     while state.epoch < options.epochs && (state.stale_epochs < options.patience || roles.val.is_empty()) {
         let epoch = state.epoch + 1;
@@ -276,7 +282,7 @@ pub fn train(data: &TrainingData, init: &Whitening, options: &TrainOptions) -> a
         };
         let paths = Checkpoints { best: &best_path, last: &last_path, state: &state_path, log: &log_path };
         // Without validation queries there is nothing to choose by: the latest epoch is the best.
-        finish_epoch(&mut state, &record, &head, options, &paths, roles.val.is_empty())?;
+        finish_epoch(&mut state, &record, model, options, &paths, roles.val.is_empty())?;
     }
     Ok(TrainSummary {
         state,
@@ -302,7 +308,7 @@ struct Checkpoints<'a> {
 fn finish_epoch(
     state: &mut RunState,
     record: &EpochRecord,
-    head: &LinearHead,
+    model: &dyn Model,
     options: &TrainOptions,
     paths: &Checkpoints,
     take_as_best: bool,
@@ -317,8 +323,9 @@ fn finish_epoch(
         "epoch"
     );
     let fitted_with = format!(
-        "panoloc train --trainable head: epoch {}, lr {}, batch {}, margin {}, {} negatives, positives within {} m, \
+        "panoloc train --trainable {}: epoch {}, lr {}, batch {}, margin {}, {} negatives, positives within {} m, \
          negatives past {} m, seed {}; validation R@1 {:.2} R@5 {:.2}",
+        model.name(),
         record.epoch,
         options.learning_rate,
         options.batch,
@@ -330,7 +337,7 @@ fn finish_epoch(
         record.val_r1,
         record.val_r5
     );
-    let bytes = head.to_table_bytes(fitted_with)?;
+    let bytes = model.to_bytes(fitted_with)?;
     let write = |path: &Path| crate::durable::write_atomic(path, |f| Ok(std::io::Write::write_all(f, &bytes)?));
     write(paths.last)?;
     let better = (record.val_r5, record.val_r1) > (state.best_r5, state.best_r1);
@@ -357,12 +364,13 @@ struct Run<'a> {
     data: &'a TrainingData,
     options: &'a TrainOptions,
     roles: &'a Roles,
-    head: &'a LinearHead,
+    model: &'a dyn Model,
     device: &'a Device,
 }
 
-/// Panoramas (or queries) projected per product, to bound the memory of one step.
-const CHUNK: usize = 128;
+/// Input values run through the model at once without a graph (64 Mi floats, 256 MiB), so a
+/// refresh over patch features stays within memory.
+const CHUNK_VALUES: usize = 1 << 26;
 
 impl Run<'_> {
     /// The epoch's own generator, so a resumed run draws what an uninterrupted one would.
@@ -418,53 +426,94 @@ impl Run<'_> {
         Ok((total / triplets.len().max(1) as f64, active))
     }
 
-    /// The loss of one batch, with the graph that reaches the head's weight.
+    /// The loss of one batch, with the graph that reaches the trainable variables: first, without
+    /// a graph, each (query, panorama) pair's nearest window under the current model; then the
+    /// queries and those windows alone through the model (see [`loss::pair_distances`]).
     fn batch_loss(&self, batch: &[&Triplet]) -> anyhow::Result<loss::TripletLoss> {
         let mut panoramas: Vec<usize> =
             batch.iter().flat_map(|t| std::iter::once(t.positive).chain(t.negatives.iter().copied())).collect();
         panoramas.sort_unstable();
         panoramas.dedup();
-        let column = |p: usize| panoramas.binary_search(&p).expect("collected above") as u32;
-        let positive: Vec<u32> = batch.iter().map(|t| column(t.positive)).collect();
-        let negatives: Vec<u32> = batch.iter().flat_map(|t| t.negatives.iter().map(|&p| column(p))).collect();
-        let queries = self.project_queries(&batch.iter().map(|t| t.query).collect::<Vec<_>>())?;
-        let windows = self.project_panoramas(&panoramas)?;
-        let distances = loss::window_distances(&queries, &windows)?;
-        let positive = Tensor::from_vec(positive, batch.len(), self.device)?;
-        let negatives = Tensor::from_vec(negatives, (batch.len(), self.options.negatives), self.device)?;
+        let queries: Vec<usize> = batch.iter().map(|t| t.query).collect();
+        let nearest = self.nearest_windows(&queries, &panoramas)?;
+        let mut rows = Vec::with_capacity(batch.len() * (1 + self.options.negatives) * self.data.dim);
+        for (b, triplet) in batch.iter().enumerate() {
+            for p in std::iter::once(triplet.positive).chain(triplet.negatives.iter().copied()) {
+                let column = panoramas.binary_search(&p).expect("collected above");
+                let window = nearest[b * panoramas.len() + column] as usize;
+                let values = self.data.windows_of(p);
+                rows.extend_from_slice(&values[window * self.data.dim..(window + 1) * self.data.dim]);
+            }
+        }
+        let chosen = self.forward_rows(rows, batch.len() * (1 + self.options.negatives))?;
+        let chosen = chosen.reshape((batch.len(), 1 + self.options.negatives, ()))?;
+        let queries = self.forward_queries(&queries)?;
+        let distances = loss::pair_distances(&queries, &chosen)?;
+        // Column 0 is each query's positive, columns 1..=K its negatives.
+        let positive = Tensor::zeros(batch.len(), DType::U32, self.device)?;
+        let columns: Vec<u32> = (1..=self.options.negatives as u32).collect();
+        let negatives = Tensor::new(columns.as_slice(), self.device)?
+            .unsqueeze(0)?
+            .broadcast_as((batch.len(), self.options.negatives))?;
         Ok(loss::triplet_loss(&distances, &positive, &negatives, self.options.margin)?)
     }
 
-    /// The queries' descriptors through the head: [n, d].
-    fn project_queries(&self, queries: &[usize]) -> anyhow::Result<Tensor> {
-        let dim = self.data.dim;
+    /// Runs `n` cached items (`values`, [n * item length]) through the model: [n, d].
+    fn forward_rows(&self, values: Vec<f32>, n: usize) -> anyhow::Result<Tensor> {
+        let mut shape = vec![n];
+        shape.extend_from_slice(&self.data.item_shape);
+        Ok(self.model.forward(&Tensor::from_vec(values, shape, self.device)?)?)
+    }
+
+    /// The queries' descriptors: [n, d].
+    fn forward_queries(&self, queries: &[usize]) -> anyhow::Result<Tensor> {
         let rows: Vec<f32> = queries.iter().flat_map(|&q| self.data.query(q).iter().copied()).collect();
-        Ok(self.head.project(&Tensor::from_vec(rows, (queries.len(), dim), self.device)?)?)
+        self.forward_rows(rows, queries.len())
     }
 
-    /// The panoramas' windows through the head: [n, W, d].
-    fn project_panoramas(&self, panoramas: &[usize]) -> anyhow::Result<Tensor> {
-        let (dim, per) = (self.data.dim, self.data.windows_per_panorama);
+    /// The panoramas' windows: [n, W, d].
+    fn forward_panoramas(&self, panoramas: &[usize]) -> anyhow::Result<Tensor> {
+        let per = self.data.windows_per_panorama;
         let rows: Vec<f32> = panoramas.iter().flat_map(|&p| self.data.windows_of(p).iter().copied()).collect();
-        let projected = self.head.project(&Tensor::from_vec(rows, (panoramas.len() * per, dim), self.device)?)?;
-        let out = projected.dim(1)?;
-        Ok(projected.reshape((panoramas.len(), per, out))?)
+        let descriptors = self.forward_rows(rows, panoramas.len() * per)?;
+        let out = descriptors.dim(1)?;
+        Ok(descriptors.reshape((panoramas.len(), per, out))?)
     }
 
-    /// d(q, y) under the current head for every pair, row-major [queries * panoramas], in chunks
-    /// and without a graph (mining and validation do not train).
-    fn distances(&self, queries: &[usize], panoramas: &[usize]) -> anyhow::Result<Vec<f32>> {
+    /// The descriptors of `panoramas`' windows without a graph, in chunks: [n, W, d].
+    fn panorama_descriptors(&self, panoramas: &[usize]) -> anyhow::Result<Tensor> {
+        let chunk = (CHUNK_VALUES / (self.data.windows_per_panorama * self.data.dim).max(1)).max(1);
         let windows = panoramas
-            .chunks(CHUNK)
-            .map(|c| self.project_panoramas(c).map(|t| t.detach()))
+            .chunks(chunk)
+            .map(|c| self.forward_panoramas(c).map(|t| t.detach()))
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let windows = Tensor::cat(&windows, 0)?;
-        let mut out = Vec::with_capacity(queries.len() * panoramas.len());
-        for chunk in queries.chunks(CHUNK) {
-            let q = self.project_queries(chunk)?.detach();
-            out.extend(loss::window_distances(&q, &windows)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?);
-        }
-        Ok(out)
+        Ok(Tensor::cat(&windows, 0)?)
+    }
+
+    /// The queries' descriptors without a graph, in chunks: [n, d].
+    fn query_descriptors(&self, queries: &[usize]) -> anyhow::Result<Tensor> {
+        let chunk = (CHUNK_VALUES / self.data.dim.max(1)).max(1);
+        let rows = queries
+            .chunks(chunk)
+            .map(|c| self.forward_queries(c).map(|t| t.detach()))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&rows, 0)?)
+    }
+
+    /// Each (query, panorama) pair's nearest window under the current model, row-major
+    /// [queries * panoramas].
+    fn nearest_windows(&self, queries: &[usize], panoramas: &[usize]) -> anyhow::Result<Vec<u32>> {
+        let windows = self.panorama_descriptors(panoramas)?;
+        let q = self.query_descriptors(queries)?;
+        Ok(loss::every_window_distance(&q, &windows)?.argmin(D::Minus1)?.flatten_all()?.to_vec1::<u32>()?)
+    }
+
+    /// d(q, y) under the current model for every pair, row-major [queries * panoramas], without a
+    /// graph (mining and validation do not train).
+    fn distances(&self, queries: &[usize], panoramas: &[usize]) -> anyhow::Result<Vec<f32>> {
+        let windows = self.panorama_descriptors(panoramas)?;
+        let q = self.query_descriptors(queries)?;
+        Ok(loss::window_distances(&q, &windows)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
     /// Recall@1 and @5 (percent) of the validation queries, each ranking every panorama it does
