@@ -19,11 +19,13 @@ const DIM: usize = 16;
 const WINDOWS: usize = 4;
 const PANORAMAS: usize = 12;
 
-/// Panoramas 1 km apart with random windows, and three noisy views of windows of each.
-fn data() -> TrainingData {
-    let mut rng = Rng::new(21);
+/// Panoramas 1 km apart with random windows of `item` values, and three views of windows of each
+/// (the window plus noise of `noise`), from `encoder`.
+fn dataset(encoder: &str, item_shape: Vec<usize>, noise: f64, seed: u64) -> TrainingData {
+    let mut rng = Rng::new(seed);
     let mut gauss = |n: usize, s: f64| (0..n).map(|_| (rng.gaussian() * s) as f32).collect::<Vec<f32>>();
-    let windows = gauss(PANORAMAS * WINDOWS * DIM, 1.0);
+    let item: usize = item_shape.iter().product();
+    let windows = gauss(PANORAMAS * WINDOWS * item, 1.0);
     let places: Vec<PanoramaPlace> = (0..PANORAMAS)
         .map(|i| PanoramaPlace { external_id: Some(format!("p{i}")), position: Some((48.0 + i as f64 * 0.01, 7.0)) })
         .collect();
@@ -31,8 +33,8 @@ fn data() -> TrainingData {
     let mut query_descriptors = Vec::new();
     for (p, place) in places.iter().enumerate() {
         for view in 0..3 {
-            let window = &windows[(p * WINDOWS + view % WINDOWS) * DIM..][..DIM];
-            let noise = gauss(DIM, 0.9);
+            let window = &windows[(p * WINDOWS + view % WINDOWS) * item..][..item];
+            let noise = gauss(item, noise);
             query_descriptors.extend(window.iter().zip(&noise).map(|(w, n)| w + n));
             queries.push(QueryTruth {
                 file: format!("q{p}_{view}.jpg").into(),
@@ -43,15 +45,20 @@ fn data() -> TrainingData {
         }
     }
     TrainingData {
-        encoder: EncoderId("test/vlad/1x1/bilinear".into()),
-        dim: DIM,
-        item_shape: vec![DIM],
+        encoder: EncoderId(encoder.into()),
+        dim: item,
+        item_shape,
         places,
         windows_per_panorama: WINDOWS,
         windows,
         queries,
         query_descriptors,
     }
+}
+
+/// Descriptors of DIM values.
+fn data() -> TrainingData {
+    dataset("test/vlad/1x1/bilinear", vec![DIM], 0.9, 21)
 }
 
 fn init(data: &TrainingData) -> LinearHead {
@@ -132,41 +139,9 @@ fn bad_options_and_mismatched_tables_are_refused() {
 
 const TOKENS: usize = 6;
 
-/// Patch features of panoramas 1 km apart: each window draws its patches around a few of the
-/// place's own directions, and a view of a window is its patches with noise.
+/// Patch features: TOKENS positions of DIM channels a window.
 fn patch_data() -> TrainingData {
-    let mut rng = Rng::new(5);
-    let mut gauss = |n: usize, s: f64| (0..n).map(|_| (rng.gaussian() * s) as f32).collect::<Vec<f32>>();
-    let item = TOKENS * DIM;
-    let windows = gauss(PANORAMAS * WINDOWS * item, 1.0);
-    let places: Vec<PanoramaPlace> = (0..PANORAMAS)
-        .map(|i| PanoramaPlace { external_id: Some(format!("p{i}")), position: Some((48.0 + i as f64 * 0.01, 7.0)) })
-        .collect();
-    let mut queries = Vec::new();
-    let mut query_descriptors = Vec::new();
-    for (p, place) in places.iter().enumerate() {
-        for view in 0..3 {
-            let window = &windows[(p * WINDOWS + view % WINDOWS) * item..][..item];
-            let noise = gauss(item, 1.2);
-            query_descriptors.extend(window.iter().zip(&noise).map(|(w, n)| w + n));
-            queries.push(QueryTruth {
-                file: format!("q{p}_{view}.jpg").into(),
-                external_ids: vec![place.external_id.clone().unwrap()],
-                position: place.position,
-                ..Default::default()
-            });
-        }
-    }
-    TrainingData {
-        encoder: EncoderId("dinov2-s14.b7v/vlad4-00000000/84x56/bilinear".into()),
-        dim: item,
-        item_shape: vec![TOKENS, DIM],
-        places,
-        windows_per_panorama: WINDOWS,
-        windows,
-        queries,
-        query_descriptors,
-    }
+    dataset("dinov2-s14.b7v/vlad4-00000000/84x56/bilinear", vec![TOKENS, DIM], 1.2, 5)
 }
 
 #[test]

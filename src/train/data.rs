@@ -67,6 +67,22 @@ impl TrainingData {
     pub fn query(&self, q: usize) -> &[f32] {
         &self.query_descriptors[q * self.dim..(q + 1) * self.dim]
     }
+
+    /// Refuses unless the items are features per position of `readout` (the encoder id's first
+    /// part), of `channels` each when given; `what` names the model that needs them.
+    pub fn ensure_features_of(&self, readout: &str, channels: Option<usize>, what: &str) -> anyhow::Result<()> {
+        let ours = self.encoder.0.split('/').next().unwrap_or_default();
+        let shaped = self.item_shape.len() == 2 && channels.is_none_or(|c| self.item_shape[1] == c);
+        if ours != readout || !shaped {
+            let channels = channels.map(|c| format!("{c}-d ")).unwrap_or_default();
+            bail!(
+                "{what} takes {channels}features per position of {readout}; the training data is {:?} of {}",
+                self.item_shape,
+                self.encoder
+            );
+        }
+        Ok(())
+    }
 }
 
 /// Encodes (or reads back from `dir`) the windows of `sources` and the queries of `inputs`, as

@@ -59,16 +59,7 @@ impl Model for GemLayer {
     }
 
     fn check_data(&self, data: &TrainingData) -> anyhow::Result<()> {
-        let readout = data.encoder.0.split('/').next().unwrap_or_default();
-        if readout != self.readout || data.item_shape.len() != 2 {
-            anyhow::bail!(
-                "GeM on {} pools [positions, channels] features; the training data is {:?} of {}",
-                self.readout,
-                data.item_shape,
-                data.encoder
-            );
-        }
-        Ok(())
+        data.ensure_features_of(&self.readout, None, "GeM")
     }
 }
 

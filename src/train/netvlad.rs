@@ -99,17 +99,7 @@ impl Model for NetVladLayer {
 
     /// Patch features of the readout the layer was started on.
     fn check_data(&self, data: &TrainingData) -> anyhow::Result<()> {
-        let channels = self.centres.as_tensor().dim(1)?;
-        let readout = data.encoder.0.split('/').next().unwrap_or_default();
-        if readout != self.readout || data.item_shape.len() != 2 || data.item_shape[1] != channels {
-            anyhow::bail!(
-                "the initial NetVLAD layer takes {channels}-d patch features of {}; the training data is {:?} of {}",
-                self.readout,
-                data.item_shape,
-                data.encoder
-            );
-        }
-        Ok(())
+        data.ensure_features_of(&self.readout, Some(self.centres.as_tensor().dim(1)?), "the initial NetVLAD layer")
     }
 }
 
