@@ -84,8 +84,8 @@ pub struct TrainArgs {
     init_ratio: f32,
     #[arg(long, default_value_t = 30)]
     epochs: usize,
-    /// Adam's learning rate; default 1e-3 for a head (1e-4 barely moved it in an epoch on the odd
-    /// split; see docs/RESULTS.md "Training (issue 14)"), 1e-4 for NetVLAD.
+    /// Adam's learning rate; default 1e-3 for a head and for NetVLAD (1e-4 barely moved either in an
+    /// epoch on the odd split; see docs/RESULTS.md "Training (issue 14)"), 1e-2 for GeM's exponent.
     #[arg(long)]
     lr: Option<f64>,
     /// Queries per step. A batch of 64 shares most of its panoramas, so an epoch costs about a
@@ -214,8 +214,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         _ => unreachable!("checked above"),
     };
     let learning_rate = args.lr.unwrap_or(match args.trainable {
-        Trainable::Head => 1e-3,
-        Trainable::Netvlad => 1e-4,
+        Trainable::Head | Trainable::Netvlad => 1e-3,
         Trainable::Gem => 1e-2,
     });
     let options = TrainOptions {
