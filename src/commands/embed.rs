@@ -165,12 +165,14 @@ impl EncoderArgs {
 }
 
 /// `--head FILE`: what `panoloc train` wrote (its `best.safetensors`): a linear head applied after
-/// the aggregator in place of a whitening, or a NetVLAD layer in place of VLAD. The file is copied
-/// into $PANOLOC_HOME/tables, and the encoder id names it by hash (`+head512-1a2b3c4d`,
-/// `netvlad32-1a2b3c4d`), so galleries and queries of two checkpoints never meet.
+/// the aggregator in place of a whitening, a NetVLAD layer in place of VLAD, or a GeM exponent. A
+/// head or a layer is copied into $PANOLOC_HOME/tables and named by hash in the encoder id
+/// (`+head512-1a2b3c4d`, `netvlad32-1a2b3c4d`), an exponent by its value (`gem2.81`), so galleries
+/// and queries of two checkpoints never meet.
 #[derive(Args, Clone, Default)]
 pub struct HeadArg {
-    /// A checkpoint trained by `panoloc train` (its best.safetensors), named by hash in the encoder id
+    /// A checkpoint trained by `panoloc train` (its best.safetensors: a head, a NetVLAD layer or a GeM
+    /// exponent), named in the encoder id
     #[arg(long)]
     pub head: Option<PathBuf>,
 }

@@ -248,7 +248,7 @@ pub fn train(data: &TrainingData, model: &dyn Model, options: &TrainOptions) -> 
     )?;
     let run = Run { data, options, roles: &roles, model, device: &device };
     if state.epoch == 0 && !log_path.exists() {
-        // Epoch 0: the untrained head, so the curves start where training did.
+        // Epoch 0: the untrained model, so the curves start where training did.
         let started = Instant::now();
         let triplets = run.refresh(0)?;
         let (loss, active) = run.pass(&triplets, None, 0)?;
