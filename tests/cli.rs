@@ -240,6 +240,89 @@ fn a_trained_netvlad_layer_is_used_by_embed_index_and_localize() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not name the trained"), "{out:?}");
 }
 
+/// `train --trainable last-k-blocks 2` fine-tunes DINOv2 blocks 6 and 7 (block 7's value facet:
+/// its norm1 and value projection) over the cached residual stream; `--head` then loads them over
+/// the pinned weights in `embed`, `index` and `localize`, which name them by hash.
+#[test]
+fn fine_tuned_blocks_are_used_by_embed_index_and_localize() {
+    let dir = tempfile::tempdir().unwrap();
+    let panoramas = common::geovisio_panoramas();
+    let run = dir.path().join("run");
+    let train = |trainable: &[&str]| {
+        panoloc()
+            .arg("train")
+            .arg("--trainable")
+            .args(trainable)
+            .args(["--window-count", "4", "--synthetic-queries", "2", "--epochs", "1", "--val-fraction", "0"])
+            .args(["--negatives", "2", "--lr", "1e-3", "--train-positive-dist", "0", "--train-negative-dist", "0"])
+            .arg("--out")
+            .arg(&run)
+            .arg("--panoramas")
+            .args(&panoramas)
+            .output()
+            .unwrap()
+    };
+    for (bad, says) in [(&["last-k-blocks"][..], "needs K"), (&["last-k-blocks", "8"][..], "K in 1..=7")] {
+        let out = train(bad);
+        assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains(says), "{out:?}");
+    }
+    let out = train(&["last-k-blocks", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let named = stdout.split_whitespace().nth(1).unwrap().to_string();
+    assert!(named.starts_with("dinov2-s14.b7v+last2-") && named.len() == "dinov2-s14.b7v+last2-".len() + 8, "{stdout}");
+    let best = run.join("best.safetensors");
+    let encoder = format!("{named}/vlad32-03e5c0b4/224x224+crop/bilinear");
+
+    let embed = |head: Option<&std::path::Path>| {
+        let mut command = panoloc();
+        command.arg("embed");
+        if let Some(head) = head {
+            command.arg("--head").arg(head);
+        }
+        let out = command.arg(geovisio("e1.jpg")).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let tuned = embed(Some(&best));
+    assert_eq!(tuned["encoder"], encoder.as_str());
+    let start = embed(Some(&run.join("start.safetensors")));
+    let pinned = embed(None);
+    assert_eq!(start["descriptor"], pinned["descriptor"], "the untrained start is the pinned weights");
+    assert_ne!(tuned["descriptor"], pinned["descriptor"], "the trained blocks change the descriptor");
+
+    let gallery = dir.path().join("g");
+    let out = panoloc()
+        .args(["index", "--window-count", "4", "--banks", "none", "--head"])
+        .arg(&best)
+        .arg("--gallery")
+        .arg(&gallery)
+        .args(&panoramas[..2])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let carried = gallery.join("tables").join(format!("blocks-{}.safetensors", &named[named.len() - 8..]));
+    assert!(carried.exists(), "the gallery carries its blocks");
+    let localize = |head: &std::path::Path| {
+        panoloc()
+            .args(["localize", "--json", "--top-n", "2", "--gallery"])
+            .arg(&gallery)
+            .arg("--head")
+            .arg(head)
+            .arg(geovisio("e1.jpg"))
+            .output()
+            .unwrap()
+    };
+    let out = localize(&best);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let answers: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(answers[0]["encoder"], encoder.as_str(), "{answers}");
+    assert!(!answers[0]["results"].as_array().unwrap().is_empty(), "{answers}");
+    let out = localize(&run.join("start.safetensors"));
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("does not name the trained"), "{out:?}");
+}
+
 /// `index --reduce D` fits a whitening on a new gallery's first panoramas, names it in the
 /// gallery's encoder id, keeps it when more is indexed, and refuses another D. A fit without enough
 /// windows fails before a gallery is created.

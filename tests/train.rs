@@ -9,7 +9,7 @@ use panoloc::encoder::vlad::{TableHash, Vocabulary, VocabularyInfo, spherical_km
 use panoloc::encoder::whiten::{Whitening, WhiteningInfo, fit_pca};
 use panoloc::eval::QueryTruth;
 use panoloc::rng::Rng;
-use panoloc::train::data::TrainingData;
+use panoloc::train::data::{Cached, TrainingData};
 use panoloc::train::head::LinearHead;
 use panoloc::train::mining::PanoramaPlace;
 use panoloc::train::netvlad::NetVladLayer;
@@ -44,8 +44,10 @@ fn dataset(encoder: &str, item_shape: Vec<usize>, noise: f64, seed: u64) -> Trai
             });
         }
     }
+    let cached = if item_shape.len() == 1 { Cached::Descriptors } else { Cached::Patches };
     TrainingData {
         encoder: EncoderId(encoder.into()),
+        cached,
         dim: item,
         item_shape,
         places,

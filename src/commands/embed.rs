@@ -82,7 +82,14 @@ pub fn parse_readout(value: &str) -> Result<Readout, String> {
 impl EncoderArgs {
     pub fn config(&self) -> anyhow::Result<EncoderConfig> {
         let (mut config, vlad_k) = self.resolve_readout()?;
+        let trained = self.head.install()?;
+        let netvlad = matches!(trained, Some(Trained::NetVlad { .. }));
+        if netvlad && (self.aggregator.is_some() || self.vocab.is_some()) {
+            bail!("a NetVLAD checkpoint is the aggregator: leave --aggregator and --vocab out");
+        }
         config.aggregator = match (vlad_k, &self.aggregator) {
+            // The checkpoint replaces VLAD, so no vocabulary is looked up for the readout.
+            (Some(_), _) if netvlad => config.aggregator,
             (Some(k), _) => {
                 let vocab = vlad::choose(&config.readout(), k, self.vocab.as_deref())?;
                 Aggregator::Vlad { k, vocab: vocab.hash }
@@ -96,11 +103,8 @@ impl EncoderArgs {
         if let Some(path) = &self.whiten {
             config.whiten = Some(Whitening::install(ProjectionKind::Pca, path)?.reference(ProjectionKind::Pca));
         }
-        if let Some(trained) = self.head.install()? {
+        if let Some(trained) = trained {
             // A GeM exponent takes the readout the other flags give (`--aggregator gem` reads block 8).
-            if matches!(trained, Trained::NetVlad { .. }) && (self.aggregator.is_some() || self.vocab.is_some()) {
-                bail!("a NetVLAD checkpoint is the aggregator: leave --aggregator and --vocab out");
-            }
             trained.apply(&mut config)?;
         }
         self.apply_preprocess(&mut config)?;

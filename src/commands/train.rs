@@ -1,14 +1,16 @@
-//! `panoloc train --panoramas INPUT... --out run/`: trains a linear head or a NetVLAD layer with
-//! PanoVPR's window triplet loss (see `panoloc::train`); `--head run/best.safetensors` then uses
-//! it everywhere.
+//! `panoloc train --panoramas INPUT... --out run/`: trains a linear head, a NetVLAD layer, GeM's
+//! exponent or DINOv2's last blocks with PanoVPR's window triplet loss (see `panoloc::train`);
+//! `--head run/best.safetensors` then uses it everywhere.
 
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use candle_core::Device;
-use clap::{Args, ValueEnum};
+use clap::Args;
+use panoloc::encoder::dinov2;
 use panoloc::encoder::netvlad::{self, NetVlad};
 use panoloc::encoder::trained::GemExponent;
+use panoloc::encoder::tuned::TunedBlocks;
 use panoloc::encoder::vlad::Vocabulary;
 use panoloc::encoder::whiten::{self, Whitening, WhiteningInfo};
 use panoloc::encoder::{Aggregator, Encoder};
@@ -16,6 +18,7 @@ use panoloc::eval::queries::Protocol;
 use panoloc::eval::query_set::QuerySetOptions;
 use panoloc::indexer;
 use panoloc::rng::Rng;
+use panoloc::train::blocks::{Aggregation, LastBlocks};
 use panoloc::train::data::{self, Cached, QueryInput, TrainingData};
 use panoloc::train::gem::GemLayer;
 use panoloc::train::head::LinearHead;
@@ -26,8 +29,8 @@ use panoloc::weights;
 use super::embed::EncoderArgs;
 use super::gallery_args::WindowArgs;
 
-/// What learns, on a frozen backbone.
-#[derive(Clone, Copy, PartialEq, ValueEnum)]
+/// What learns.
+#[derive(Clone, Copy, PartialEq, Debug)]
 enum Trainable {
     /// A linear projection + L2 after the frozen aggregator, initialised from a PCA-whitening.
     Head,
@@ -36,6 +39,28 @@ enum Trainable {
     Netvlad,
     /// GeM's exponent p, starting from the encoder flags' GeM (`--aggregator gem`: p = 3).
     Gem,
+    /// DINOv2's last K blocks of the readout (`last-k-blocks K`; `all`: every block the readout
+    /// runs, the patch embedding frozen), under the frozen VLAD or NetVLAD.
+    LastBlocks(Option<usize>),
+}
+
+impl Trainable {
+    /// `--trainable`'s one or two words.
+    fn parse(words: &[String]) -> anyhow::Result<Self> {
+        let words: Vec<&str> = words.iter().map(String::as_str).collect();
+        Ok(match words[..] {
+            ["head"] => Self::Head,
+            ["netvlad"] => Self::Netvlad,
+            ["gem"] => Self::Gem,
+            ["all"] => Self::LastBlocks(None),
+            ["last-k-blocks", k] => match k.parse() {
+                Ok(k) if k > 0 => Self::LastBlocks(Some(k)),
+                _ => bail!("--trainable last-k-blocks K needs a block count of at least 1, got {k:?}"),
+            },
+            ["last-k-blocks"] => bail!("--trainable last-k-blocks needs K, e.g. --trainable last-k-blocks 2"),
+            _ => bail!("--trainable takes head, netvlad, gem, last-k-blocks K or all, got {:?}", words.join(" ")),
+        })
+    }
 }
 
 #[derive(Args)]
@@ -64,12 +89,15 @@ pub struct TrainArgs {
     /// Seed of the rendered training views (the dev protocols use 1-4: keep clear of them).
     #[arg(long, default_value_t = 14)]
     query_seed: u64,
-    #[arg(long, value_enum, default_value_t = Trainable::Head)]
-    trainable: Trainable,
+    /// What learns: head, netvlad, gem, `last-k-blocks K` (DINOv2's last K blocks of the readout)
+    /// or all (every block the readout runs).
+    #[arg(long, num_args = 1..=2, value_names = ["MODE", "K"], default_values_t = ["head".to_string()])]
+    trainable: Vec<String>,
     /// The table training starts from. A head: a whitening of the encoder's output (`vocab
     /// whiten`) or an earlier head; without it, a PCA-whitening is fitted on a sample of training
     /// windows. NetVLAD: an earlier layer; without it, the VLAD vocabulary with NetVLAD's α. GeM:
-    /// an earlier exponent; without it, the --aggregator's.
+    /// an earlier exponent; without it, the --aggregator's. Blocks: earlier fine-tuned blocks of
+    /// the same count; without it, the pinned weights.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Without --init: the head's output dimensions.
@@ -85,13 +113,15 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 30)]
     epochs: usize,
     /// Adam's learning rate; default 1e-3 for a head and for NetVLAD (1e-4 barely moved either in an
-    /// epoch on the odd split; see docs/RESULTS.md "Training (issue 14)"), 1e-2 for GeM's exponent.
+    /// epoch on the odd split; see docs/RESULTS.md "Training (issue 14)"), 1e-2 for GeM's exponent,
+    /// 1e-5 for backbone blocks.
     #[arg(long)]
     lr: Option<f64>,
-    /// Queries per step. A batch of 64 shares most of its panoramas, so an epoch costs about a
-    /// third of what batches of 16 cost.
-    #[arg(long, default_value_t = 64)]
-    batch: usize,
+    /// Queries per step; default 64 (a batch of 64 shares most of its panoramas, so an epoch costs
+    /// about a third of what batches of 16 cost), 8 for blocks, whose graph holds every token's
+    /// activations.
+    #[arg(long)]
+    batch: Option<usize>,
     #[arg(long, default_value_t = train::loss::DEFAULT_MARGIN)]
     margin: f64,
     /// Hard negatives per query.
@@ -129,12 +159,23 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
+    let trainable = Trainable::parse(&args.trainable)?;
     let config = args.encoder.config()?;
-    if config.whiten.is_some() {
+    if config.whiten.is_some() || config.tuned.is_some() {
         bail!("training runs on the aggregator's output: leave --whiten/--head out and give the start as --init");
     }
-    match (args.trainable, config.aggregator) {
-        (Trainable::Head, _)
+    let last_blocks = match trainable {
+        Trainable::LastBlocks(k) => {
+            let k = k.unwrap_or(config.block.unwrap_or(dinov2::DEPTH));
+            // Refused here, before the cache is built, rather than after.
+            let aggregation = Aggregation::resolve(&config)?;
+            let model = LastBlocks::new(weights::var_builder(config.model, &Device::Cpu)?, &config, k, &aggregation)?;
+            Some((model, aggregation))
+        }
+        _ => None,
+    };
+    match (trainable, config.aggregator) {
+        (Trainable::Head | Trainable::LastBlocks(_), _)
         | (Trainable::Netvlad, Aggregator::Vlad { .. })
         | (Trainable::Gem, Aggregator::Gem { .. }) => {}
         (Trainable::Netvlad, other) => {
@@ -169,9 +210,11 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
     let cache = args.cache.clone().unwrap_or_else(|| args.out.join("cache"));
-    let cached = match args.trainable {
-        Trainable::Head => Cached::Descriptors,
-        Trainable::Netvlad | Trainable::Gem => Cached::Patches,
+    let cached = match (trainable, &last_blocks) {
+        (Trainable::Head, _) => Cached::Descriptors,
+        (Trainable::Netvlad | Trainable::Gem, _) => Cached::Patches,
+        (Trainable::LastBlocks(_), Some((model, _))) => Cached::Hidden { block: model.first_block() },
+        (Trainable::LastBlocks(_), None) => unreachable!("built above"),
     };
     let started = std::time::Instant::now();
     let data = data::prepare(&encoder, &windows, &sources, &inputs, cached, &cache, true)?;
@@ -186,7 +229,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         Some(path) => Some(std::fs::read(path).with_context(|| format!("reading {}", path.display()))?),
         None => None,
     };
-    let model: Box<dyn Model> = match (args.trainable, config.aggregator) {
+    let model: Box<dyn Model> = match (trainable, config.aggregator) {
         (Trainable::Head, _) => {
             let table = match &init {
                 Some(bytes) => Whitening::from_bytes(bytes).context("reading --init")?,
@@ -211,17 +254,35 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             };
             Box::new(GemLayer::new(p, config.readout(), &Device::Cpu)?)
         }
+        (Trainable::LastBlocks(_), _) => {
+            let (model, aggregation) = last_blocks.expect("built above");
+            match &init {
+                Some(bytes) => {
+                    let tuned = TunedBlocks::from_bytes(bytes).context("reading --init")?;
+                    let base = weights::var_builder(config.model, &Device::Cpu)?;
+                    let start = LastBlocks::new(tuned.overlay(base)?, &config, tuned.blocks, &aggregation)?;
+                    model.load(&start.to_bytes(String::new())?).context("--init")?;
+                    Box::new(model)
+                }
+                None => Box::new(model),
+            }
+        }
         _ => unreachable!("checked above"),
     };
-    let learning_rate = args.lr.unwrap_or(match args.trainable {
+    let learning_rate = args.lr.unwrap_or(match trainable {
         Trainable::Head | Trainable::Netvlad => 1e-3,
         Trainable::Gem => 1e-2,
+        Trainable::LastBlocks(_) => 1e-5,
+    });
+    let batch = args.batch.unwrap_or(match trainable {
+        Trainable::LastBlocks(_) => 8,
+        _ => 64,
     });
     let options = TrainOptions {
         out: args.out.clone(),
         epochs: args.epochs,
         learning_rate,
-        batch: args.batch,
+        batch,
         margin: args.margin,
         negatives: args.negatives,
         positive_dist_m: args.train_positive_dist,
@@ -249,7 +310,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         summary.val_panoramas,
         summary.skipped_queries
     );
-    let named = match args.trainable {
+    let named = match trainable {
         Trainable::Head => {
             let head = Whitening::from_bytes(&best)?;
             format!("+head{}-{}", head.out_dim, head.hash)
@@ -259,6 +320,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             Aggregator::NetVlad { k: layer.k, layer: layer.hash }.id()
         }
         Trainable::Gem => Aggregator::Gem { p: GemExponent::from_bytes(&best)?.p }.id(),
+        Trainable::LastBlocks(_) => {
+            let tuned = TunedBlocks::from_bytes(&best)?;
+            format!("{}{}", tuned.info.readout, tuned.reference().suffix())
+        }
     };
     println!(
         "{}  {named}  best epoch {} (validation R@1 {:.2}, R@5 {:.2})",

@@ -25,10 +25,12 @@ pub const EMBED_DIM: usize = 384;
 /// Number of transformer blocks.
 pub const DEPTH: usize = 12;
 
-const HEADS: usize = 6;
-const HEAD_DIM: usize = EMBED_DIM / HEADS;
-const MLP_DIM: usize = 4 * EMBED_DIM;
-const LAYER_NORM_EPS: f32 = 1e-6;
+/// Attention heads per block, each [`HEAD_DIM`] wide.
+pub const HEADS: usize = 6;
+pub const HEAD_DIM: usize = EMBED_DIM / HEADS;
+/// Width of a block's MLP.
+pub const MLP_DIM: usize = 4 * EMBED_DIM;
+pub const LAYER_NORM_EPS: f32 = 1e-6;
 /// The checkpoint's position embeddings cover a 37x37 patch grid (518 px).
 const POS_GRID: usize = 37;
 /// The cubic convolution coefficient of PyTorch's (and ONNX Resize's) bicubic mode.
@@ -283,6 +285,15 @@ impl Dinov2 {
         Ok((cls, patches, grid))
     }
 
+    /// The residual stream entering block `block` (1-based): the embedded tokens after blocks
+    /// 1..block-1, [B, 1 + rows*cols, 384] with the class token first, before any norm. What
+    /// `panoloc train --trainable last-k-blocks` caches, so it runs the trained blocks alone.
+    pub fn hidden_entering(&self, x: &Tensor, block: usize) -> Result<Tensor> {
+        blocks_to_run(Some(block))?;
+        let Stream { hidden, batch, tokens, .. } = self.run_blocks(x, block - 1)?;
+        Tensor::from_vec(hidden, (batch, tokens, EMBED_DIM), x.device())
+    }
+
     /// Embeds a batch and runs its first `depth` blocks.
     fn run_blocks(&self, x: &Tensor, depth: usize) -> Result<Stream> {
         let (batch, channels, height, width) = x.dims4()?;
@@ -387,6 +398,10 @@ impl Backbone for Dinov2 {
             _ => self.forward_tokens(images, self.readout_block)?,
         };
         Ok(Features::Tokens { cls, patches, grid })
+    }
+
+    fn hidden_entering(&self, images: &Tensor, block: usize) -> Result<Tensor> {
+        Dinov2::hidden_entering(self, images, block)
     }
 }
 

@@ -15,6 +15,7 @@ pub mod preprocess;
 mod shared_map;
 pub mod tables;
 pub mod trained;
+pub mod tuned;
 pub mod vlad;
 pub mod whiten;
 
@@ -54,6 +55,12 @@ impl Features {
 /// A network that maps an ImageNet-normalised RGB batch [B, 3, H, W] to features.
 pub trait Backbone: Send + Sync {
     fn forward_features(&self, images: &Tensor) -> candle_core::Result<Features>;
+
+    /// A transformer's residual stream entering `block` (1-based), [B, tokens, D], class token
+    /// first: where fine-tuning the last blocks starts. CNNs have none.
+    fn hidden_entering(&self, _images: &Tensor, block: usize) -> candle_core::Result<Tensor> {
+        candle_core::bail!("only a transformer has a residual stream to read before block {block}")
+    }
 }
 
 /// Which features of a transformer block are read out.
@@ -115,6 +122,8 @@ pub struct EncoderConfig {
     pub block: Option<usize>,
     /// For transformers: which features of `block` are read.
     pub facet: Facet,
+    /// Fine-tuned weights for the last blocks of the readout (`+lastK-hash` after it in the id).
+    pub tuned: Option<tuned::TunedRef>,
     pub aggregator: Aggregator,
     /// PCA-whitening after the aggregator (then L2), named `+pcaD-hash` after it in the id.
     pub whiten: Option<WhitenRef>,
@@ -130,7 +139,7 @@ impl EncoderConfig {
             ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => (None, Aggregator::Mean),
         };
         let preprocess = Preprocess { width: 224, height: 224, filter: ResizeFilter::Bilinear, center_crop: false };
-        Self { model, block, facet: Facet::Token, aggregator, whiten: None, preprocess }
+        Self { model, block, facet: Facet::Token, tuned: None, aggregator, whiten: None, preprocess }
     }
 
     /// What `index`, `localize`, `serve` and `demo` use when no encoder flag is given: VLAD over
@@ -168,6 +177,12 @@ impl EncoderConfig {
                 if self.facet == Facet::Value && self.block.is_none() {
                     bail!("the value facet needs a block (--block 1..=12)");
                 }
+                if let Some(tuned) = self.tuned {
+                    let readout = self.block.unwrap_or(dinov2::DEPTH);
+                    if tuned.blocks == 0 || tuned.blocks > readout {
+                        bail!("{} reads block {readout}: it cannot fine-tune its last {}", self.model, tuned.blocks);
+                    }
+                }
             }
             ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => {
                 if self.block.is_some() {
@@ -178,6 +193,9 @@ impl EncoderConfig {
                 }
                 if self.facet != Facet::Token {
                     bail!("--facet applies to transformers only, not {}", self.model);
+                }
+                if self.tuned.is_some() {
+                    bail!("fine-tuned blocks apply to transformers only, not {}", self.model);
                 }
                 if self.aggregator.is_vlad() {
                     bail!("{} runs on transformer patch features, not on {}", self.aggregator.id(), self.model);
@@ -195,8 +213,9 @@ impl EncoderConfig {
         let p = &self.preprocess;
         let crop = if p.center_crop { "+crop" } else { "" };
         let whiten = self.whiten.map(|w| format!("+{}{}-{}", w.kind.name(), w.dims, w.hash)).unwrap_or_default();
+        let tuned = self.tuned.map(|t| t.suffix()).unwrap_or_default();
         EncoderId(format!(
-            "{}/{}{whiten}/{}x{}{crop}/{}",
+            "{}{tuned}/{}{whiten}/{}x{}{crop}/{}",
             self.readout(),
             self.aggregator.id(),
             p.width,
@@ -205,8 +224,9 @@ impl EncoderConfig {
         ))
     }
 
-    /// The id's first part: the model and, for transformers, the block and facet, e.g.
-    /// `dinov2-s14.b8v` (block 8's value facet). A vocabulary records the readout it was fitted on.
+    /// The model and, for transformers, the block and facet, e.g. `dinov2-s14.b8v` (block 8's
+    /// value facet): the id's first part, less any fine-tuned blocks. A vocabulary records the
+    /// readout it was fitted on, and fine-tuned blocks the readout they start from.
     pub fn readout(&self) -> String {
         let facet = match self.facet {
             Facet::Token => "",
@@ -222,6 +242,10 @@ impl EncoderConfig {
         let parts: Vec<&str> = text.split('/').collect();
         let [model_block, aggregator, size, filter] = parts[..] else {
             bail!("encoder id {text:?} is not model[.bK]/aggregator/WxH[+crop]/filter");
+        };
+        let (model_block, tuned) = match model_block.split_once('+') {
+            Some((model_block, tuned)) => (model_block, Some(tuned::TunedRef::parse(tuned)?)),
+            None => (model_block, None),
         };
         let (model, block, facet) = match model_block.split_once(".b") {
             Some((model, block)) => {
@@ -264,6 +288,7 @@ impl EncoderConfig {
             model: ModelKind::from_name(model)?,
             block,
             facet,
+            tuned,
             aggregator: Aggregator::parse(aggregator)?,
             whiten,
             preprocess,
@@ -394,6 +419,23 @@ impl Encoder {
             }
             None => None,
         };
+        let weights = match config.tuned {
+            Some(reference) => {
+                let blocks = tuned::TunedBlocks::resolve(reference.hash)?;
+                if blocks.blocks != reference.blocks || blocks.info.readout != config.readout() {
+                    bail!(
+                        "fine-tuned blocks {} are the last {} of {}, not the last {} of {}",
+                        reference.hash,
+                        blocks.blocks,
+                        blocks.info.readout,
+                        reference.blocks,
+                        config.readout()
+                    );
+                }
+                blocks.overlay(weights)?
+            }
+            None => weights,
+        };
         let device = weights.device().clone();
         let backbone: Box<dyn Backbone> = match config.model {
             ModelKind::Dinov2S14 => Box::new(dinov2::Dinov2::load_facet(weights, config.block, config.facet)?),
@@ -509,6 +551,19 @@ impl Encoder {
         Ok(flat.chunks(positions * channels).take(n).map(<[f32]>::to_vec).collect())
     }
 
+    /// Each image's residual stream entering `block` (see [`Backbone::hidden_entering`]), as
+    /// [tokens * channels]: what training caches to fine-tune the blocks from there on.
+    pub fn hidden_entering(&self, images: &[RgbImage], block: usize) -> anyhow::Result<Vec<Vec<f32>>> {
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let batch = self.config.preprocess.batch(images, &self.device)?;
+        let hidden = self.backbone.hidden_entering(&batch, block)?;
+        let (n, tokens, channels) = hidden.dims3()?;
+        let flat = dense::flat(&hidden)?;
+        Ok(flat.chunks(tokens * channels).take(n).map(<[f32]>::to_vec).collect())
+    }
+
     /// The backbone's raw features, for callers that pool regions themselves.
     pub fn features(&self, batch: &Tensor) -> anyhow::Result<Features> {
         Ok(self.backbone.forward_features(batch)?)
@@ -613,6 +668,19 @@ mod tests {
         assert!(layer.ensure_in(&n).is_ok() && layer.ensure_in(&v).is_err() && trained.ensure_in(&n).is_err());
         configs.push(n);
         configs.push(h);
+        let mut t = v;
+        t.tuned = Some(tuned::TunedRef { blocks: 2, hash: vlad::TableHash(0xabcd_ef01) });
+        assert_eq!(t.id().0, "dinov2-s14.b7v+last2-abcdef01/vlad32-1a2b3c4d/224x224/bilinear");
+        assert_eq!(t.readout(), "dinov2-s14.b7v", "the vocabulary's readout stays the untrained one");
+        let blocks = trained::Trained::Blocks { tuned: t.tuned.unwrap(), readout: t.readout() };
+        assert!(blocks.ensure_in(&t).is_ok() && blocks.ensure_in(&v).is_err());
+        let mut applied = v;
+        blocks.apply(&mut applied).unwrap();
+        assert_eq!(applied, t);
+        let mut too_deep = t;
+        too_deep.tuned = Some(tuned::TunedRef { blocks: 8, hash: vlad::TableHash(1) });
+        assert!(too_deep.validate().is_err(), "block 7 has no last 8 blocks");
+        configs.push(t);
         let mut g = EncoderConfig::default_for(ModelKind::Dinov2S14);
         g.aggregator = Aggregator::ClsGem { p: 3.0 };
         g.whiten = Some(WhitenRef { kind: ProjectionKind::Pca, dims: 256, hash: vlad::TableHash(7) });

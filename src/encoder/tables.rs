@@ -22,6 +22,9 @@ pub fn named_files(config: &EncoderConfig) -> Vec<String> {
     if let Aggregator::NetVlad { layer, .. } = config.aggregator {
         names.push(file_name(super::netvlad::KIND, layer));
     }
+    if let Some(tuned) = config.tuned {
+        names.push(file_name(super::tuned::KIND, tuned.hash));
+    }
     if let Some(table) = config.whiten
         && !super::whiten::is_builtin(table.kind, table.hash)
     {
@@ -77,7 +80,7 @@ fn file_name(kind: &str, hash: TableHash) -> String {
 fn parse_file_name(path: &Path) -> Option<(&'static str, TableHash)> {
     let stem = path.file_name()?.to_str()?.strip_suffix(".safetensors")?;
     let (kind, hash) = stem.split_once('-')?;
-    let kind = ["vocab", "pca", "head", super::netvlad::KIND].into_iter().find(|k| *k == kind)?;
+    let kind = ["vocab", "pca", "head", super::netvlad::KIND, super::tuned::KIND].into_iter().find(|k| *k == kind)?;
     Some((kind, TableHash::parse(hash).ok()?))
 }
 
@@ -88,7 +91,7 @@ mod tests {
     #[test]
     fn table_file_names_parse_back_and_others_are_ignored() {
         let hash = TableHash(0x1a2b_3c4d);
-        for kind in ["vocab", "pca", "head", "netvlad"] {
+        for kind in ["vocab", "pca", "head", "netvlad", "blocks"] {
             let name = file_name(kind, hash);
             assert_eq!(parse_file_name(Path::new(&name)), Some((kind, hash)), "{name}");
         }
@@ -107,5 +110,8 @@ mod tests {
         assert_eq!(named_files(&config), ["vocab-0badcafe.safetensors", "pca-00000007.safetensors"]);
         config.aggregator = Aggregator::NetVlad { k: 32, layer: TableHash(0x0bad_f00d) };
         assert_eq!(named_files(&config), ["netvlad-0badf00d.safetensors", "pca-00000007.safetensors"]);
+        config.tuned = Some(super::super::tuned::TunedRef { blocks: 1, hash: TableHash(0x0000_0b10) });
+        let named = named_files(&config);
+        assert_eq!(named, ["netvlad-0badf00d.safetensors", "blocks-00000b10.safetensors", "pca-00000007.safetensors"]);
     }
 }

@@ -1,8 +1,9 @@
 //! What `panoloc train` writes, as `--head FILE` names it: a linear head after the aggregator
-//! (`+head512-1a2b3c4d`), a NetVLAD layer in place of VLAD (`netvlad32-1a2b3c4d`), or a GeM
-//! exponent (`gem2.81`). The file says which by its tensors. A head or a layer is copied into
-//! the tables directory and named in the encoder id by hash; an exponent is named by its value. So
-//! a gallery built with one checkpoint refuses queries encoded with another.
+//! (`+head512-1a2b3c4d`), a NetVLAD layer in place of VLAD (`netvlad32-1a2b3c4d`), a GeM
+//! exponent (`gem2.81`) or fine-tuned DINOv2 blocks (`dinov2-s14.b7v+last2-1a2b3c4d`). The file
+//! says which by its tensors. A head, a layer or blocks are copied into the tables directory and
+//! named in the encoder id by hash; an exponent is named by its value. So a gallery built with one
+//! checkpoint refuses queries encoded with another.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,6 +12,7 @@ use anyhow::{Context, bail};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 use super::netvlad::NetVlad;
+use super::tuned::{TunedBlocks, TunedRef};
 use super::vlad::{VocabularyInfo, read_f32, read_info};
 use super::whiten::Whitening;
 use super::{Aggregator, EncoderConfig, ProjectionKind, WhitenRef};
@@ -26,6 +28,11 @@ pub enum Trained {
     /// A GeM exponent and the readout it was trained to pool.
     Gem {
         p: f32,
+        readout: String,
+    },
+    /// Fine-tuned last blocks of the readout they were trained from.
+    Blocks {
+        tuned: TunedRef,
         readout: String,
     },
 }
@@ -70,6 +77,10 @@ impl Trained {
             let gem = GemExponent::from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
             return Ok(Self::Gem { p: gem.p, readout: gem.info.readout });
         }
+        if TunedBlocks::is_blocks_file(&bytes) {
+            let blocks = TunedBlocks::install_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
+            return Ok(Self::Blocks { tuned: blocks.reference(), readout: blocks.info.readout });
+        }
         if NetVlad::is_netvlad_file(&bytes) {
             let layer = NetVlad::install_bytes(&bytes).with_context(|| format!("reading {}", path.display()))?;
             return Ok(Self::NetVlad { k: layer.k, layer: layer.hash });
@@ -79,9 +90,10 @@ impl Trained {
         Ok(Self::Head(head.reference(ProjectionKind::Head)))
     }
 
-    /// Puts the checkpoint into `config`: the head after the aggregator, or the layer or the
-    /// exponent as the aggregator. A layer's readout is checked when the encoder loads it; an
-    /// exponent's here, since nothing loads it.
+    /// Puts the checkpoint into `config`: the head after the aggregator, the layer or the
+    /// exponent as the aggregator, or the blocks into the backbone. A layer's readout is checked
+    /// when the encoder loads it; an exponent's and the blocks' here, so a mismatch is named before
+    /// any weights load.
     pub fn apply(&self, config: &mut EncoderConfig) -> anyhow::Result<()> {
         match self {
             Self::Head(head) => config.whiten = Some(*head),
@@ -91,6 +103,15 @@ impl Trained {
                     bail!("the GeM exponent was trained on {readout}; the encoder flags read {}", config.readout());
                 }
                 config.aggregator = Aggregator::Gem { p: *p };
+            }
+            Self::Blocks { tuned, readout } => {
+                if *readout != config.readout() {
+                    bail!(
+                        "the fine-tuned blocks were trained on {readout}; the encoder flags read {}",
+                        config.readout()
+                    );
+                }
+                config.tuned = Some(*tuned);
             }
         }
         Ok(())
@@ -112,6 +133,9 @@ impl Trained {
                     format!("{readout}/{}", aggregator.id()),
                     config.aggregator == aggregator && *readout == config.readout(),
                 )
+            }
+            Self::Blocks { tuned, readout } => {
+                (format!("{readout}{}", tuned.suffix()), config.tuned == Some(*tuned) && *readout == config.readout())
             }
         };
         if !ok {

@@ -86,6 +86,17 @@ pub fn panorama_window_features(
     encoder.position_features(&windows_of(source, windows)?)
 }
 
+/// Each window's residual stream entering transformer block `block`, [tokens * channels], in
+/// window order (training caches it to fine-tune the blocks from there on).
+pub fn panorama_window_hidden(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    source: &SourcePanorama,
+    block: usize,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    encoder.hidden_entering(&windows_of(source, windows)?, block)
+}
+
 /// A PCA(-whitening) to `dims` dimensions fitted on the descriptors of every window of `sources`,
 /// as a table file's bytes (see [`crate::encoder::whiten`]). `encoder` must not whiten already.
 /// Shared by `vocab whiten` (on a training split) and `index --reduce` (on a new gallery's first

@@ -17,7 +17,7 @@ use crate::encoder::{Encoder, EncoderId, preprocess};
 use crate::eval::query_set::{QuerySetOptions, write_query_set};
 use crate::eval::{self, QueryTruth};
 use crate::indexer::SourcePanorama;
-use crate::indexer::fit::{panorama_window_descriptors, panorama_window_features};
+use crate::indexer::fit::{panorama_window_descriptors, panorama_window_features, panorama_window_hidden};
 use crate::progress::{Progress, Unit};
 use crate::windows::WindowConfig;
 
@@ -38,12 +38,17 @@ pub enum Cached {
     Descriptors,
     /// The backbone's features per position, [positions, channels] (NetVLAD and GeM train on them).
     Patches,
+    /// A transformer's residual stream entering `block` (1-based), [tokens, channels] with the
+    /// class token first: fine-tuning the blocks from there on runs them alone.
+    Hidden { block: usize },
 }
 
 /// Everything an epoch reads: the panoramas' places and windows' cached items, and the queries'
 /// ground truth and cached items, all from one encoder.
 pub struct TrainingData {
     pub encoder: EncoderId,
+    /// What the items are.
+    pub cached: Cached,
     /// The values of one cached item (a window's or a query's).
     pub dim: usize,
     /// Their shape: [dim] for descriptors, [positions, channels] for patch features.
@@ -106,12 +111,17 @@ pub fn prepare(
             let (positions, channels) = encoder.config().position_shape();
             vec![positions, channels]
         }
+        Cached::Hidden { .. } => {
+            let (positions, channels) = encoder.config().position_shape();
+            vec![1 + positions, channels]
+        }
     };
     let dim: usize = item_shape.iter().product();
     // Patch features do not depend on the aggregator, but the cache is one encoder's all the same.
     let (stem, kind) = match what {
-        Cached::Descriptors => ("", ""),
-        Cached::Patches => ("patches-", "\npatches"),
+        Cached::Descriptors => (String::new(), String::new()),
+        Cached::Patches => ("patches-".to_string(), "\npatches".to_string()),
+        Cached::Hidden { block } => (format!("hidden{block}-"), format!("\nhidden entering block {block}")),
     };
     let inputs_key = files_key(sources.iter().map(|s| s.path.as_path()))?;
     let window_key = format!("{}{kind}\n{windows:?}\n{inputs_key}", encoder.id());
@@ -123,6 +133,7 @@ pub fn prepare(
             let rows = match what {
                 Cached::Descriptors => panorama_window_descriptors(encoder, windows, source),
                 Cached::Patches => panorama_window_features(encoder, windows, source),
+                Cached::Hidden { block } => panorama_window_hidden(encoder, windows, source, block),
             }
             .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
             check_window_count(&mut per_panorama, rows.len(), source)?;
@@ -171,6 +182,9 @@ pub fn prepare(
                     encoder.encode_images(&images)?.iter().for_each(|d| out.extend_from_slice(&d.values))
                 }
                 Cached::Patches => encoder.position_features(&images)?.iter().for_each(|p| out.extend_from_slice(p)),
+                Cached::Hidden { block } => {
+                    encoder.hidden_entering(&images, block)?.iter().for_each(|h| out.extend_from_slice(h))
+                }
             }
             bar.inc(chunk.len() as u64);
         }
@@ -183,6 +197,7 @@ pub fn prepare(
         .collect();
     Ok(TrainingData {
         encoder: encoder.id().clone(),
+        cached: what,
         dim,
         item_shape,
         places,

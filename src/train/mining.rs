@@ -54,26 +54,37 @@ pub struct Triplet {
     pub query: usize,
     pub positive: usize,
     pub negatives: Vec<usize>,
+    /// The nearest window of the positive, then of each negative, when they were mined.
+    pub windows: Vec<u32>,
 }
 
 /// Mines triplets from the distances of a cache refresh: `distances[i * panoramas.len() + j]` is
-/// d(query `queries[i]`, panorama `panoramas[j]`) under the current model, over a sample of both.
-/// Each query gets its nearest positive in the sample and its `negatives` nearest negatives in
-/// the sample; a query whose sample holds no positive or too few negatives yields nothing.
+/// d(query `queries[i]`, panorama `panoramas[j]`) under the current model, over a sample of both,
+/// and `nearest` (laid out alike) the window that distance is to. Each query gets its nearest
+/// positive in the sample and its `negatives` nearest negatives in the sample; a query whose
+/// sample holds no positive or too few negatives yields nothing.
 pub fn mine(
     distances: &[f32],
+    nearest: &[u32],
     queries: &[usize],
     panoramas: &[usize],
     labels: &[QueryLabels],
     negatives: usize,
 ) -> Vec<Triplet> {
+    assert_eq!(distances.len(), nearest.len(), "a nearest window for every distance");
     let mut triplets = Vec::new();
-    for (row, &query) in distances.chunks_exact(panoramas.len()).zip(queries) {
+    let rows = distances.chunks_exact(panoramas.len()).zip(nearest.chunks_exact(panoramas.len()));
+    for ((row, windows), &query) in rows.zip(queries) {
         let label = &labels[query];
-        let scored = |set: &[usize]| -> Vec<(f32, usize)> {
-            panoramas.iter().zip(row).filter(|(p, _)| set.binary_search(p).is_ok()).map(|(&p, &d)| (d, p)).collect()
+        // (distance, panorama, its nearest window) for the sampled panoramas of `set`.
+        let scored = |set: &[usize]| -> Vec<(f32, usize, u32)> {
+            (0..panoramas.len())
+                .filter(|&j| set.binary_search(&panoramas[j]).is_ok())
+                .map(|j| (row[j], panoramas[j], windows[j]))
+                .collect()
         };
-        let Some(&(_, positive)) = scored(&label.positives).iter().min_by(|a, b| a.0.total_cmp(&b.0)) else {
+        let Some(&(_, positive, positive_window)) = scored(&label.positives).iter().min_by(|a, b| a.0.total_cmp(&b.0))
+        else {
             continue;
         };
         let mut hard = scored(&label.negatives);
@@ -81,7 +92,13 @@ pub fn mine(
             continue;
         }
         hard.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        triplets.push(Triplet { query, positive, negatives: hard[..negatives].iter().map(|&(_, p)| p).collect() });
+        let hard = &hard[..negatives];
+        triplets.push(Triplet {
+            query,
+            positive,
+            negatives: hard.iter().map(|h| h.1).collect(),
+            windows: std::iter::once(positive_window).chain(hard.iter().map(|h| h.2)).collect(),
+        });
     }
     triplets
 }
@@ -135,14 +152,17 @@ mod tests {
             0.3, 0.6, 0.5, 0.2, 0.1,   // query 1: positive 5; negatives 2 (0.2), 1 (0.5); 4 is not one
             0.1, 0.2, 0.3, 0.4, 0.5,   // query 2: its only positive, 3, is not in the sample
         ];
-        let triplets = mine(&distances, &[0, 1, 2], &panoramas, &labels, 2);
+        // The nearest window of each pair: its column number, plus 10 per query row.
+        let nearest: Vec<u32> = (0..15).map(|i| i / 5 * 10 + i % 5).collect();
+        let triplets = mine(&distances, &nearest, &[0, 1, 2], &panoramas, &labels, 2);
         assert_eq!(
             triplets,
             vec![
-                Triplet { query: 0, positive: 1, negatives: vec![2, 5] },
-                Triplet { query: 1, positive: 5, negatives: vec![2, 1] },
+                Triplet { query: 0, positive: 1, negatives: vec![2, 5], windows: vec![2, 3, 0] },
+                Triplet { query: 1, positive: 5, negatives: vec![2, 1], windows: vec![10, 13, 12] },
             ]
         );
-        assert_eq!(mine(&distances, &[0, 1, 2], &panoramas, &labels, 4), vec![], "too few negatives in the sample");
+        let none = mine(&distances, &nearest, &[0, 1, 2], &panoramas, &labels, 4);
+        assert_eq!(none, vec![], "too few negatives in the sample");
     }
 }

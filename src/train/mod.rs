@@ -10,6 +10,7 @@
 //! refresh the mining cache, one pass of Adam over the triplets, validation Recall@1/5,
 //! checkpoints and early stopping.
 
+pub mod blocks;
 pub mod curves;
 pub mod data;
 pub mod gem;
@@ -47,6 +48,12 @@ pub trait Model {
     fn name(&self) -> &'static str;
     /// Refuses training data it cannot take (another encoder's, or another shape).
     fn check_data(&self, data: &TrainingData) -> anyhow::Result<()>;
+    /// Whether each step re-finds each pair's nearest window under the current model, which runs
+    /// the model over every window of the batch's panoramas. A model too costly for that (a
+    /// transformer block) says no, and takes the windows the epoch's refresh found.
+    fn reselects_windows(&self) -> bool {
+        true
+    }
 }
 
 /// The training run's knobs (`panoloc train`'s flags).
@@ -387,8 +394,9 @@ impl Run<'_> {
         panoramas.extend(queries.iter().flat_map(|&q| self.roles.labels[q].positives.iter().copied()));
         panoramas.sort_unstable();
         panoramas.dedup();
-        let distances = self.distances(&queries, &panoramas)?;
-        let triplets = mining::mine(&distances, &queries, &panoramas, &self.roles.labels, self.options.negatives);
+        let (distances, nearest) = self.distances(&queries, &panoramas)?;
+        let labels = &self.roles.labels;
+        let triplets = mining::mine(&distances, &nearest, &queries, &panoramas, labels, self.options.negatives);
         if triplets.is_empty() {
             bail!("mining found no triplet: too few negatives among {} sampled panoramas", panoramas.len());
         }
@@ -427,20 +435,24 @@ impl Run<'_> {
     }
 
     /// The loss of one batch, with the graph that reaches the trainable variables: first, without
-    /// a graph, each (query, panorama) pair's nearest window under the current model; then the
-    /// queries and those windows alone through the model (see [`loss::pair_distances`]).
+    /// a graph, each (query, panorama) pair's nearest window under the current model (or, for a
+    /// model that does not re-select them, the one the refresh found); then the queries and those
+    /// windows alone through the model (see [`loss::pair_distances`]).
     fn batch_loss(&self, batch: &[&Triplet]) -> anyhow::Result<loss::TripletLoss> {
         let mut panoramas: Vec<usize> =
             batch.iter().flat_map(|t| std::iter::once(t.positive).chain(t.negatives.iter().copied())).collect();
         panoramas.sort_unstable();
         panoramas.dedup();
         let queries: Vec<usize> = batch.iter().map(|t| t.query).collect();
-        let nearest = self.nearest_windows(&queries, &panoramas)?;
+        let nearest = if self.model.reselects_windows() { Some(self.distances(&queries, &panoramas)?.1) } else { None };
         let mut rows = Vec::with_capacity(batch.len() * (1 + self.options.negatives) * self.data.dim);
         for (b, triplet) in batch.iter().enumerate() {
-            for p in std::iter::once(triplet.positive).chain(triplet.negatives.iter().copied()) {
-                let column = panoramas.binary_search(&p).expect("collected above");
-                let window = nearest[b * panoramas.len() + column] as usize;
+            let pairs = std::iter::once(triplet.positive).chain(triplet.negatives.iter().copied());
+            for (i, p) in pairs.enumerate() {
+                let window = match &nearest {
+                    Some(nearest) => nearest[b * panoramas.len() + panoramas.binary_search(&p).expect("collected")],
+                    None => triplet.windows[i],
+                } as usize;
                 let values = self.data.windows_of(p);
                 rows.extend_from_slice(&values[window * self.data.dim..(window + 1) * self.data.dim]);
             }
@@ -500,20 +512,15 @@ impl Run<'_> {
         Ok(Tensor::cat(&rows, 0)?)
     }
 
-    /// Each (query, panorama) pair's nearest window under the current model, row-major
-    /// [queries * panoramas].
-    fn nearest_windows(&self, queries: &[usize], panoramas: &[usize]) -> anyhow::Result<Vec<u32>> {
+    /// d(q, y) under the current model for every pair and the window it is to, both row-major
+    /// [queries * panoramas], without a graph (mining, window selection and validation do not train).
+    fn distances(&self, queries: &[usize], panoramas: &[usize]) -> anyhow::Result<(Vec<f32>, Vec<u32>)> {
         let windows = self.panorama_descriptors(panoramas)?;
         let q = self.query_descriptors(queries)?;
-        Ok(loss::every_window_distance(&q, &windows)?.argmin(D::Minus1)?.flatten_all()?.to_vec1::<u32>()?)
-    }
-
-    /// d(q, y) under the current model for every pair, row-major [queries * panoramas], without a
-    /// graph (mining and validation do not train).
-    fn distances(&self, queries: &[usize], panoramas: &[usize]) -> anyhow::Result<Vec<f32>> {
-        let windows = self.panorama_descriptors(panoramas)?;
-        let q = self.query_descriptors(queries)?;
-        Ok(loss::window_distances(&q, &windows)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+        let every = loss::every_window_distance(&q, &windows)?;
+        let nearest = every.argmin_keepdim(D::Minus1)?;
+        let distances = every.gather(&nearest, D::Minus1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        Ok((distances, nearest.flatten_all()?.to_vec1::<u32>()?))
     }
 
     /// Recall@1 and @5 (percent) of the validation queries, each ranking every panorama it does
@@ -523,7 +530,7 @@ impl Run<'_> {
             return Ok((0.0, 0.0));
         }
         let all: Vec<usize> = (0..self.data.places.len()).collect();
-        let distances = self.distances(&self.roles.val, &all)?;
+        let (distances, _) = self.distances(&self.roles.val, &all)?;
         let mut ranks = Vec::with_capacity(self.roles.val.len());
         for (row, (positives, excluded)) in distances.chunks_exact(all.len()).zip(&self.roles.val_truth) {
             let mut order: Vec<usize> = all.iter().copied().filter(|p| !excluded.contains(p)).collect();

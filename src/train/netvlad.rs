@@ -37,8 +37,19 @@ impl NetVladLayer {
 }
 
 /// Divides by the L2 norm along the last axis; the floor keeps a zero row's gradient finite.
-fn unit_rows(x: &Tensor) -> candle_core::Result<Tensor> {
+pub(crate) fn unit_rows(x: &Tensor) -> candle_core::Result<Tensor> {
     x.broadcast_div(&(x.sqr()?.sum_keepdim(D::Minus1)? + 1e-24)?.sqrt()?)
+}
+
+/// VLAD's residual sums of unit features `x` [n, tokens, C] under `assignment` [n, tokens, K] (soft
+/// or one-hot) to `centres` [K, C], each centre's sum L2-normalised, then the whole: [n, K * C].
+pub(crate) fn residual_vlad(x: &Tensor, assignment: &Tensor, centres: &Tensor) -> candle_core::Result<Tensor> {
+    let (n, _, channels) = x.dims3()?;
+    let k = centres.dim(0)?;
+    let weighted = assignment.transpose(1, 2)?.contiguous()?.matmul(x)?;
+    let mass = assignment.sum(1)?.unsqueeze(2)?;
+    let residuals = weighted.broadcast_sub(&mass.broadcast_mul(&centres.unsqueeze(0)?)?)?;
+    unit_rows(&unit_rows(&residuals)?.reshape((n, k * channels))?)
 }
 
 impl Model for NetVladLayer {
@@ -52,10 +63,7 @@ impl Model for NetVladLayer {
             .matmul(&self.weight.as_tensor().t()?)?
             .broadcast_add(&self.bias.as_tensor().unsqueeze(0)?)?;
         let assignment = candle_nn::ops::softmax(&logits, D::Minus1)?.reshape((n, tokens, k))?;
-        let weighted = assignment.transpose(1, 2)?.contiguous()?.matmul(&x)?;
-        let mass = assignment.sum(1)?.unsqueeze(2)?;
-        let residuals = weighted.broadcast_sub(&mass.broadcast_mul(&self.centres.as_tensor().unsqueeze(0)?)?)?;
-        unit_rows(&unit_rows(&residuals)?.reshape((n, k * channels))?)
+        residual_vlad(&x, &assignment, self.centres.as_tensor())
     }
 
     fn trainable(&self) -> Vec<Var> {
