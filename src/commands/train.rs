@@ -255,17 +255,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             Box::new(GemLayer::new(p, config.readout(), &Device::Cpu)?)
         }
         (Trainable::LastBlocks(_), _) => {
-            let (model, aggregation) = last_blocks.expect("built above");
-            match &init {
-                Some(bytes) => {
-                    let tuned = TunedBlocks::from_bytes(bytes).context("reading --init")?;
-                    let base = weights::var_builder(config.model, &Device::Cpu)?;
-                    let start = LastBlocks::new(tuned.overlay(base)?, &config, tuned.blocks, &aggregation)?;
-                    model.load(&start.to_bytes(String::new())?).context("--init")?;
-                    Box::new(model)
-                }
-                None => Box::new(model),
+            let (model, _) = last_blocks.expect("built above");
+            if let Some(bytes) = &init {
+                // The same readout, block count and tensors, or refused.
+                model.load(bytes).context("reading --init")?;
             }
+            Box::new(model)
         }
         _ => unreachable!("checked above"),
     };

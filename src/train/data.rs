@@ -1,7 +1,8 @@
-//! The training data, encoded once and cached on disk: with a frozen backbone, a window's or a
-//! query's descriptor (for a head) or patch features (for NetVLAD) never change, so an epoch reads
-//! them back instead of running DINOv2 again (an epoch then costs seconds to minutes, not the hour
-//! of encoding).
+//! The training data, encoded once and cached on disk: what comes before the trained part is
+//! frozen, so a window's or a query's descriptor (for a head), patch features (for NetVLAD and
+//! GeM) or residual stream entering the first trained block (for blocks) never change, and an
+//! epoch reads them back instead of running DINOv2 again (an epoch then costs seconds to minutes,
+//! not the hour of encoding).
 //!
 //! The caches are safetensors files named by a digest of what decides their content (the encoder
 //! id, the window plan, and each input file's path and size), so another configuration or another

@@ -1,12 +1,13 @@
-//! Training (issue 14): PanoVPR's window-based triplet loss with partial mining, on what sits
-//! above the frozen backbone: a linear head after the aggregator (`--trainable head`), a NetVLAD
-//! layer in place of VLAD (`--trainable netvlad`) or GeM's exponent (`--trainable gem`).
+//! Training (issue 14): PanoVPR's window-based triplet loss with partial mining, on a linear head
+//! after the aggregator (`--trainable head`), a NetVLAD layer in place of VLAD (`--trainable
+//! netvlad`), GeM's exponent (`--trainable gem`) or DINOv2's last blocks (`--trainable
+//! last-k-blocks K`, `all`); whatever comes before the trained part is frozen.
 //!
 //! The pieces, each in its own file: [`data`] encodes the windows and queries once and caches them
-//! on disk (descriptors for a head, patch features for NetVLAD); [`split`] holds whole places apart
-//! for validation; [`mining`] labels positives and negatives by geography and mines the hardest
-//! with the current model; [`loss`] is the paper's loss; [`head`], [`netvlad`] and [`gem`] are the
-//! trained [`Model`]s; [`curves`] is the CSV log and its SVG. [`train`] is the loop that joins them:
+//! on disk (descriptors for a head, patch features for NetVLAD and GeM, the residual stream for
+//! blocks); [`split`] holds whole places apart for validation; [`mining`] labels positives and
+//! negatives by geography and mines the hardest with the current model; [`loss`] is the paper's
+//! loss; [`head`], [`netvlad`], [`gem`] and [`blocks`] are the trained [`Model`]s; [`curves`] is the CSV log and its SVG. [`train`] is the loop that joins them:
 //! refresh the mining cache, one pass of Adam over the triplets, validation Recall@1/5,
 //! checkpoints and early stopping.
 
