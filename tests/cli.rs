@@ -209,46 +209,54 @@ fn a_trained_netvlad_layer_is_used_by_embed_index_and_localize() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("leave --aggregator and --vocab out"), "{out:?}");
 
-    let gallery = dir.path().join("g");
+    let table = format!("netvlad-{}.safetensors", &named["netvlad32-".len()..]);
+    index_and_localize_with(&run, &dir.path().join("g"), &table, &encoder);
+}
+
+/// Indexes two demo panoramas with `--head run/best.safetensors` into `gallery`, which must carry
+/// the checkpoint as `table`; localizes with it (answering under `encoder`), and with the untrained
+/// `run/start.safetensors`, another checkpoint, which the gallery refuses.
+fn index_and_localize_with(run: &std::path::Path, gallery: &std::path::Path, table: &str, encoder: &str) {
     let out = panoloc()
         .args(["index", "--window-count", "4", "--banks", "none", "--head"])
-        .arg(&best)
+        .arg(run.join("best.safetensors"))
         .arg("--gallery")
-        .arg(&gallery)
-        .args(&panoramas[..2])
+        .arg(gallery)
+        .args(&common::geovisio_panoramas()[..2])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let carried = gallery.join("tables").join(format!("netvlad-{}.safetensors", &named["netvlad32-".len()..]));
-    assert!(carried.exists(), "the gallery carries its layer");
-    let localize = |head: Option<&std::path::Path>| {
-        let mut command = panoloc();
-        command.args(["localize", "--json", "--top-n", "2", "--gallery"]).arg(&gallery);
-        if let Some(head) = head {
-            command.arg("--head").arg(head);
-        }
-        command.arg(geovisio("e1.jpg")).output().unwrap()
+    assert!(gallery.join("tables").join(table).exists(), "the gallery carries {table}");
+    let localize = |checkpoint: &str| {
+        panoloc()
+            .args(["localize", "--json", "--top-n", "2", "--gallery"])
+            .arg(gallery)
+            .arg("--head")
+            .arg(run.join(checkpoint))
+            .arg(geovisio("e1.jpg"))
+            .output()
+            .unwrap()
     };
-    let out = localize(Some(&best));
+    let out = localize("best.safetensors");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let answers: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(answers[0]["encoder"], encoder.as_str(), "{answers}");
+    assert_eq!(answers[0]["encoder"], encoder, "{answers}");
     assert!(!answers[0]["results"].as_array().unwrap().is_empty(), "{answers}");
-    // The untrained start is another layer, so a gallery of the trained one refuses it.
-    let out = localize(Some(&run.join("start.safetensors")));
+    let out = localize("start.safetensors");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not name the trained"), "{out:?}");
 }
 
 /// `train --trainable last-k-blocks 2` fine-tunes DINOv2 blocks 6 and 7 (block 7's value facet:
-/// its norm1 and value projection) over the cached residual stream; `--head` then loads them over
-/// the pinned weights in `embed`, `index` and `localize`, which name them by hash.
+/// its norm1 and value projection) over the cached residual stream, and `all` every block and the
+/// embedding over the cached pixels; `--head` then loads them over the pinned weights in `embed`,
+/// `index` and `localize`, which name them by hash.
 #[test]
 fn fine_tuned_blocks_are_used_by_embed_index_and_localize() {
     let dir = tempfile::tempdir().unwrap();
     let panoramas = common::geovisio_panoramas();
     let run = dir.path().join("run");
-    let train = |trainable: &[&str]| {
+    let train = |trainable: &[&str], run: &std::path::Path| {
         panoloc()
             .arg("train")
             .arg("--trainable")
@@ -256,21 +264,26 @@ fn fine_tuned_blocks_are_used_by_embed_index_and_localize() {
             .args(["--window-count", "4", "--synthetic-queries", "2", "--epochs", "1", "--val-fraction", "0"])
             .args(["--negatives", "2", "--lr", "1e-3", "--train-positive-dist", "0", "--train-negative-dist", "0"])
             .arg("--out")
-            .arg(&run)
+            .arg(run)
             .arg("--panoramas")
             .args(&panoramas)
             .output()
             .unwrap()
     };
+    // The id the checkpoint a run prints is named by, checked for its form.
+    let trained = |trainable: &[&str], run: &std::path::Path, prefix: &str| {
+        let out = train(trainable, run);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let named = stdout.split_whitespace().nth(1).unwrap().to_string();
+        assert!(named.starts_with(prefix) && named.len() == prefix.len() + 8, "{stdout}");
+        named
+    };
     for (bad, says) in [(&["last-k-blocks"][..], "needs K"), (&["last-k-blocks", "8"][..], "K in 1..=7")] {
-        let out = train(bad);
+        let out = train(bad, &run);
         assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains(says), "{out:?}");
     }
-    let out = train(&["last-k-blocks", "2"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let named = stdout.split_whitespace().nth(1).unwrap().to_string();
-    assert!(named.starts_with("dinov2-s14.b7v+last2-") && named.len() == "dinov2-s14.b7v+last2-".len() + 8, "{stdout}");
+    let named = trained(&["last-k-blocks", "2"], &run, "dinov2-s14.b7v+last2-");
     let best = run.join("best.safetensors");
     let encoder = format!("{named}/vlad32-03e5c0b4/224x224+crop/bilinear");
 
@@ -290,37 +303,17 @@ fn fine_tuned_blocks_are_used_by_embed_index_and_localize() {
     let pinned = embed(None);
     assert_eq!(start["descriptor"], pinned["descriptor"], "the untrained start is the pinned weights");
     assert_ne!(tuned["descriptor"], pinned["descriptor"], "the trained blocks change the descriptor");
+    let table = format!("blocks-{}.safetensors", &named[named.len() - 8..]);
+    index_and_localize_with(&run, &dir.path().join("g"), &table, &encoder);
 
-    let gallery = dir.path().join("g");
-    let out = panoloc()
-        .args(["index", "--window-count", "4", "--banks", "none", "--head"])
-        .arg(&best)
-        .arg("--gallery")
-        .arg(&gallery)
-        .args(&panoramas[..2])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let carried = gallery.join("tables").join(format!("blocks-{}.safetensors", &named[named.len() - 8..]));
-    assert!(carried.exists(), "the gallery carries its blocks");
-    let localize = |head: &std::path::Path| {
-        panoloc()
-            .args(["localize", "--json", "--top-n", "2", "--gallery"])
-            .arg(&gallery)
-            .arg("--head")
-            .arg(head)
-            .arg(geovisio("e1.jpg"))
-            .output()
-            .unwrap()
-    };
-    let out = localize(&best);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let answers: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(answers[0]["encoder"], encoder.as_str(), "{answers}");
-    assert!(!answers[0]["results"].as_array().unwrap().is_empty(), "{answers}");
-    let out = localize(&run.join("start.safetensors"));
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("does not name the trained"), "{out:?}");
+    // `all`: the embedding trains too, from the cached pixels, and the id says so.
+    let whole = dir.path().join("whole");
+    let named = trained(&["all"], &whole, "dinov2-s14.b7v+all7-");
+    let tuned = embed(Some(&whole.join("best.safetensors")));
+    assert_eq!(tuned["encoder"], format!("{named}/vlad32-03e5c0b4/224x224+crop/bilinear").as_str());
+    assert_ne!(tuned["descriptor"], pinned["descriptor"], "the whole trained backbone changes the descriptor");
+    let start = embed(Some(&whole.join("start.safetensors")));
+    assert_eq!(start["descriptor"], pinned["descriptor"], "the untrained embedding is the pinned one");
 }
 
 /// `index --reduce D` fits a whitening on a new gallery's first panoramas, names it in the

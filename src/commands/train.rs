@@ -7,7 +7,6 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use candle_core::Device;
 use clap::Args;
-use panoloc::encoder::dinov2;
 use panoloc::encoder::netvlad::{self, NetVlad};
 use panoloc::encoder::trained::GemExponent;
 use panoloc::encoder::tuned::TunedBlocks;
@@ -39,8 +38,8 @@ enum Trainable {
     Netvlad,
     /// GeM's exponent p, starting from the encoder flags' GeM (`--aggregator gem`: p = 3).
     Gem,
-    /// DINOv2's last K blocks of the readout (`last-k-blocks K`; `all`: every block the readout
-    /// runs, the patch embedding frozen), under the frozen VLAD or NetVLAD.
+    /// DINOv2's last K blocks of the readout (`last-k-blocks K`; `all`, None: every block the
+    /// readout runs and the embedding before them), under the frozen VLAD or NetVLAD.
     LastBlocks(Option<usize>),
 }
 
@@ -166,11 +165,13 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     let last_blocks = match trainable {
         Trainable::LastBlocks(k) => {
-            let k = k.unwrap_or(config.block.unwrap_or(dinov2::DEPTH));
             // Refused here, before the cache is built, rather than after.
             let aggregation = Aggregation::resolve(&config)?;
-            let model = LastBlocks::new(weights::var_builder(config.model, &Device::Cpu)?, &config, k, &aggregation)?;
-            Some((model, aggregation))
+            let weights = weights::var_builder(config.model, &Device::Cpu)?;
+            Some(match k {
+                Some(k) => LastBlocks::new(weights, &config, k, &aggregation)?,
+                None => LastBlocks::whole(weights, &config, &aggregation)?,
+            })
         }
         _ => None,
     };
@@ -213,7 +214,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let cached = match (trainable, &last_blocks) {
         (Trainable::Head, _) => Cached::Descriptors,
         (Trainable::Netvlad | Trainable::Gem, _) => Cached::Patches,
-        (Trainable::LastBlocks(_), Some((model, _))) => Cached::Hidden { block: model.first_block() },
+        (Trainable::LastBlocks(_), Some(model)) => model.cached(),
         (Trainable::LastBlocks(_), None) => unreachable!("built above"),
     };
     let started = std::time::Instant::now();
@@ -255,7 +256,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             Box::new(GemLayer::new(p, config.readout(), &Device::Cpu)?)
         }
         (Trainable::LastBlocks(_), _) => {
-            let (model, _) = last_blocks.expect("built above");
+            let model = last_blocks.expect("built above");
             if let Some(bytes) = &init {
                 // The same readout, block count and tensors, or refused.
                 model.load(bytes).context("reading --init")?;

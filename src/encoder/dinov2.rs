@@ -32,7 +32,7 @@ pub const HEAD_DIM: usize = EMBED_DIM / HEADS;
 pub const MLP_DIM: usize = 4 * EMBED_DIM;
 pub const LAYER_NORM_EPS: f32 = 1e-6;
 /// The checkpoint's position embeddings cover a 37x37 patch grid (518 px).
-const POS_GRID: usize = 37;
+pub const POS_GRID: usize = 37;
 /// The cubic convolution coefficient of PyTorch's (and ONNX Resize's) bicubic mode.
 const CUBIC_A: f64 = -0.75;
 
@@ -417,7 +417,7 @@ fn blocks_to_run(readout_block: Option<usize>) -> Result<usize> {
 /// The [dst, src] matrix of 1-D bicubic resampling from `src` to `dst` samples, as PyTorch's
 /// `interpolate(mode="bicubic", align_corners=False)` with `size=`: half-pixel centres, a = -0.75,
 /// taps beyond the border clamped to the edge sample.
-fn bicubic_weights(src: usize, dst: usize) -> Vec<f32> {
+pub(crate) fn bicubic_weights(src: usize, dst: usize) -> Vec<f32> {
     let scale = src as f64 / dst as f64;
     let mut weights = vec![0f64; dst * src];
     for (out, row) in weights.chunks_exact_mut(src).enumerate() {

@@ -182,6 +182,12 @@ impl EncoderConfig {
                     if tuned.blocks == 0 || tuned.blocks > readout {
                         bail!("{} reads block {readout}: it cannot fine-tune its last {}", self.model, tuned.blocks);
                     }
+                    if tuned.embedding && tuned.blocks != readout {
+                        bail!(
+                            "a fine-tuned embedding comes with every block the readout runs ({readout}), not {}",
+                            tuned.blocks
+                        );
+                    }
                 }
             }
             ModelKind::MobileNetV2 | ModelKind::EfficientNetLite0 => {
@@ -241,7 +247,7 @@ impl EncoderConfig {
         let text = id.0.as_str();
         let parts: Vec<&str> = text.split('/').collect();
         let [model_block, aggregator, size, filter] = parts[..] else {
-            bail!("encoder id {text:?} is not model[.bK]/aggregator/WxH[+crop]/filter");
+            bail!("encoder id {text:?} is not model[.bK[v]][+lastK-hash]/aggregator/WxH[+crop]/filter");
         };
         let (model_block, tuned) = match model_block.split_once('+') {
             Some((model_block, tuned)) => (model_block, Some(tuned::TunedRef::parse(tuned)?)),
@@ -422,13 +428,13 @@ impl Encoder {
         let weights = match config.tuned {
             Some(reference) => {
                 let blocks = tuned::TunedBlocks::resolve(reference.hash)?;
-                if blocks.blocks != reference.blocks || blocks.info.readout != config.readout() {
+                if blocks.reference() != reference || blocks.info.readout != config.readout() {
                     bail!(
-                        "fine-tuned blocks {} are the last {} of {}, not the last {} of {}",
+                        "fine-tuned blocks {} are {} of {}, not {} of {}",
                         reference.hash,
-                        blocks.blocks,
+                        blocks.reference().suffix(),
                         blocks.info.readout,
-                        reference.blocks,
+                        reference.suffix(),
                         config.readout()
                     );
                 }
@@ -545,10 +551,7 @@ impl Encoder {
             return Ok(Vec::new());
         }
         let batch = self.config.preprocess.batch(images, &self.device)?;
-        let features = self.backbone.forward_features(&batch).context("backbone forward pass")?.per_position()?;
-        let (n, positions, channels) = features.dims3()?;
-        let flat = dense::flat(&features)?;
-        Ok(flat.chunks(positions * channels).take(n).map(<[f32]>::to_vec).collect())
+        per_image(&self.backbone.forward_features(&batch).context("backbone forward pass")?.per_position()?)
     }
 
     /// Each image's residual stream entering `block` (see [`Backbone::hidden_entering`]), as
@@ -557,17 +560,29 @@ impl Encoder {
         if images.is_empty() {
             return Ok(Vec::new());
         }
-        let batch = self.config.preprocess.batch(images, &self.device)?;
-        let hidden = self.backbone.hidden_entering(&batch, block)?;
-        let (n, tokens, channels) = hidden.dims3()?;
-        let flat = dense::flat(&hidden)?;
-        Ok(flat.chunks(tokens * channels).take(n).map(<[f32]>::to_vec).collect())
+        per_image(&self.backbone.hidden_entering(&self.config.preprocess.batch(images, &self.device)?, block)?)
+    }
+
+    /// Each image as the backbone takes it, ImageNet-normalised [3 * H * W]: what training caches
+    /// to fine-tune the whole backbone, its embedding included (`--trainable all`).
+    pub fn pixels(&self, images: &[RgbImage]) -> anyhow::Result<Vec<Vec<f32>>> {
+        per_image(&self.config.preprocess.batch(images, &self.device)?)
     }
 
     /// The backbone's raw features, for callers that pool regions themselves.
     pub fn features(&self, batch: &Tensor) -> anyhow::Result<Features> {
         Ok(self.backbone.forward_features(batch)?)
     }
+}
+
+/// A batch [B, ...] as one flat row per image.
+fn per_image(batch: &Tensor) -> anyhow::Result<Vec<Vec<f32>>> {
+    let images = batch.dim(0)?;
+    if images == 0 {
+        return Ok(Vec::new());
+    }
+    let flat = dense::flat(batch)?;
+    Ok(flat.chunks_exact(flat.len() / images).map(<[f32]>::to_vec).collect())
 }
 
 /// Each image's patch features, row-major over the patch grid: `images[i]` is [rows*cols, dim].
@@ -669,7 +684,7 @@ mod tests {
         configs.push(n);
         configs.push(h);
         let mut t = v;
-        t.tuned = Some(tuned::TunedRef { blocks: 2, hash: vlad::TableHash(0xabcd_ef01) });
+        t.tuned = Some(tuned::TunedRef { blocks: 2, embedding: false, hash: vlad::TableHash(0xabcd_ef01) });
         assert_eq!(t.id().0, "dinov2-s14.b7v+last2-abcdef01/vlad32-1a2b3c4d/224x224/bilinear");
         assert_eq!(t.readout(), "dinov2-s14.b7v", "the vocabulary's readout stays the untrained one");
         let blocks = trained::Trained::Blocks { tuned: t.tuned.unwrap(), readout: t.readout() };
@@ -678,9 +693,16 @@ mod tests {
         blocks.apply(&mut applied).unwrap();
         assert_eq!(applied, t);
         let mut too_deep = t;
-        too_deep.tuned = Some(tuned::TunedRef { blocks: 8, hash: vlad::TableHash(1) });
+        too_deep.tuned = Some(tuned::TunedRef { blocks: 8, embedding: false, hash: vlad::TableHash(1) });
         assert!(too_deep.validate().is_err(), "block 7 has no last 8 blocks");
+        let mut whole = t;
+        whole.tuned = Some(tuned::TunedRef { blocks: 7, embedding: true, hash: vlad::TableHash(2) });
+        assert_eq!(whole.id().0, "dinov2-s14.b7v+all7-00000002/vlad32-1a2b3c4d/224x224/bilinear");
+        let mut partial = whole;
+        partial.tuned = Some(tuned::TunedRef { blocks: 6, embedding: true, hash: vlad::TableHash(2) });
+        assert!(partial.validate().is_err(), "the embedding trains with every block before the readout");
         configs.push(t);
+        configs.push(whole);
         let mut g = EncoderConfig::default_for(ModelKind::Dinov2S14);
         g.aggregator = Aggregator::ClsGem { p: 3.0 };
         g.whiten = Some(WhitenRef { kind: ProjectionKind::Pca, dims: 256, hash: vlad::TableHash(7) });
@@ -689,7 +711,12 @@ mod tests {
         for config in configs {
             assert_eq!(EncoderConfig::from_id(&config.id()).unwrap(), config, "{}", config.id());
         }
-        for bad in ["mobilenetv2/mean/224x224", "resnet/mean/224x224/bilinear", "mobilenetv2/cls/224x224/bilinear"] {
+        for bad in [
+            "mobilenetv2/mean/224x224",
+            "resnet/mean/224x224/bilinear",
+            "mobilenetv2/cls/224x224/bilinear",
+            "dinov2-s14.b7v+first2-00000001/vlad32-1a2b3c4d/224x224/bilinear",
+        ] {
             assert!(EncoderConfig::from_id(&EncoderId(bad.into())).is_err(), "{bad}");
         }
     }

@@ -110,7 +110,8 @@ mod tests {
         assert_eq!(named_files(&config), ["vocab-0badcafe.safetensors", "pca-00000007.safetensors"]);
         config.aggregator = Aggregator::NetVlad { k: 32, layer: TableHash(0x0bad_f00d) };
         assert_eq!(named_files(&config), ["netvlad-0badf00d.safetensors", "pca-00000007.safetensors"]);
-        config.tuned = Some(super::super::tuned::TunedRef { blocks: 1, hash: TableHash(0x0000_0b10) });
+        config.tuned =
+            Some(super::super::tuned::TunedRef { blocks: 1, embedding: false, hash: TableHash(0x0000_0b10) });
         let named = named_files(&config);
         assert_eq!(named, ["netvlad-0badf00d.safetensors", "blocks-00000b10.safetensors", "pca-00000007.safetensors"]);
     }

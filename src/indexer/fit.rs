@@ -97,6 +97,16 @@ pub fn panorama_window_hidden(
     encoder.hidden_entering(&windows_of(source, windows)?, block)
 }
 
+/// Each window as the backbone takes it, ImageNet-normalised [3 * H * W], in window order
+/// (training caches it to fine-tune the whole backbone).
+pub fn panorama_window_pixels(
+    encoder: &Encoder,
+    windows: &WindowConfig,
+    source: &SourcePanorama,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    encoder.pixels(&windows_of(source, windows)?)
+}
+
 /// A PCA(-whitening) to `dims` dimensions fitted on the descriptors of every window of `sources`,
 /// as a table file's bytes (see [`crate::encoder::whiten`]). `encoder` must not whiten already.
 /// Shared by `vocab whiten` (on a training split) and `index --reduce` (on a new gallery's first

@@ -1,12 +1,13 @@
-//! Fine-tuning DINOv2's last blocks (`--trainable last-k-blocks K`, or `all`): the last K blocks
-//! of the encoder's readout as variables, in candle ops so that they have gradients, over the
-//! cached residual stream that enters the first of them; then the encoder's frozen readout and
-//! aggregator (VLAD's hard assignment to its vocabulary, or a NetVLAD layer).
+//! Fine-tuning DINOv2 (`--trainable last-k-blocks K`, or `all`): the last K blocks of the
+//! encoder's readout as variables, in candle ops so that they have gradients, over the cached
+//! residual stream that enters the first of them; then the encoder's frozen readout and aggregator
+//! (VLAD's hard assignment to its vocabulary, or a NetVLAD layer). `all` trains the embedding too
+//! (patch projection, class token, position embeddings) and so runs from the cached pixels.
 //!
 //! The encoder runs DINOv2 through hand-written f32 kernels that have no autograd. This file is
-//! the same block in candle ops; a test holds the two to the same descriptors. The checkpoint is
-//! the trained tensors under the pinned checkpoint's names ([`TunedBlocks`]), which the encoder
-//! loads over the pinned ones.
+//! the same embedding and block in candle ops; a test holds the two to the same descriptors. The
+//! checkpoint is the trained tensors under the pinned checkpoint's names ([`TunedBlocks`]), which
+//! the encoder loads over the pinned ones.
 //!
 //! With the value facet (the product default reads block 7's), the readout block's attention and
 //! MLP never reach the descriptor: only its `norm1` and value projection train.
@@ -20,8 +21,10 @@ use candle_nn::VarBuilder;
 
 use super::Model;
 use super::data::{Cached, TrainingData};
-use super::netvlad::{residual_vlad, unit_rows};
-use crate::encoder::dinov2::{DEPTH, EMBED_DIM, HEAD_DIM, HEADS, LAYER_NORM_EPS, MLP_DIM};
+use super::netvlad::{residual_vlad, soft_assignment, unit_rows};
+use crate::encoder::dinov2::{
+    DEPTH, EMBED_DIM, HEAD_DIM, HEADS, LAYER_NORM_EPS, MLP_DIM, PATCH_SIZE, POS_GRID, bicubic_weights,
+};
 use crate::encoder::netvlad::NetVlad;
 use crate::encoder::tuned::{LAYER_PREFIX, TunedBlocks};
 use crate::encoder::vlad::{Vocabulary, VocabularyInfo};
@@ -50,6 +53,18 @@ const BLOCK_TENSORS: [(&str, &[usize]); 18] = [
     ("layer_scale2.lambda1", &[EMBED_DIM]),
 ];
 
+/// The embedding's tensors (trained by `all`), with their shapes.
+const EMBEDDING_TENSORS: [(&str, &[usize]); 4] = [
+    (PATCH_WEIGHT, &[EMBED_DIM, 3, PATCH_SIZE, PATCH_SIZE]),
+    (PATCH_BIAS, &[EMBED_DIM]),
+    (CLS_TOKEN, &[1, 1, EMBED_DIM]),
+    (POSITIONS, &[1, 1 + POS_GRID * POS_GRID, EMBED_DIM]),
+];
+const PATCH_WEIGHT: &str = "embeddings.patch_embeddings.projection.weight";
+const PATCH_BIAS: &str = "embeddings.patch_embeddings.projection.bias";
+const CLS_TOKEN: &str = "embeddings.cls_token";
+const POSITIONS: &str = "embeddings.position_embeddings";
+
 /// The value facet's readout block uses these alone.
 const VALUE_TENSORS: [&str; 4] =
     ["norm1.weight", "norm1.bias", "attention.attention.value.weight", "attention.attention.value.bias"];
@@ -76,10 +91,13 @@ impl Aggregation {
     }
 }
 
-/// The last blocks of a DINOv2 readout, trainable, with the frozen readout and aggregator after them.
+/// The last blocks of a DINOv2 readout (and, for `all`, the embedding before them), trainable,
+/// with the frozen readout and aggregator after them.
 pub struct LastBlocks {
     /// 0-based indices of the trained blocks, in order.
     layers: Vec<usize>,
+    /// Whether the embedding trains too, so that the input is pixels rather than a residual stream.
+    embedding: bool,
     /// Every trained tensor by its checkpoint name.
     vars: BTreeMap<String, Var>,
     /// The final LayerNorm (frozen), which the token facet reads through.
@@ -94,12 +112,27 @@ pub struct LastBlocks {
 }
 
 impl LastBlocks {
-    /// The last `k` blocks of `config`'s readout from `weights` (the pinned checkpoint, or one
-    /// overlaid with earlier fine-tuned blocks), ahead of `aggregation`.
+    /// The last `k` blocks of `config`'s readout, read from the pinned `weights`, ahead of
+    /// `aggregation`.
     pub fn new(
         weights: VarBuilder,
         config: &EncoderConfig,
         k: usize,
+        aggregation: &Aggregation,
+    ) -> anyhow::Result<Self> {
+        Self::build(weights, config, k, false, aggregation)
+    }
+
+    /// Every block `config`'s readout runs and the embedding before them (`--trainable all`).
+    pub fn whole(weights: VarBuilder, config: &EncoderConfig, aggregation: &Aggregation) -> anyhow::Result<Self> {
+        Self::build(weights, config, config.block.unwrap_or(DEPTH), true, aggregation)
+    }
+
+    fn build(
+        weights: VarBuilder,
+        config: &EncoderConfig,
+        k: usize,
+        embedding: bool,
         aggregation: &Aggregation,
     ) -> anyhow::Result<Self> {
         if config.model != ModelKind::Dinov2S14 {
@@ -114,15 +147,23 @@ impl LastBlocks {
         }
         let layers: Vec<usize> = (readout_block - k..readout_block).collect();
         let mut vars = BTreeMap::new();
+        let mut train = |name: String, shape: &[usize]| -> anyhow::Result<()> {
+            let tensor = weights.get(shape, &name).with_context(|| format!("reading {name}"))?;
+            vars.insert(name, Var::from_tensor(&tensor.to_dtype(DType::F32)?)?);
+            Ok(())
+        };
+        if embedding {
+            for (name, shape) in EMBEDDING_TENSORS {
+                train(name.to_string(), shape)?;
+            }
+        }
         for &layer in &layers {
             let value_only = config.facet == Facet::Value && layer + 1 == readout_block;
             for (name, shape) in BLOCK_TENSORS {
                 if value_only && !VALUE_TENSORS.contains(&name) {
                     continue;
                 }
-                let full = format!("{LAYER_PREFIX}{layer}.{name}");
-                let tensor = weights.get(shape, &full).with_context(|| format!("reading {full}"))?;
-                vars.insert(full, Var::from_tensor(&tensor.to_dtype(DType::F32)?)?);
+                train(format!("{LAYER_PREFIX}{layer}.{name}"), shape)?;
             }
         }
         let final_norm = match config.facet {
@@ -154,6 +195,7 @@ impl LastBlocks {
         }
         Ok(Self {
             layers,
+            embedding,
             vars,
             final_norm,
             facet: config.facet,
@@ -164,13 +206,55 @@ impl LastBlocks {
         })
     }
 
-    /// The first trained block, 1-based: the cache holds the residual stream entering it.
-    pub fn first_block(&self) -> usize {
-        self.layers[0] + 1
+    /// What the training data must cache: the residual stream entering the first trained block,
+    /// or with the embedding the pixels.
+    pub fn cached(&self) -> Cached {
+        match self.embedding {
+            true => Cached::Pixels,
+            false => Cached::Hidden { block: self.layers[0] + 1 },
+        }
     }
 
     fn var(&self, layer: usize, name: &str) -> &Tensor {
-        self.vars[&format!("{LAYER_PREFIX}{layer}.{name}")].as_tensor()
+        self.named(&format!("{LAYER_PREFIX}{layer}.{name}"))
+    }
+
+    fn named(&self, name: &str) -> &Tensor {
+        self.vars[name].as_tensor()
+    }
+
+    /// Pixels [n, 3, H, W] to the residual stream entering block 1 [n, 1 + patches, 384], as
+    /// `encoder::dinov2` embeds them: the patch projection as a product over unrolled patches,
+    /// then the class token and the position grid resized bicubically to the patch grid.
+    fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, channels, height, width) = pixels.dims4()?;
+        let (rows, cols) = (height / PATCH_SIZE, width / PATCH_SIZE);
+        let patches = rows * cols;
+        let inputs = channels * PATCH_SIZE * PATCH_SIZE;
+        // Each patch's pixels in the convolution weight's (channel, y, x) order.
+        let unrolled = pixels
+            .reshape((n, channels, rows, PATCH_SIZE, cols, PATCH_SIZE))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((n * patches, inputs))?;
+        let weight = self.named(PATCH_WEIGHT).reshape((EMBED_DIM, inputs))?;
+        let embedded = unrolled.matmul(&weight.t()?)?.broadcast_add(self.named(PATCH_BIAS))?;
+        let positions = self.named(POSITIONS);
+        let grid = positions.narrow(1, 1, POS_GRID * POS_GRID)?;
+        let resized = if (rows, cols) == (POS_GRID, POS_GRID) {
+            grid.reshape((patches, EMBED_DIM))?
+        } else {
+            let device = pixels.device();
+            let row_weights = Tensor::from_vec(bicubic_weights(POS_GRID, rows), (rows, POS_GRID), device)?;
+            let col_weights = Tensor::from_vec(bicubic_weights(POS_GRID, cols), (cols, POS_GRID), device)?;
+            let by_rows = row_weights
+                .matmul(&grid.reshape((POS_GRID, POS_GRID * EMBED_DIM))?)?
+                .reshape((rows, POS_GRID, EMBED_DIM))?;
+            col_weights.broadcast_left(rows)?.contiguous()?.matmul(&by_rows)?.reshape((patches, EMBED_DIM))?
+        };
+        let embedded = embedded.reshape((n, patches, EMBED_DIM))?.broadcast_add(&resized.unsqueeze(0)?)?;
+        let cls = (self.named(CLS_TOKEN) + positions.narrow(1, 0, 1)?)?.broadcast_as((n, 1, EMBED_DIM))?;
+        Tensor::cat(&[&cls.contiguous()?, &embedded], 1)
     }
 
     fn norm(&self, layer: usize, which: &str, x: &Tensor) -> candle_core::Result<Tensor> {
@@ -209,20 +293,17 @@ impl LastBlocks {
         let (n, positions, channels) = patches.dims3()?;
         let k = self.centres.dim(0)?;
         let x = unit_rows(patches)?;
-        let flat = x.reshape((n * positions, channels))?;
         let assignment = match &self.assignment {
-            Some((weight, bias)) => {
-                let logits = flat.matmul(&weight.t()?)?.broadcast_add(&bias.unsqueeze(0)?)?;
-                candle_nn::ops::softmax(&logits, D::Minus1)?
-            }
+            Some((weight, bias)) => soft_assignment(&x, weight, bias)?,
             // The nearest centre by dot product, as one-hot rows: a choice, with no gradient.
             None => {
-                let nearest = flat.detach().matmul(&self.centres.t()?)?.argmax_keepdim(D::Minus1)?;
+                let flat = x.detach().reshape((n * positions, channels))?;
+                let nearest = flat.matmul(&self.centres.t()?)?.argmax_keepdim(D::Minus1)?;
                 let ids = Tensor::arange(0u32, k as u32, x.device())?.unsqueeze(0)?;
-                ids.broadcast_eq(&nearest)?.to_dtype(DType::F32)?
+                ids.broadcast_eq(&nearest)?.to_dtype(DType::F32)?.reshape((n, positions, k))?
             }
         };
-        residual_vlad(&x, &assignment.reshape((n, positions, k))?, &self.centres)
+        residual_vlad(&x, &assignment, &self.centres)
     }
 
     fn values(var: &Var) -> candle_core::Result<(Vec<usize>, Vec<f32>)> {
@@ -231,10 +312,11 @@ impl LastBlocks {
 }
 
 impl Model for LastBlocks {
-    /// The residual stream entering the first trained block [n, tokens, 384] to descriptors.
-    fn forward(&self, hidden: &Tensor) -> candle_core::Result<Tensor> {
+    /// The residual stream entering the first trained block [n, tokens, 384] (or with the
+    /// embedding, pixels [n, 3, H, W]) to descriptors.
+    fn forward(&self, input: &Tensor) -> candle_core::Result<Tensor> {
         let (last, before) = self.layers.split_last().expect("at least one block");
-        let mut x = hidden.clone();
+        let mut x = if self.embedding { self.embed(input)? } else { input.clone() };
         for &layer in before {
             x = self.block(layer, &x)?;
         }
@@ -260,18 +342,25 @@ impl Model for LastBlocks {
             .map(|(name, var)| Ok((name.clone(), Self::values(var)?)))
             .collect::<anyhow::Result<_>>()?;
         let info = VocabularyInfo { readout: self.readout.clone(), fitted_with };
-        TunedBlocks::to_bytes(self.layers.len(), &tensors, &info)
+        TunedBlocks::to_bytes(self.layers.len(), self.embedding, &tensors, &info)
     }
 
     fn load(&self, bytes: &[u8]) -> anyhow::Result<()> {
         let tuned = TunedBlocks::from_bytes(bytes)?;
         let names_match = tuned.tensors.keys().eq(self.vars.keys());
-        if tuned.info.readout != self.readout || tuned.blocks != self.layers.len() || !names_match {
+        let scope = |embedding: bool| if embedding { " and the embedding" } else { "" };
+        if tuned.info.readout != self.readout
+            || tuned.blocks != self.layers.len()
+            || tuned.embedding != self.embedding
+            || !names_match
+        {
             bail!(
-                "the checkpoint holds the last {} blocks of {}, not the last {} of {}",
+                "the checkpoint holds the last {} blocks{} of {}, not the last {}{} of {}",
                 tuned.blocks,
+                scope(tuned.embedding),
                 tuned.info.readout,
                 self.layers.len(),
+                scope(self.embedding),
                 self.readout
             );
         }
@@ -286,18 +375,22 @@ impl Model for LastBlocks {
     }
 
     fn name(&self) -> &'static str {
-        "last-k-blocks"
+        if self.embedding { "all" } else { "last-k-blocks" }
     }
 
-    /// The untrained encoder's residual streams entering the first trained block.
+    /// The untrained encoder's residual streams entering the first trained block, or its pixels.
     fn check_data(&self, data: &TrainingData) -> anyhow::Result<()> {
-        let wanted = Cached::Hidden { block: self.first_block() };
-        if data.encoder != self.base || data.cached != wanted || data.item_shape.get(1) != Some(&EMBED_DIM) {
+        let wanted = self.cached();
+        let shaped = match wanted {
+            Cached::Pixels => data.item_shape.len() == 3 && data.item_shape[0] == 3,
+            _ => data.item_shape.get(1) == Some(&EMBED_DIM),
+        };
+        if data.encoder != self.base || data.cached != wanted || !shaped {
             bail!(
-                "the blocks train on {}'s residual stream entering block {}; the training data is {:?} of {}",
+                "the blocks train on {}'s {wanted:?}; the training data is {:?} {:?} of {}",
                 self.base,
-                self.first_block(),
                 data.cached,
+                data.item_shape,
                 data.encoder
             );
         }
@@ -378,36 +471,80 @@ mod tests {
         }
     }
 
+    /// Two 42x28 images: 3x2 patches, 7 tokens, so the 37x37 position grid is resized.
+    fn images() -> Tensor {
+        Tensor::from_vec(draw(&mut Rng::new(2), 2 * 3 * 42 * 28, 1.5), (2, 3, 42, 28), &Device::Cpu).unwrap()
+    }
+
+    /// Asserts that `model`'s descriptors of `input` are what the encoder's kernels give for
+    /// `images` with `model`'s checkpoint loaded over `base`.
+    fn assert_encoder_agrees(model: &LastBlocks, input: &Tensor, base: VarBuilder, config: &EncoderConfig) {
+        let Aggregator::Vlad { .. } = config.aggregator else { unreachable!("the tests aggregate with VLAD") };
+        let vocab = vocabulary(config.readout());
+        let block = config.block.unwrap();
+        let trained = model.forward(input).unwrap().to_vec2::<f32>().unwrap();
+        let tuned = TunedBlocks::from_bytes(&model.to_bytes("test".into()).unwrap()).unwrap();
+        let encoder = Dinov2::load_facet(tuned.overlay(base).unwrap(), Some(block), config.facet).unwrap();
+        let (_, patches, _) = match config.facet {
+            Facet::Value => encoder.forward_value(&images(), block).unwrap(),
+            Facet::Token => encoder.forward_tokens(&images(), Some(block)).unwrap(),
+        };
+        let applied = vlad_batch(&patches.flatten_all().unwrap().to_vec1::<f32>().unwrap(), 2, &vocab);
+        for (row, expected) in trained.iter().zip(applied.chunks_exact(4 * EMBED_DIM)) {
+            let cosine: f32 = row.iter().zip(expected).map(|(a, b)| a * b).sum();
+            let worst = row.iter().zip(expected).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(cosine > 0.99999 && worst < 1e-4, "{}: cosine {cosine}, worst {worst}", tuned.reference().suffix());
+        }
+    }
+
     #[test]
     fn the_trained_blocks_give_what_the_encoder_computes_with_them() {
         let dev = Device::Cpu;
         let weights = random_weights(1);
-        // Two 42x28 images: 3x2 patches, 7 tokens.
-        let images = Tensor::from_vec(draw(&mut Rng::new(2), 2 * 3 * 42 * 28, 1.5), (2, 3, 42, 28), &dev).unwrap();
         for (facet, k) in [(Facet::Value, 2), (Facet::Token, 1), (Facet::Token, 3)] {
             let config = config(4, facet);
-            let vocab = vocabulary(config.readout());
             let base = VarBuilder::from_tensors(weights.clone(), DType::F32, &dev);
-            let model = LastBlocks::new(base.clone(), &config, k, &Aggregation::Vlad(vocab.clone())).unwrap();
+            let model =
+                LastBlocks::new(base.clone(), &config, k, &Aggregation::Vlad(vocabulary(config.readout()))).unwrap();
+            assert_eq!(model.cached(), Cached::Hidden { block: 4 - k + 1 });
             perturb(&model, 3);
-            let hidden =
-                Dinov2::load(base.clone(), None).unwrap().hidden_entering(&images, model.first_block()).unwrap();
-            let trained = model.forward(&hidden).unwrap().to_vec2::<f32>().unwrap();
-
-            // The encoder's kernels with the checkpoint over the pinned weights.
-            let tuned = TunedBlocks::from_bytes(&model.to_bytes("test".into()).unwrap()).unwrap();
-            let encoder = Dinov2::load_facet(tuned.overlay(base).unwrap(), Some(4), facet).unwrap();
-            let (_, patches, _) = match facet {
-                Facet::Value => encoder.forward_value(&images, 4).unwrap(),
-                Facet::Token => encoder.forward_tokens(&images, Some(4)).unwrap(),
-            };
-            let applied = vlad_batch(&patches.flatten_all().unwrap().to_vec1::<f32>().unwrap(), 2, &vocab);
-            for (row, expected) in trained.iter().zip(applied.chunks_exact(4 * EMBED_DIM)) {
-                let cosine: f32 = row.iter().zip(expected).map(|(a, b)| a * b).sum();
-                let worst = row.iter().zip(expected).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-                assert!(cosine > 0.99999 && worst < 1e-4, "{facet:?} K={k}: cosine {cosine}, worst {worst}");
-            }
+            let hidden = Dinov2::load(base.clone(), None).unwrap().hidden_entering(&images(), 4 - k + 1).unwrap();
+            assert_encoder_agrees(&model, &hidden, base, &config);
         }
+    }
+
+    #[test]
+    fn the_whole_backbone_gives_what_the_encoder_computes_with_it() {
+        let dev = Device::Cpu;
+        let weights = random_weights(11);
+        for facet in [Facet::Value, Facet::Token] {
+            let config = config(3, facet);
+            let base = VarBuilder::from_tensors(weights.clone(), DType::F32, &dev);
+            let model =
+                LastBlocks::whole(base.clone(), &config, &Aggregation::Vlad(vocabulary(config.readout()))).unwrap();
+            assert_eq!(model.cached(), Cached::Pixels);
+            assert!(EMBEDDING_TENSORS.iter().all(|(name, _)| model.vars.contains_key(*name)));
+            perturb(&model, 12);
+            assert_encoder_agrees(&model, &images(), base, &config);
+        }
+    }
+
+    #[test]
+    fn gradients_reach_the_embedding_with_all() {
+        let dev = Device::Cpu;
+        let base = VarBuilder::from_tensors(random_weights(13), DType::F32, &dev);
+        let config = config(2, Facet::Value);
+        let model = LastBlocks::whole(base, &config, &Aggregation::Vlad(vocabulary(config.readout()))).unwrap();
+        // The embedding, block 1 whole, and block 2's norm1 and value projection.
+        assert_eq!(model.vars.len(), EMBEDDING_TENSORS.len() + 18 + VALUE_TENSORS.len());
+        let loss = model.forward(&images()).unwrap().sqr().unwrap().narrow(1, 0, EMBED_DIM).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in &model.vars {
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name} gets no gradient"));
+            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(norm > 0.0, "{name}: gradient norm {norm}");
+        }
+        assert!(grads.get(&model.centres).is_none(), "the vocabulary is frozen");
     }
 
     #[test]
@@ -452,6 +589,10 @@ mod tests {
         }
         let one = LastBlocks::new(base.clone(), &config, 1, &aggregation).unwrap();
         assert!(one.load(&bytes).is_err(), "two blocks do not load into one");
+        let whole = LastBlocks::whole(base.clone(), &config, &aggregation).unwrap();
+        let three = LastBlocks::new(base.clone(), &config, 3, &aggregation).unwrap();
+        assert!(whole.load(&three.to_bytes("test".into()).unwrap()).is_err(), "the blocks alone are not `all`");
+        assert!(three.load(&whole.to_bytes("test".into()).unwrap()).is_err(), "`all` is not the blocks alone");
         assert!(LastBlocks::new(base.clone(), &config, 4, &aggregation).is_err(), "block 3 has no last 4");
         let mut gem = config;
         gem.aggregator = Aggregator::Gem { p: 3.0 };

@@ -18,7 +18,9 @@ use crate::encoder::{Encoder, EncoderId, preprocess};
 use crate::eval::query_set::{QuerySetOptions, write_query_set};
 use crate::eval::{self, QueryTruth};
 use crate::indexer::SourcePanorama;
-use crate::indexer::fit::{panorama_window_descriptors, panorama_window_features, panorama_window_hidden};
+use crate::indexer::fit::{
+    panorama_window_descriptors, panorama_window_features, panorama_window_hidden, panorama_window_pixels,
+};
 use crate::progress::{Progress, Unit};
 use crate::windows::WindowConfig;
 
@@ -42,6 +44,9 @@ pub enum Cached {
     /// A transformer's residual stream entering `block` (1-based), [tokens, channels] with the
     /// class token first: fine-tuning the blocks from there on runs them alone.
     Hidden { block: usize },
+    /// The image as the backbone takes it, [3, H, W] ImageNet-normalised: training the whole
+    /// backbone, its embedding included, runs it all from there.
+    Pixels,
 }
 
 /// Everything an epoch reads: the panoramas' places and windows' cached items, and the queries'
@@ -116,6 +121,10 @@ pub fn prepare(
             let (positions, channels) = encoder.config().position_shape();
             vec![1 + positions, channels]
         }
+        Cached::Pixels => {
+            let p = encoder.config().preprocess;
+            vec![3, p.height as usize, p.width as usize]
+        }
     };
     let dim: usize = item_shape.iter().product();
     // Patch features do not depend on the aggregator, but the cache is one encoder's all the same.
@@ -123,6 +132,7 @@ pub fn prepare(
         Cached::Descriptors => (String::new(), String::new()),
         Cached::Patches => ("patches-".to_string(), "\npatches".to_string()),
         Cached::Hidden { block } => (format!("hidden{block}-"), format!("\nhidden entering block {block}")),
+        Cached::Pixels => ("pixels-".to_string(), "\npixels".to_string()),
     };
     let inputs_key = files_key(sources.iter().map(|s| s.path.as_path()))?;
     let window_key = format!("{}{kind}\n{windows:?}\n{inputs_key}", encoder.id());
@@ -135,6 +145,7 @@ pub fn prepare(
                 Cached::Descriptors => panorama_window_descriptors(encoder, windows, source),
                 Cached::Patches => panorama_window_features(encoder, windows, source),
                 Cached::Hidden { block } => panorama_window_hidden(encoder, windows, source, block),
+                Cached::Pixels => panorama_window_pixels(encoder, windows, source),
             }
             .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
             check_window_count(&mut per_panorama, rows.len(), source)?;
@@ -186,6 +197,7 @@ pub fn prepare(
                 Cached::Hidden { block } => {
                     encoder.hidden_entering(&images, block)?.iter().for_each(|h| out.extend_from_slice(h))
                 }
+                Cached::Pixels => encoder.pixels(&images)?.iter().for_each(|p| out.extend_from_slice(p)),
             }
             bar.inc(chunk.len() as u64);
         }

@@ -52,17 +52,20 @@ pub(crate) fn residual_vlad(x: &Tensor, assignment: &Tensor, centres: &Tensor) -
     unit_rows(&unit_rows(&residuals)?.reshape((n, k * channels))?)
 }
 
+/// NetVLAD's soft assignment of unit features `x` [n, tokens, C] to K clusters, softmax(w·x + b)
+/// with `weight` [K, C] and `bias` [K]: [n, tokens, K].
+pub(crate) fn soft_assignment(x: &Tensor, weight: &Tensor, bias: &Tensor) -> candle_core::Result<Tensor> {
+    let (n, tokens, channels) = x.dims3()?;
+    let k = bias.dim(0)?;
+    let logits = x.reshape((n * tokens, channels))?.matmul(&weight.t()?)?.broadcast_add(&bias.unsqueeze(0)?)?;
+    candle_nn::ops::softmax(&logits, D::Minus1)?.reshape((n, tokens, k))
+}
+
 impl Model for NetVladLayer {
     /// Patch features [n, tokens, C] to descriptors [n, K * C].
     fn forward(&self, patches: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, tokens, channels) = patches.dims3()?;
-        let k = self.bias.as_tensor().dim(0)?;
         let x = unit_rows(patches)?;
-        let logits = x
-            .reshape((n * tokens, channels))?
-            .matmul(&self.weight.as_tensor().t()?)?
-            .broadcast_add(&self.bias.as_tensor().unsqueeze(0)?)?;
-        let assignment = candle_nn::ops::softmax(&logits, D::Minus1)?.reshape((n, tokens, k))?;
+        let assignment = soft_assignment(&x, self.weight.as_tensor(), self.bias.as_tensor())?;
         residual_vlad(&x, &assignment, self.centres.as_tensor())
     }
 
