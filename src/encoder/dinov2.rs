@@ -372,20 +372,7 @@ impl Dinov2 {
             return Ok(positions.clone());
         }
         // Computed outside the lock: the matmuls below may run on the same thread pool as callers.
-        let positions = if grid == (POS_GRID, POS_GRID) {
-            self.patch_positions.clone()
-        } else {
-            let (rows, cols) = grid;
-            let device = self.patch_positions.device();
-            let row_weights = Tensor::from_vec(bicubic_weights(POS_GRID, rows), (rows, POS_GRID), device)?;
-            let col_weights = Tensor::from_vec(bicubic_weights(POS_GRID, cols), (cols, POS_GRID), device)?;
-            // Separable: first along rows, [rows, 37] x [37, 37*384], then along columns per row.
-            let by_rows = row_weights
-                .matmul(&self.patch_positions.reshape((POS_GRID, POS_GRID * EMBED_DIM))?)?
-                .reshape((rows, POS_GRID, EMBED_DIM))?;
-            col_weights.broadcast_left(rows)?.contiguous()?.matmul(&by_rows)?
-        };
-        let positions = Arc::new(flat(&positions)?);
+        let positions = Arc::new(flat(&resize_positions(&self.patch_positions, grid)?)?);
         cache().insert(grid, positions.clone());
         Ok(positions)
     }
@@ -405,6 +392,22 @@ impl Backbone for Dinov2 {
     }
 }
 
+/// The checkpoint's patch position embeddings `grid` ([1, 37*37, 384]) resized to a patch grid
+/// (rows, cols) as Hugging Face's `interpolate_pos_encoding` does (bicubic, `size=`, align_corners
+/// false): [rows*cols, 384]. In candle ops, so that fine-tuning the embedding has its gradient.
+pub(crate) fn resize_positions(grid: &Tensor, (rows, cols): (usize, usize)) -> Result<Tensor> {
+    let grid = grid.reshape((POS_GRID, POS_GRID * EMBED_DIM))?;
+    if (rows, cols) == (POS_GRID, POS_GRID) {
+        return grid.reshape((rows * cols, EMBED_DIM));
+    }
+    let device = grid.device();
+    let row_weights = Tensor::from_vec(bicubic_weights(POS_GRID, rows), (rows, POS_GRID), device)?;
+    let col_weights = Tensor::from_vec(bicubic_weights(POS_GRID, cols), (cols, POS_GRID), device)?;
+    // Separable: first along rows, [rows, 37] x [37, 37*384], then along columns per row.
+    let by_rows = row_weights.matmul(&grid)?.reshape((rows, POS_GRID, EMBED_DIM))?;
+    col_weights.broadcast_left(rows)?.contiguous()?.matmul(&by_rows)?.reshape((rows * cols, EMBED_DIM))
+}
+
 /// How many blocks a readout needs, rejecting blocks the model does not have.
 fn blocks_to_run(readout_block: Option<usize>) -> Result<usize> {
     match readout_block {
@@ -417,7 +420,7 @@ fn blocks_to_run(readout_block: Option<usize>) -> Result<usize> {
 /// The [dst, src] matrix of 1-D bicubic resampling from `src` to `dst` samples, as PyTorch's
 /// `interpolate(mode="bicubic", align_corners=False)` with `size=`: half-pixel centres, a = -0.75,
 /// taps beyond the border clamped to the edge sample.
-pub(crate) fn bicubic_weights(src: usize, dst: usize) -> Vec<f32> {
+fn bicubic_weights(src: usize, dst: usize) -> Vec<f32> {
     let scale = src as f64 / dst as f64;
     let mut weights = vec![0f64; dst * src];
     for (out, row) in weights.chunks_exact_mut(src).enumerate() {

@@ -247,7 +247,7 @@ impl EncoderConfig {
         let text = id.0.as_str();
         let parts: Vec<&str> = text.split('/').collect();
         let [model_block, aggregator, size, filter] = parts[..] else {
-            bail!("encoder id {text:?} is not model[.bK[v]][+lastK-hash]/aggregator/WxH[+crop]/filter");
+            bail!("encoder id {text:?} is not model[.bK[v]][+lastK-hash|+allK-hash]/aggregator/WxH[+crop]/filter");
         };
         let (model_block, tuned) = match model_block.split_once('+') {
             Some((model_block, tuned)) => (model_block, Some(tuned::TunedRef::parse(tuned)?)),
@@ -700,7 +700,7 @@ mod tests {
         assert_eq!(whole.id().0, "dinov2-s14.b7v+all7-00000002/vlad32-1a2b3c4d/224x224/bilinear");
         let mut partial = whole;
         partial.tuned = Some(tuned::TunedRef { blocks: 6, embedding: true, hash: vlad::TableHash(2) });
-        assert!(partial.validate().is_err(), "the embedding trains with every block before the readout");
+        assert!(partial.validate().is_err(), "the embedding trains with every block the readout runs");
         configs.push(t);
         configs.push(whole);
         let mut g = EncoderConfig::default_for(ModelKind::Dinov2S14);

@@ -23,7 +23,7 @@ use super::Model;
 use super::data::{Cached, TrainingData};
 use super::netvlad::{residual_vlad, soft_assignment, unit_rows};
 use crate::encoder::dinov2::{
-    DEPTH, EMBED_DIM, HEAD_DIM, HEADS, LAYER_NORM_EPS, MLP_DIM, PATCH_SIZE, POS_GRID, bicubic_weights,
+    DEPTH, EMBED_DIM, HEAD_DIM, HEADS, LAYER_NORM_EPS, MLP_DIM, PATCH_SIZE, POS_GRID, resize_positions,
 };
 use crate::encoder::netvlad::NetVlad;
 use crate::encoder::tuned::{LAYER_PREFIX, TunedBlocks};
@@ -215,77 +215,13 @@ impl LastBlocks {
         }
     }
 
-    fn var(&self, layer: usize, name: &str) -> &Tensor {
-        self.named(&format!("{LAYER_PREFIX}{layer}.{name}"))
-    }
-
-    fn named(&self, name: &str) -> &Tensor {
-        self.vars[name].as_tensor()
-    }
-
-    /// Pixels [n, 3, H, W] to the residual stream entering block 1 [n, 1 + patches, 384], as
-    /// `encoder::dinov2` embeds them: the patch projection as a product over unrolled patches,
-    /// then the class token and the position grid resized bicubically to the patch grid.
-    fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, channels, height, width) = pixels.dims4()?;
-        let (rows, cols) = (height / PATCH_SIZE, width / PATCH_SIZE);
-        let patches = rows * cols;
-        let inputs = channels * PATCH_SIZE * PATCH_SIZE;
-        // Each patch's pixels in the convolution weight's (channel, y, x) order.
-        let unrolled = pixels
-            .reshape((n, channels, rows, PATCH_SIZE, cols, PATCH_SIZE))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((n * patches, inputs))?;
-        let weight = self.named(PATCH_WEIGHT).reshape((EMBED_DIM, inputs))?;
-        let embedded = unrolled.matmul(&weight.t()?)?.broadcast_add(self.named(PATCH_BIAS))?;
-        let positions = self.named(POSITIONS);
-        let grid = positions.narrow(1, 1, POS_GRID * POS_GRID)?;
-        let resized = if (rows, cols) == (POS_GRID, POS_GRID) {
-            grid.reshape((patches, EMBED_DIM))?
-        } else {
-            let device = pixels.device();
-            let row_weights = Tensor::from_vec(bicubic_weights(POS_GRID, rows), (rows, POS_GRID), device)?;
-            let col_weights = Tensor::from_vec(bicubic_weights(POS_GRID, cols), (cols, POS_GRID), device)?;
-            let by_rows = row_weights
-                .matmul(&grid.reshape((POS_GRID, POS_GRID * EMBED_DIM))?)?
-                .reshape((rows, POS_GRID, EMBED_DIM))?;
-            col_weights.broadcast_left(rows)?.contiguous()?.matmul(&by_rows)?.reshape((patches, EMBED_DIM))?
-        };
-        let embedded = embedded.reshape((n, patches, EMBED_DIM))?.broadcast_add(&resized.unsqueeze(0)?)?;
-        let cls = (self.named(CLS_TOKEN) + positions.narrow(1, 0, 1)?)?.broadcast_as((n, 1, EMBED_DIM))?;
-        Tensor::cat(&[&cls.contiguous()?, &embedded], 1)
-    }
-
-    fn norm(&self, layer: usize, which: &str, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (weight, bias) = (self.var(layer, &format!("{which}.weight")), self.var(layer, &format!("{which}.bias")));
-        candle_nn::ops::layer_norm_slow(x, weight, bias, LAYER_NORM_EPS)
-    }
-
-    fn linear(&self, layer: usize, name: &str, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (weight, bias) = (self.var(layer, &format!("{name}.weight")), self.var(layer, &format!("{name}.bias")));
-        let (n, tokens, inputs) = x.dims3()?;
-        let out = weight.dim(0)?;
-        x.reshape((n * tokens, inputs))?.matmul(&weight.t()?)?.broadcast_add(bias)?.reshape((n, tokens, out))
-    }
-
-    /// One pre-norm block with layer scale on the residual stream [n, tokens, 384], as
-    /// `encoder::dinov2` runs it.
-    fn block(&self, layer: usize, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, tokens, _) = x.dims3()?;
-        let h = self.norm(layer, "norm1", x)?;
-        let heads = |name: &str| -> candle_core::Result<Tensor> {
-            let projected = self.linear(layer, &format!("attention.attention.{name}"), &h)?;
-            projected.reshape((n, tokens, HEADS, HEAD_DIM))?.transpose(1, 2)?.contiguous()
-        };
-        let (q, k, v) = ((heads("query")? * (HEAD_DIM as f64).powf(-0.5))?, heads("key")?, heads("value")?);
-        let weights = candle_nn::ops::softmax(&q.matmul(&k.t()?)?, D::Minus1)?;
-        let attended = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, tokens, EMBED_DIM))?;
-        let attended = self.linear(layer, "attention.output.dense", &attended)?;
-        let x = (x + attended.broadcast_mul(self.var(layer, "layer_scale1.lambda1"))?)?;
-        let h = self.linear(layer, "mlp.fc1", &self.norm(layer, "norm2", &x)?)?.gelu_erf()?;
-        let h = self.linear(layer, "mlp.fc2", &h)?;
-        x + h.broadcast_mul(self.var(layer, "layer_scale2.lambda1"))?
+    fn pass(&self, graph: bool) -> Pass<'_> {
+        let tensors = self
+            .vars
+            .iter()
+            .map(|(name, var)| (name.as_str(), if graph { var.as_tensor().clone() } else { var.as_tensor().detach() }))
+            .collect();
+        Pass { model: self, tensors }
     }
 
     /// The frozen aggregator over patch features [n, positions, 384]: [n, K * 384].
@@ -315,20 +251,13 @@ impl Model for LastBlocks {
     /// The residual stream entering the first trained block [n, tokens, 384] (or with the
     /// embedding, pixels [n, 3, H, W]) to descriptors.
     fn forward(&self, input: &Tensor) -> candle_core::Result<Tensor> {
-        let (last, before) = self.layers.split_last().expect("at least one block");
-        let mut x = if self.embedding { self.embed(input)? } else { input.clone() };
-        for &layer in before {
-            x = self.block(layer, &x)?;
-        }
-        let tokens = x.dim(1)?;
-        let readout = match (&self.facet, &self.final_norm) {
-            (Facet::Value, _) => self.linear(*last, "attention.attention.value", &self.norm(*last, "norm1", &x)?)?,
-            (Facet::Token, Some((weight, bias))) => {
-                candle_nn::ops::layer_norm_slow(&self.block(*last, &x)?, weight, bias, LAYER_NORM_EPS)?
-            }
-            (Facet::Token, None) => unreachable!("loaded with the token facet"),
-        };
-        self.aggregate(&readout.narrow(1, 1, tokens - 1)?)
+        self.pass(true).forward(input)
+    }
+
+    /// Without a graph, so that each block's activations are freed once the next has them: with
+    /// one, a refresh over hundreds of windows through seven blocks kept them all (24 GiB ran out).
+    fn infer(&self, input: &Tensor) -> candle_core::Result<Tensor> {
+        self.pass(false).forward(input)
     }
 
     fn trainable(&self) -> Vec<Var> {
@@ -400,6 +329,95 @@ impl Model for LastBlocks {
     /// A block over every window of a batch's panoramas costs minutes a step on 2 cores.
     fn reselects_windows(&self) -> bool {
         false
+    }
+}
+
+/// One forward pass over the trained tensors: the variables themselves, so that the loss has a
+/// graph to them, or detached copies, so that it has none.
+struct Pass<'a> {
+    model: &'a LastBlocks,
+    tensors: BTreeMap<&'a str, Tensor>,
+}
+
+impl Pass<'_> {
+    fn forward(&self, input: &Tensor) -> candle_core::Result<Tensor> {
+        let model = self.model;
+        let (last, before) = model.layers.split_last().expect("at least one block");
+        let mut x = if model.embedding { self.embed(input)? } else { input.clone() };
+        for &layer in before {
+            x = self.block(layer, &x)?;
+        }
+        let tokens = x.dim(1)?;
+        let readout = match (&model.facet, &model.final_norm) {
+            (Facet::Value, _) => self.linear(*last, "attention.attention.value", &self.norm(*last, "norm1", &x)?)?,
+            (Facet::Token, Some((weight, bias))) => {
+                candle_nn::ops::layer_norm_slow(&self.block(*last, &x)?, weight, bias, LAYER_NORM_EPS)?
+            }
+            (Facet::Token, None) => unreachable!("loaded with the token facet"),
+        };
+        model.aggregate(&readout.narrow(1, 1, tokens - 1)?)
+    }
+
+    fn var(&self, layer: usize, name: &str) -> &Tensor {
+        self.named(&format!("{LAYER_PREFIX}{layer}.{name}"))
+    }
+
+    fn named(&self, name: &str) -> &Tensor {
+        &self.tensors[name]
+    }
+
+    /// Pixels [n, 3, H, W] to the residual stream entering block 1 [n, 1 + patches, 384], as
+    /// `encoder::dinov2` embeds them: the patch projection as a product over unrolled patches,
+    /// then the class token and the position grid resized bicubically to the patch grid.
+    fn embed(&self, pixels: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, channels, height, width) = pixels.dims4()?;
+        let (rows, cols) = (height / PATCH_SIZE, width / PATCH_SIZE);
+        let patches = rows * cols;
+        let inputs = channels * PATCH_SIZE * PATCH_SIZE;
+        // Each patch's pixels in the convolution weight's (channel, y, x) order.
+        let unrolled = pixels
+            .reshape((n, channels, rows, PATCH_SIZE, cols, PATCH_SIZE))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((n * patches, inputs))?;
+        let weight = self.named(PATCH_WEIGHT).reshape((EMBED_DIM, inputs))?;
+        let embedded = unrolled.matmul(&weight.t()?)?.broadcast_add(self.named(PATCH_BIAS))?;
+        let positions = self.named(POSITIONS);
+        let resized = resize_positions(&positions.narrow(1, 1, POS_GRID * POS_GRID)?, (rows, cols))?;
+        let embedded = embedded.reshape((n, patches, EMBED_DIM))?.broadcast_add(&resized.unsqueeze(0)?)?;
+        let cls = (self.named(CLS_TOKEN) + positions.narrow(1, 0, 1)?)?.broadcast_as((n, 1, EMBED_DIM))?;
+        Tensor::cat(&[&cls.contiguous()?, &embedded], 1)
+    }
+
+    fn norm(&self, layer: usize, which: &str, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (weight, bias) = (self.var(layer, &format!("{which}.weight")), self.var(layer, &format!("{which}.bias")));
+        candle_nn::ops::layer_norm_slow(x, weight, bias, LAYER_NORM_EPS)
+    }
+
+    fn linear(&self, layer: usize, name: &str, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (weight, bias) = (self.var(layer, &format!("{name}.weight")), self.var(layer, &format!("{name}.bias")));
+        let (n, tokens, inputs) = x.dims3()?;
+        let out = weight.dim(0)?;
+        x.reshape((n * tokens, inputs))?.matmul(&weight.t()?)?.broadcast_add(bias)?.reshape((n, tokens, out))
+    }
+
+    /// One pre-norm block with layer scale on the residual stream [n, tokens, 384], as
+    /// `encoder::dinov2` runs it.
+    fn block(&self, layer: usize, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, tokens, _) = x.dims3()?;
+        let h = self.norm(layer, "norm1", x)?;
+        let heads = |name: &str| -> candle_core::Result<Tensor> {
+            let projected = self.linear(layer, &format!("attention.attention.{name}"), &h)?;
+            projected.reshape((n, tokens, HEADS, HEAD_DIM))?.transpose(1, 2)?.contiguous()
+        };
+        let (q, k, v) = ((heads("query")? * (HEAD_DIM as f64).powf(-0.5))?, heads("key")?, heads("value")?);
+        let weights = candle_nn::ops::softmax(&q.matmul(&k.t()?)?, D::Minus1)?;
+        let attended = weights.matmul(&v)?.transpose(1, 2)?.reshape((n, tokens, EMBED_DIM))?;
+        let attended = self.linear(layer, "attention.output.dense", &attended)?;
+        let x = (x + attended.broadcast_mul(self.var(layer, "layer_scale1.lambda1"))?)?;
+        let h = self.linear(layer, "mlp.fc1", &self.norm(layer, "norm2", &x)?)?.gelu_erf()?;
+        let h = self.linear(layer, "mlp.fc2", &h)?;
+        x + h.broadcast_mul(self.var(layer, "layer_scale2.lambda1"))?
     }
 }
 
@@ -483,6 +501,7 @@ mod tests {
         let vocab = vocabulary(config.readout());
         let block = config.block.unwrap();
         let trained = model.forward(input).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(model.infer(input).unwrap().to_vec2::<f32>().unwrap(), trained, "mining's pass is training's");
         let tuned = TunedBlocks::from_bytes(&model.to_bytes("test".into()).unwrap()).unwrap();
         let encoder = Dinov2::load_facet(tuned.overlay(base).unwrap(), Some(block), config.facet).unwrap();
         let (_, patches, _) = match config.facet {
@@ -538,6 +557,13 @@ mod tests {
         // The embedding, block 1 whole, and block 2's norm1 and value projection.
         assert_eq!(model.vars.len(), EMBEDDING_TENSORS.len() + 18 + VALUE_TENSORS.len());
         let loss = model.forward(&images()).unwrap().sqr().unwrap().narrow(1, 0, EMBED_DIM).unwrap().sum_all().unwrap();
+        assert_only_the_trained_tensors_learn(&model, &loss);
+    }
+
+    /// Every trained tensor gets a nonzero gradient of `loss`, and the vocabulary none. (An input
+    /// that is not a `Var`, such as a cached stream, is still handed one by candle, which nothing
+    /// applies.)
+    fn assert_only_the_trained_tensors_learn(model: &LastBlocks, loss: &Tensor) {
         let grads = loss.backward().unwrap();
         for (name, var) in &model.vars {
             let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name} gets no gradient"));
@@ -561,15 +587,7 @@ mod tests {
         let target =
             Tensor::from_vec(draw(&mut Rng::new(6), 3 * 4 * EMBED_DIM, 1.0), (3, 4 * EMBED_DIM), &dev).unwrap();
         let loss = (descriptors - target).unwrap().sqr().unwrap().sum_all().unwrap();
-        let grads = loss.backward().unwrap();
-        for (name, var) in &model.vars {
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name} gets no gradient"));
-            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(norm > 0.0, "{name}: gradient norm {norm}");
-        }
-        // The cached stream is an input, not a `Var` (candle still hands an input of a tracked op a
-        // gradient, which nothing applies); the vocabulary gets none at all.
-        assert!(grads.get(&model.centres).is_none(), "the vocabulary is frozen");
+        assert_only_the_trained_tensors_learn(&model, &loss);
     }
 
     #[test]

@@ -39,6 +39,11 @@ use crate::rng::Rng;
 /// features) to L2-normalised descriptors [n, d], and is saved as the table the encoder applies.
 pub trait Model {
     fn forward(&self, inputs: &Tensor) -> candle_core::Result<Tensor>;
+    /// [`Model::forward`] without a graph, for mining and validation. A deep model overrides it
+    /// so that its activations are freed as it goes rather than kept for a backward pass.
+    fn infer(&self, inputs: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.forward(inputs)?.detach())
+    }
     /// The variables the optimiser updates; everything else is frozen.
     fn trainable(&self) -> Vec<Var>;
     /// The checkpoint file of the current values, `fitted_with` saying how they were trained.
@@ -458,9 +463,9 @@ impl Run<'_> {
                 rows.extend_from_slice(&values[window * self.data.dim..(window + 1) * self.data.dim]);
             }
         }
-        let chosen = self.forward_rows(rows, batch.len() * (1 + self.options.negatives))?;
+        let chosen = self.forward_rows(rows, batch.len() * (1 + self.options.negatives), true)?;
         let chosen = chosen.reshape((batch.len(), 1 + self.options.negatives, ()))?;
-        let queries = self.forward_queries(&queries)?;
+        let queries = self.forward_queries(&queries, true)?;
         let distances = loss::pair_distances(&queries, &chosen)?;
         // Column 0 is each query's positive, columns 1..=K its negatives.
         let positive = Tensor::zeros(batch.len(), DType::U32, self.device)?;
@@ -471,24 +476,26 @@ impl Run<'_> {
         Ok(loss::triplet_loss(&distances, &positive, &negatives, self.options.margin)?)
     }
 
-    /// Runs `n` cached items (`values`, [n * item length]) through the model: [n, d].
-    fn forward_rows(&self, values: Vec<f32>, n: usize) -> anyhow::Result<Tensor> {
+    /// Runs `n` cached items (`values`, [n * item length]) through the model, with a graph to
+    /// its variables or without one: [n, d].
+    fn forward_rows(&self, values: Vec<f32>, n: usize, graph: bool) -> anyhow::Result<Tensor> {
         let mut shape = vec![n];
         shape.extend_from_slice(&self.data.item_shape);
-        Ok(self.model.forward(&Tensor::from_vec(values, shape, self.device)?)?)
+        let inputs = Tensor::from_vec(values, shape, self.device)?;
+        Ok(if graph { self.model.forward(&inputs)? } else { self.model.infer(&inputs)? })
     }
 
     /// The queries' descriptors: [n, d].
-    fn forward_queries(&self, queries: &[usize]) -> anyhow::Result<Tensor> {
+    fn forward_queries(&self, queries: &[usize], graph: bool) -> anyhow::Result<Tensor> {
         let rows: Vec<f32> = queries.iter().flat_map(|&q| self.data.query(q).iter().copied()).collect();
-        self.forward_rows(rows, queries.len())
+        self.forward_rows(rows, queries.len(), graph)
     }
 
-    /// The panoramas' windows: [n, W, d].
-    fn forward_panoramas(&self, panoramas: &[usize]) -> anyhow::Result<Tensor> {
+    /// The panoramas' windows, without a graph: [n, W, d].
+    fn infer_panoramas(&self, panoramas: &[usize]) -> anyhow::Result<Tensor> {
         let per = self.data.windows_per_panorama;
         let rows: Vec<f32> = panoramas.iter().flat_map(|&p| self.data.windows_of(p).iter().copied()).collect();
-        let descriptors = self.forward_rows(rows, panoramas.len() * per)?;
+        let descriptors = self.forward_rows(rows, panoramas.len() * per, false)?;
         let out = descriptors.dim(1)?;
         Ok(descriptors.reshape((panoramas.len(), per, out))?)
     }
@@ -496,20 +503,14 @@ impl Run<'_> {
     /// The descriptors of `panoramas`' windows without a graph, in chunks: [n, W, d].
     fn panorama_descriptors(&self, panoramas: &[usize]) -> anyhow::Result<Tensor> {
         let chunk = (CHUNK_VALUES / (self.data.windows_per_panorama * self.data.dim).max(1)).max(1);
-        let windows = panoramas
-            .chunks(chunk)
-            .map(|c| self.forward_panoramas(c).map(|t| t.detach()))
-            .collect::<anyhow::Result<Vec<_>>>()?;
+        let windows = panoramas.chunks(chunk).map(|c| self.infer_panoramas(c)).collect::<anyhow::Result<Vec<_>>>()?;
         Ok(Tensor::cat(&windows, 0)?)
     }
 
     /// The queries' descriptors without a graph, in chunks: [n, d].
     fn query_descriptors(&self, queries: &[usize]) -> anyhow::Result<Tensor> {
         let chunk = (CHUNK_VALUES / self.data.dim.max(1)).max(1);
-        let rows = queries
-            .chunks(chunk)
-            .map(|c| self.forward_queries(c).map(|t| t.detach()))
-            .collect::<anyhow::Result<Vec<_>>>()?;
+        let rows = queries.chunks(chunk).map(|c| self.forward_queries(c, false)).collect::<anyhow::Result<Vec<_>>>()?;
         Ok(Tensor::cat(&rows, 0)?)
     }
 
