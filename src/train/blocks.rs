@@ -215,6 +215,7 @@ impl LastBlocks {
         }
     }
 
+    /// A pass over the variables (`graph`, for the loss) or over detached copies of them.
     fn pass(&self, graph: bool) -> Pass<'_> {
         let tensors = self
             .vars
