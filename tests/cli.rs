@@ -270,7 +270,7 @@ fn fine_tuned_blocks_are_used_by_embed_index_and_localize() {
             .output()
             .unwrap()
     };
-    // The id the checkpoint a run prints is named by, checked for its form.
+    // Trains, and returns the id the run prints for its checkpoint, checked for its form.
     let trained = |trainable: &[&str], run: &std::path::Path, prefix: &str| {
         let out = train(trainable, run);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
