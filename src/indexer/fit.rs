@@ -11,7 +11,7 @@ use crate::rng::Rng;
 use crate::windows::WindowConfig;
 
 /// Decodes a panorama and renders its windows as the indexer does.
-fn windows_of(source: &SourcePanorama, windows: &WindowConfig) -> anyhow::Result<Vec<image::RgbImage>> {
+pub fn windows_of(source: &SourcePanorama, windows: &WindowConfig) -> anyhow::Result<Vec<image::RgbImage>> {
     let panorama = preprocess::open_image(&source.path, preprocess::DEFAULT_MAX_PIXELS)
         .with_context(|| format!("decoding {}", source.path.display()))?;
     Ok(windows.render_covering(&panorama, source.meta.coverage)?.1)
@@ -74,37 +74,6 @@ pub fn panorama_window_descriptors(
 ) -> anyhow::Result<Vec<Vec<f32>>> {
     let crops = windows_of(source, windows)?;
     Ok(encoder.encode_images(&crops)?.into_par_iter().map(|d| d.values).collect())
-}
-
-/// The backbone's features per position [positions * channels] of each window of one panorama,
-/// in window order: what the aggregator pools (training caches them for NetVLAD or GeM).
-pub fn panorama_window_features(
-    encoder: &Encoder,
-    windows: &WindowConfig,
-    source: &SourcePanorama,
-) -> anyhow::Result<Vec<Vec<f32>>> {
-    encoder.position_features(&windows_of(source, windows)?)
-}
-
-/// Each window's residual stream entering transformer block `block`, [tokens * channels], in
-/// window order (training caches it to fine-tune the blocks from there on).
-pub fn panorama_window_hidden(
-    encoder: &Encoder,
-    windows: &WindowConfig,
-    source: &SourcePanorama,
-    block: usize,
-) -> anyhow::Result<Vec<Vec<f32>>> {
-    encoder.hidden_entering(&windows_of(source, windows)?, block)
-}
-
-/// Each window as the backbone takes it, ImageNet-normalised [3 * H * W], in window order
-/// (training caches it to fine-tune the whole backbone).
-pub fn panorama_window_pixels(
-    encoder: &Encoder,
-    windows: &WindowConfig,
-    source: &SourcePanorama,
-) -> anyhow::Result<Vec<Vec<f32>>> {
-    encoder.pixels(&windows_of(source, windows)?)
 }
 
 /// A PCA(-whitening) to `dims` dimensions fitted on the descriptors of every window of `sources`,

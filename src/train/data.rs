@@ -18,9 +18,7 @@ use crate::encoder::{Encoder, EncoderId, preprocess};
 use crate::eval::query_set::{QuerySetOptions, write_query_set};
 use crate::eval::{self, QueryTruth};
 use crate::indexer::SourcePanorama;
-use crate::indexer::fit::{
-    panorama_window_descriptors, panorama_window_features, panorama_window_hidden, panorama_window_pixels,
-};
+use crate::indexer::fit::windows_of;
 use crate::progress::{Progress, Unit};
 use crate::windows::WindowConfig;
 
@@ -47,6 +45,18 @@ pub enum Cached {
     /// The image as the backbone takes it, [3, H, W] ImageNet-normalised: training the whole
     /// backbone, its embedding included, runs it all from there.
     Pixels,
+}
+
+impl Cached {
+    /// What is cached of each of `images` (windows or queries alike), one row each.
+    fn encode(self, encoder: &Encoder, images: &[image::RgbImage]) -> anyhow::Result<Vec<Vec<f32>>> {
+        match self {
+            Self::Descriptors => Ok(encoder.encode_images(images)?.into_iter().map(|d| d.values).collect()),
+            Self::Patches => encoder.position_features(images),
+            Self::Hidden { block } => encoder.hidden_entering(images, block),
+            Self::Pixels => encoder.pixels(images),
+        }
+    }
 }
 
 /// Everything an epoch reads: the panoramas' places and windows' cached items, and the queries'
@@ -141,13 +151,9 @@ pub fn prepare(
     let windows_flat = cached(&dir.join(format!("{stem}windows")), &window_key, dim, || {
         let mut out = Vec::new();
         for source in sources {
-            let rows = match what {
-                Cached::Descriptors => panorama_window_descriptors(encoder, windows, source),
-                Cached::Patches => panorama_window_features(encoder, windows, source),
-                Cached::Hidden { block } => panorama_window_hidden(encoder, windows, source, block),
-                Cached::Pixels => panorama_window_pixels(encoder, windows, source),
-            }
-            .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
+            let rows = windows_of(source, windows)
+                .and_then(|crops| what.encode(encoder, &crops))
+                .with_context(|| format!("encoding the windows of {}", source.path.display()))?;
             check_window_count(&mut per_panorama, rows.len(), source)?;
             if let Some(row) = rows.iter().find(|r| r.len() != dim) {
                 bail!("{} gives {} values a window, not {item_shape:?}", encoder.id(), row.len());
@@ -189,16 +195,7 @@ pub fn prepare(
                 .iter()
                 .map(|q| preprocess::open_image(&q.file, preprocess::DEFAULT_MAX_PIXELS))
                 .collect::<anyhow::Result<Vec<_>>>()?;
-            match what {
-                Cached::Descriptors => {
-                    encoder.encode_images(&images)?.iter().for_each(|d| out.extend_from_slice(&d.values))
-                }
-                Cached::Patches => encoder.position_features(&images)?.iter().for_each(|p| out.extend_from_slice(p)),
-                Cached::Hidden { block } => {
-                    encoder.hidden_entering(&images, block)?.iter().for_each(|h| out.extend_from_slice(h))
-                }
-                Cached::Pixels => encoder.pixels(&images)?.iter().for_each(|p| out.extend_from_slice(p)),
-            }
+            what.encode(encoder, &images)?.iter().for_each(|row| out.extend_from_slice(row));
             bar.inc(chunk.len() as u64);
         }
         Ok(out)
