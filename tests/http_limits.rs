@@ -163,11 +163,12 @@ fn the_connection_limit_refuses_the_excess_at_once_and_idle_ones_make_room() {
     let (_dir, gallery) = base_gallery_copy();
     let flags = ["--max-connections", "200", "--idle-timeout-s", "2", "--header-read-timeout-s", "30"];
     let server = Server::start(&gallery, &flags, None);
-    // 200 idle connections fill the server; 200 more are each refused with a JSON 503.
+    // 200 idle connections fill the server. While they are young (under 1 s, the age before a
+    // connection may be cut to make room), more are each refused with a JSON 503.
+    let opened = Instant::now();
     let idle: Vec<TcpStream> = (0..200).map(|_| connect(&server)).collect();
-    std::thread::sleep(Duration::from_millis(300));
     let mut refused = 0;
-    for _ in 0..200 {
+    while refused < 20 && opened.elapsed() < Duration::from_millis(700) {
         let mut extra = connect(&server);
         let _ = extra.write_all(b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n");
         let answer = read_answer(&mut extra);
@@ -175,14 +176,19 @@ fn the_connection_limit_refuses_the_excess_at_once_and_idle_ones_make_room() {
         assert_eq!(answer.header("retry-after").as_deref(), Some("1"));
         refused += 1;
     }
-    assert_eq!(refused, 200);
-    // The idle ones are closed by the idle timeout, and the server serves again.
-    let start = Instant::now();
-    while !healthz_ok(&server) {
-        assert!(start.elapsed() < Duration::from_secs(8), "still refusing after the idle timeout");
-        std::thread::sleep(Duration::from_millis(200));
+    assert!(refused > 0, "opening 200 connections took {:?}", opened.elapsed());
+    // Once they are older, each new connection takes the place of one of them.
+    std::thread::sleep(Duration::from_millis(1000));
+    for _ in 0..50 {
+        assert!(healthz_ok(&server), "a new connection found no room beside idle ones");
     }
-    drop(idle);
+    // The idle ones are closed by the idle timeout.
+    let start = Instant::now();
+    let mut idle = idle;
+    while !idle.is_empty() {
+        assert!(start.elapsed() < Duration::from_secs(8), "idle connections still open after the idle timeout");
+        idle.retain_mut(|stream| closed_within(stream, Duration::from_millis(50)).is_none());
+    }
     // Hundreds of connections below the limit starve nobody.
     let open: Vec<TcpStream> = (0..150).map(|_| connect(&server)).collect();
     assert!(healthz_ok(&server));
@@ -229,33 +235,16 @@ fn bodies_are_refused_before_they_are_read() {
         assert!(start.elapsed() < Duration::from_secs(2), "{path}: answered after {:?}", start.elapsed());
     }
 
-    // One upload holds the only place while its body arrives; another is refused before its body.
+    // An upload whose body trickles holds no place: a photo sent beside it is served.
     let mut holder = connect(&server);
     holder
         .write_all(b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 200000\r\n\r\n\xFF\xD8")
         .unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    let start = Instant::now();
-    let answer = exchange(
-        &server,
-        b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 5000\r\n\r\n",
-    );
-    assert_eq!((answer.status, answer.code()), (503, "overloaded"), "{}", answer.body);
-    assert_eq!(answer.header("retry-after").as_deref(), Some("1"));
-    // At once, but for the drain's wait for a body that does not come (api::drain::MAX_DRAIN_GAP, 1 s).
-    assert!(start.elapsed() < Duration::from_secs(3), "answered after {:?}", start.elapsed());
-    drop(holder);
-    // The place comes back once the holder is gone.
     let photo = common::server::rendered_view(&common::geovisio_panoramas()[0], 30.0);
-    let start = Instant::now();
-    loop {
-        let (status, _, _) = server.request("POST", "/v1/localize", Some("image/jpeg"), None, &photo);
-        if status == 200 {
-            break;
-        }
-        assert!(start.elapsed() < Duration::from_secs(30), "still {status}");
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    let (status, _, body) = server.request("POST", "/v1/localize", Some("image/jpeg"), None, &photo);
+    assert_eq!(status, 200, "a photo beside a trickled body (one place in all): {}", String::from_utf8_lossy(&body));
+    drop(holder);
 }
 
 #[test]

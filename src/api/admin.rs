@@ -132,8 +132,11 @@ pub async fn ingest(
     authorize(&state, request.headers())?;
     let service = state.service()?;
     let wait = matches!(query.get("wait").map(String::as_str), Some("true" | "1"));
-    // A place in the encode pool (which checks the upload) before a byte of the body is read.
-    let admission = state.pool.admit().map_err(pool_error)?;
+    // A full pool refuses before a byte of the body is read; the place (the pool checks the
+    // upload) is taken once the body is here, so a slow upload never holds one.
+    if state.pool.depth() >= state.pool.capacity() {
+        return Err(pool_error(super::pool::PoolError::Busy));
+    }
     let upload = read_upload(request, state.config.max_upload_bytes, query).await?;
     let lat: f64 = upload.field("lat")?.ok_or_else(|| ApiError::bad_request("missing_field", "lat is required"))?;
     let lon: f64 = upload.field("lon")?.ok_or_else(|| ApiError::bad_request("missing_field", "lon is required"))?;
@@ -158,6 +161,7 @@ pub async fn ingest(
     };
 
     // Decode it all now, so a truncated or oversized upload is a 4xx here rather than a failed job.
+    let admission = state.pool.admit().map_err(pool_error)?;
     let windows = service.store.config().windows;
     let limit = state.config.max_panorama_pixels;
     let bytes = upload.bytes.clone();

@@ -41,13 +41,15 @@ pub async fn localize(
     if let (Some(limiter), Some(ConnectInfo(peer))) =
         (&state.rate_limit, request.extensions().get::<ConnectInfo<std::net::SocketAddr>>())
     {
-        limiter.check(peer.ip())?;
+        limiter.check(super::rate_limit::client_ip(peer.ip(), request.headers(), &state.config.trusted_proxies))?;
     }
-    // A place in the encode pool before a byte of the body is read: a full pool, or a wait over
-    // the budget, is a 503 at once.
-    let admission = state.pool.admit_by_wait().map_err(pool_error)?;
+    // A pool that would refuse the photo now refuses it before a byte of the body is read. Its
+    // place is taken only once the body is here, so a client that trickles its body holds its
+    // connection and its bytes (both bounded: `body_limits`), never a place another photo needs.
+    state.pool.would_admit_by_wait().map_err(pool_error)?;
     let upload = read_upload(request, state.config.max_query_bytes, query).await?;
     let params = search_params(&upload, &state)?;
+    let admission = state.pool.admit_by_wait().map_err(pool_error)?;
     let max_pixels = state.config.max_query_pixels;
     let snapshot = service.store.snapshot();
     let (answer, took) = state

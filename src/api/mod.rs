@@ -7,6 +7,7 @@
 //! `/readyz` turns ready when the gallery and the encoder are loaded.
 
 pub mod admin;
+pub mod body_limits;
 pub mod conn;
 mod drain;
 pub mod error;
@@ -66,6 +67,8 @@ pub struct ServeConfig {
     /// `POST /v1/localize` requests a minute per client address (0: no limit), and the burst.
     pub rate_limit_per_minute: u32,
     pub rate_limit_burst: u32,
+    /// Reverse proxies whose `X-Forwarded-For` names the client (for the rate limit); empty: none.
+    pub trusted_proxies: Vec<std::net::IpAddr>,
     /// Origins a browser may call the API from (CORS); empty: none but the page's own.
     pub cors_origins: Vec<String>,
     /// Largest `POST /v1/localize` body.
@@ -79,6 +82,12 @@ pub struct ServeConfig {
     pub header_read_timeout: Duration,
     /// A request body must arrive within this of its head (else 408 `body_timeout`).
     pub body_read_timeout: Duration,
+    /// Bytes a second a body must average once [`BODY_GRACE`] has passed (else 408 `body_too_slow`; 0: no pace).
+    pub min_body_rate: u64,
+    /// Bytes that all request bodies in memory may hold together (past it 503 `overloaded`).
+    pub body_memory: usize,
+    /// Bytes a second a client must read a response at, while the server waits on it (0: no pace).
+    pub min_send_rate: u64,
     /// A connection with no request in flight that moves no byte for this long is closed.
     pub idle_timeout: Duration,
     /// Open connections; past it a new one is answered 503 `too_many_connections`.
@@ -113,6 +122,7 @@ impl ServeConfig {
             max_wait: None,
             rate_limit_per_minute: 0,
             rate_limit_burst: 5,
+            trusted_proxies: Vec::new(),
             cors_origins: Vec::new(),
             max_query_bytes: 16 << 20,
             max_upload_bytes: 128 << 20,
@@ -120,7 +130,10 @@ impl ServeConfig {
             max_panorama_pixels: preprocess::DEFAULT_MAX_PIXELS,
             request_timeout: Duration::from_secs(30),
             header_read_timeout: Duration::from_secs(10),
-            body_read_timeout: Duration::from_secs(20),
+            body_read_timeout: Duration::from_secs(60),
+            min_body_rate: 8 << 10,
+            body_memory: 512 << 20,
+            min_send_rate: 8 << 10,
             idle_timeout: Duration::from_secs(5),
             max_connections: 1024,
             shutdown_timeout: Duration::from_secs(20),
@@ -134,6 +147,9 @@ impl ServeConfig {
         }
     }
 }
+
+/// How long a body may lag behind `min_body_rate` at its start: a phone's radio waking, slow start.
+pub const BODY_GRACE: Duration = Duration::from_secs(5);
 
 /// What exists once loading has finished.
 pub struct Service {
@@ -326,16 +342,18 @@ async fn json_errors(response: Response) -> Response {
     out
 }
 
-/// Bounds each request's time; records its latency; logs it; drains what the handler left of the
-/// body, so an early answer is read rather than reset; answers a body that did not arrive within
-/// the body read timeout with 408 and closes its connection.
+/// Bounds each request's time (the body has its own deadline, so the handler's time counts after
+/// it); records its latency; logs it; drains what the handler left of the body, so an early answer
+/// is read rather than reset; answers a body cut short by its limits (`body_limits`) with why, and
+/// closes its connection.
 async fn guard(State(state): State<SharedState>, request: Request, next: Next) -> Response {
     let route = request.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str()).to_string();
     let method = request.method().clone();
-    let body_timed_out = request.extensions().get::<conn::BodyTimedOut>().cloned().unwrap_or_default();
+    let body_cut = request.extensions().get::<body_limits::BodyCutFlag>().cloned().unwrap_or_default();
     let start = Instant::now();
     let (request, leftover) = drain::tap(request);
-    let mut response = match tokio::time::timeout(state.config.request_timeout, next.run(request)).await {
+    let budget = state.config.request_timeout + state.config.body_read_timeout;
+    let mut response = match tokio::time::timeout(budget, next.run(request)).await {
         Ok(response) => response,
         Err(_) => {
             let mut e = ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "timeout", "the request took too long");
@@ -343,15 +361,15 @@ async fn guard(State(state): State<SharedState>, request: Request, next: Next) -
             e.into_response()
         }
     };
-    if body_timed_out.get() {
-        response = body_timeout_response(state.config.body_read_timeout);
+    if let Some(cut) = body_cut.get() {
+        response = body_cut_response(cut, &state.config);
     } else {
         let drained = leftover.drain().await;
         if drained > 0 {
             tracing::debug!(%route, drained, "read the unread rest of the body before answering");
         }
-        if body_timed_out.get() {
-            // The rest of the body trickled past the deadline: the answer stands, the connection goes.
+        if body_cut.get().is_some() {
+            // The rest of the body broke a limit while it was drained: the answer stands, the connection goes.
             response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
         }
     }
@@ -362,13 +380,28 @@ async fn guard(State(state): State<SharedState>, request: Request, next: Next) -
     response
 }
 
-fn body_timeout_response(timeout: Duration) -> Response {
-    let mut response = ApiError::new(
-        StatusCode::REQUEST_TIMEOUT,
-        "body_timeout",
-        format!("the request body did not arrive within {} s", timeout.as_secs_f64()),
-    )
-    .into_response();
+fn body_cut_response(cut: body_limits::BodyCut, config: &ServeConfig) -> Response {
+    use body_limits::BodyCut;
+    let error = match cut {
+        BodyCut::TimedOut => ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "body_timeout",
+            format!("the request body did not arrive within {} s", config.body_read_timeout.as_secs_f64()),
+        ),
+        BodyCut::TooSlow => ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "body_too_slow",
+            format!(
+                "the request body arrived slower than {} KiB/s (after the first {} s)",
+                config.min_body_rate >> 10,
+                BODY_GRACE.as_secs()
+            ),
+        ),
+        BodyCut::OverBudget => {
+            ApiError::busy("the server holds too many request bodies in memory; retry shortly", 1)
+        }
+    };
+    let mut response = error.into_response();
     response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
     response
 }
@@ -434,8 +467,14 @@ pub async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     };
     let limits = conn::ConnLimits {
         header_read_timeout: state.config.header_read_timeout,
-        body_read_timeout: state.config.body_read_timeout,
+        body: body_limits::BodyLimits {
+            timeout: state.config.body_read_timeout,
+            min_rate: state.config.min_body_rate,
+            grace: BODY_GRACE,
+        },
+        body_memory: state.config.body_memory,
         idle_timeout: state.config.idle_timeout,
+        min_send_rate: state.config.min_send_rate,
         max_connections: conn::fit_descriptor_limit(state.config.max_connections.max(1)),
         shutdown_timeout: state.config.shutdown_timeout,
     };

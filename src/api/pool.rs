@@ -207,6 +207,16 @@ impl EncodePool {
         Ok(Admission { admitted: Arc::clone(&self.admitted) })
     }
 
+    /// Whether [`EncodePool::admit_by_wait`] would admit a photo now, without taking a place: a
+    /// photo whose body is still to be read is refused at once when the answer is no.
+    pub fn would_admit_by_wait(&self) -> Result<(), PoolError> {
+        let n = self.admitted.load(Ordering::SeqCst);
+        if n >= self.capacity {
+            return Err(PoolError::Busy);
+        }
+        admits(n, self.workers, &self.service_time(), self.budget)
+    }
+
     /// Records how long a photo's job took (what admission by wait measures).
     pub fn record_service(&self, took: Duration) {
         self.service.lock().expect("service time lock").record(took);

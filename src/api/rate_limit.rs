@@ -1,4 +1,5 @@
-//! Per-client rate limiting of `POST /v1/localize` (governor's GCRA, keyed by the peer's IP).
+//! Per-client rate limiting of `POST /v1/localize` (governor's GCRA, keyed by the client's IP: the
+//! peer's, or behind a trusted reverse proxy the one `X-Forwarded-For` names).
 //!
 //! Off by default: phones behind a carrier's NAT, or every client behind a reverse proxy, share an
 //! address, so a per-address limit would throttle many people together, and admission by expected
@@ -9,11 +10,36 @@ use std::net::IpAddr;
 use std::num::NonZeroU32;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use axum::http::StatusCode;
+use axum::http::{HeaderMap, StatusCode};
 use governor::clock::Clock;
 use governor::{DefaultKeyedRateLimiter, Quota, RateLimiter};
 
 use super::error::ApiError;
+
+/// The client a request comes from: the peer, unless the peer is a trusted proxy; then the last
+/// `X-Forwarded-For` address that is not one (proxies append the address they saw, so the entries
+/// left of the first untrusted one are the client's own claims and are not believed).
+pub fn client_ip(peer: IpAddr, headers: &HeaderMap, trusted_proxies: &[IpAddr]) -> IpAddr {
+    if !trusted_proxies.contains(&peer) {
+        return peer;
+    }
+    let forwarded = headers
+        .get_all("x-forwarded-for")
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(|a| a.trim().parse::<IpAddr>())
+        .collect::<Vec<_>>();
+    for address in forwarded.iter().rev() {
+        match address {
+            Ok(ip) if trusted_proxies.contains(ip) => continue,
+            Ok(ip) => return *ip,
+            // An entry the proxy did not write: nothing left of it can be trusted.
+            Err(_) => break,
+        }
+    }
+    peer
+}
 
 /// Checks between two purges of clients whose bucket is full again (bounds the map's memory).
 const PURGE_EVERY: u64 = 4096;
@@ -61,6 +87,23 @@ impl ClientLimiter {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn forwarded_for_is_believed_only_from_a_trusted_proxy() {
+        let proxy: IpAddr = "10.0.0.9".parse().unwrap();
+        let peer: IpAddr = "203.0.113.5".parse().unwrap();
+        let mut headers = HeaderMap::new();
+        headers.insert("x-forwarded-for", "1.2.3.4, 198.51.100.7".parse().unwrap());
+        assert_eq!(client_ip(peer, &headers, &[]), peer, "off by default");
+        assert_eq!(client_ip(peer, &headers, &[proxy]), peer, "the peer is no proxy");
+        assert_eq!(client_ip(proxy, &headers, &[proxy]), "198.51.100.7".parse::<IpAddr>().unwrap());
+        // A chain of trusted proxies: the address the first of them saw.
+        headers.insert("x-forwarded-for", "1.2.3.4, 198.51.100.7, 10.0.0.8".parse().unwrap());
+        let chain: [IpAddr; 2] = [proxy, "10.0.0.8".parse().unwrap()];
+        assert_eq!(client_ip(proxy, &headers, &chain), "198.51.100.7".parse::<IpAddr>().unwrap());
+        headers.insert("x-forwarded-for", "garbage".parse().unwrap());
+        assert_eq!(client_ip(proxy, &headers, &[proxy]), proxy);
+    }
 
     #[test]
     fn off_at_zero() {

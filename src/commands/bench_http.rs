@@ -46,14 +46,27 @@ pub struct HttpBenchArgs {
     /// Print the figures as one JSON line (after the table).
     #[arg(long)]
     json: bool,
+    /// Instead of the load phases: issue 33's attacks, one after another, each beside an honest
+    /// client; one JSON line an attack (`bench_hostile`).
+    #[arg(long)]
+    hostile: bool,
+    /// With --hostile: honest photos under each attack.
+    #[arg(long, default_value_t = 200)]
+    hostile_requests: usize,
+    /// With --hostile: attacking connections for the attacks at the connection limit's scale.
+    #[arg(long, default_value_t = 200)]
+    hostile_scale: usize,
+    /// With --hostile: only the attacks whose names contain one of these (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    attack: Vec<String>,
 }
 
 /// One request's outcome.
 #[derive(Clone, Copy)]
-struct Sample {
-    status: u16,
-    ms: f64,
-    retry_after: bool,
+pub(super) struct Sample {
+    pub status: u16,
+    pub ms: f64,
+    pub retry_after: bool,
 }
 
 #[derive(Serialize)]
@@ -97,10 +110,10 @@ struct Recovery {
 }
 
 #[derive(Serialize)]
-struct Proc {
-    rss_mb: f64,
-    peak_rss_mb: f64,
-    fds: usize,
+pub(super) struct Proc {
+    pub rss_mb: f64,
+    pub peak_rss_mb: f64,
+    pub fds: usize,
 }
 
 #[derive(Serialize)]
@@ -134,6 +147,16 @@ pub fn run(args: HttpBenchArgs) -> anyhow::Result<()> {
     let warm = post(&agent(), &url, &photo);
     if warm.status != 200 {
         bail!("POST {url}: status {} on the warm-up photo", warm.status);
+    }
+    if args.hostile {
+        return super::bench_hostile::run(super::bench_hostile::HostileRun {
+            base: &base,
+            pid,
+            photo: &photo,
+            requests: args.hostile_requests.max(1),
+            scale: args.hostile_scale.max(1),
+            only: &args.attack,
+        });
     }
     let before = pid.and_then(proc_figures);
 
@@ -252,7 +275,7 @@ impl Drop for Spawned {
     }
 }
 
-fn agent() -> ureq::Agent {
+pub(super) fn agent() -> ureq::Agent {
     ureq::Agent::config_builder()
         .http_status_as_error(false)
         .proxy(None)
@@ -278,7 +301,7 @@ fn wait_ready(base: &str) -> anyhow::Result<()> {
 }
 
 /// One raw-body localize; a transport error counts as status 0.
-fn post(agent: &ureq::Agent, url: &str, photo: &[u8]) -> Sample {
+pub(super) fn post(agent: &ureq::Agent, url: &str, photo: &[u8]) -> Sample {
     let start = Instant::now();
     let outcome = agent.post(url).header("content-type", "image/jpeg").send(photo).and_then(|mut r| {
         let retry_after = r.headers().contains_key("retry-after");
@@ -399,7 +422,7 @@ fn summarise_open(rate: f64, samples: &[Sample], phase: Duration, unloaded_p99: 
 }
 
 /// The nearest-rank percentile; 0 for no samples (so the JSON stays numbers).
-fn percentile(values: &mut [f64], q: f64) -> f64 {
+pub(super) fn percentile(values: &mut [f64], q: f64) -> f64 {
     if values.is_empty() {
         return 0.0;
     }
@@ -409,7 +432,7 @@ fn percentile(values: &mut [f64], q: f64) -> f64 {
 }
 
 /// The server's RSS, peak RSS and open descriptors, from /proc (Linux).
-fn proc_figures(pid: u32) -> Option<Proc> {
+pub(super) fn proc_figures(pid: u32) -> Option<Proc> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let kb = |key: &str| -> Option<f64> {
         let line = status.lines().find(|l| l.starts_with(key))?;

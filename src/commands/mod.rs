@@ -1,6 +1,7 @@
 //! Subcommand implementations. Each parses its arguments and calls into the library.
 
 pub mod bench;
+pub mod bench_hostile;
 pub mod bench_http;
 pub mod bench_prior;
 pub mod bench_search;

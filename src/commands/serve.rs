@@ -44,6 +44,10 @@ pub struct ServeArgs {
     /// Requests a client may send at once before the per-minute pace applies.
     #[arg(long, default_value_t = 5, env = "PANOLOC_RATE_LIMIT_BURST")]
     pub rate_limit_burst: u32,
+    /// Addresses of reverse proxies in front of the server, comma-separated: from them the rate
+    /// limit keys on the client `X-Forwarded-For` names (default none: the peer is the client).
+    #[arg(long, value_delimiter = ',', env = "PANOLOC_TRUSTED_PROXIES")]
+    pub trusted_proxy: Vec<std::net::IpAddr>,
     /// Origins a browser page may call the API from (CORS), comma-separated, `*` for any;
     /// default none (the served page is same-origin and needs none).
     #[arg(long, value_delimiter = ',', env = "PANOLOC_CORS_ORIGINS")]
@@ -66,9 +70,21 @@ pub struct ServeArgs {
     /// Seconds a client has to send a whole request head (from when the server starts waiting for it).
     #[arg(long, default_value_t = 10, env = "PANOLOC_HEADER_READ_TIMEOUT_S")]
     pub header_read_timeout_s: u64,
-    /// Seconds a client has to send a request body once its head has arrived (else 408).
-    #[arg(long, default_value_t = 20, env = "PANOLOC_BODY_READ_TIMEOUT_S")]
+    /// Seconds a client has to send a request body once its head has arrived (else 408). A 2 MB
+    /// photo over a 64 KB/s link takes 31 s.
+    #[arg(long, default_value_t = 60, env = "PANOLOC_BODY_READ_TIMEOUT_S")]
     pub body_read_timeout_s: u64,
+    /// KiB a second a request body must average after its first 5 s (else 408 `body_too_slow`);
+    /// 0: no pace. A body read holds no place in the encode pool, only its connection and bytes.
+    #[arg(long, default_value_t = 8, env = "PANOLOC_MIN_BODY_RATE_KIB")]
+    pub min_body_rate_kib: u64,
+    /// MiB that all request bodies being read or handled may hold together (past it 503 `overloaded`).
+    #[arg(long, default_value_t = 512, env = "PANOLOC_BODY_MEMORY_MB")]
+    pub body_memory_mb: usize,
+    /// KiB a second a client must read a response at, measured over 10 s in which the server waited
+    /// on it (else its connection is closed; a client that reads nothing for the idle timeout is too).
+    #[arg(long, default_value_t = 8, env = "PANOLOC_MIN_SEND_RATE_KIB")]
+    pub min_send_rate_kib: u64,
     /// Seconds a connection with no request in flight may stay silent before it is closed.
     #[arg(long, default_value_t = 5, env = "PANOLOC_IDLE_TIMEOUT_S")]
     pub idle_timeout_s: u64,
@@ -125,6 +141,7 @@ impl ServeArgs {
             max_wait: self.max_wait_ms.map(Duration::from_millis),
             rate_limit_per_minute: self.rate_limit_per_minute,
             rate_limit_burst: self.rate_limit_burst,
+            trusted_proxies: self.trusted_proxy.clone(),
             cors_origins: self.cors_origin.iter().map(|o| o.trim().to_string()).filter(|o| !o.is_empty()).collect(),
             max_query_bytes: self.max_query_mb << 20,
             max_upload_bytes: self.max_upload_mb << 20,
@@ -133,6 +150,9 @@ impl ServeArgs {
             request_timeout: Duration::from_secs(self.request_timeout_s.max(1)),
             header_read_timeout: Duration::from_secs(self.header_read_timeout_s.max(1)),
             body_read_timeout: Duration::from_secs(self.body_read_timeout_s.max(1)),
+            min_body_rate: self.min_body_rate_kib << 10,
+            body_memory: self.body_memory_mb.max(1) << 20,
+            min_send_rate: self.min_send_rate_kib << 10,
             idle_timeout: Duration::from_secs(self.idle_timeout_s.max(1)),
             max_connections: self.max_connections.max(1),
             shutdown_timeout: Duration::from_secs(self.shutdown_timeout_s),
