@@ -200,16 +200,26 @@ paths:
     get:
       summary: The stored panorama image, downscaled, or one window's rendered view.
       description: >
-        Without parameters, the image exactly as ingested (JPEG, PNG or WebP). `max_width` gives a JPEG no wider
-        than that. `window` gives window K's view as the encoder saw it (a JPEG).
+        Without parameters, the image exactly as ingested (JPEG, PNG or WebP), streamed from the store.
+        `max_width` gives a JPEG no wider than that: a width the panorama fits gives the stored image, a smaller
+        one is rounded down to one of 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048,
+        3072, 4096, 6144, 8192. `window` gives window K's view as the encoder saw it (a JPEG). Answers are
+        `Cache-Control: private, max-age=300` with a strong `ETag` (the image's sha256 and the rendition), and
+        `If-None-Match` with it answers 304. Renders (thumbnails, window views) are cached and run on a pool of
+        their own: when it is full the answer is 503 `overloaded` with `Retry-After`. A panorama whose image is
+        no longer stored (purged by the writer beside a read-only server) is 404.
       operationId: getPanoramaImage
       parameters:
         - {$ref: "#/components/parameters/PanoramaId"}
         - {name: window, in: query, required: false, schema: {type: integer, minimum: 0}}
         - {name: max_width, in: query, required: false, schema: {type: integer, minimum: 16, maximum: 8192}}
+        - {name: If-None-Match, in: header, required: false, schema: {type: string}, description: "An ETag this route gave (or a list, or `*`): 304 when it names this rendition."}
       responses:
         "200":
           description: The image.
+          headers:
+            ETag: {schema: {type: string}, description: "Strong: the image's sha256 and the rendition, quoted."}
+            Cache-Control: {schema: {type: string}, description: "`private, max-age=300`."}
           content:
             image/jpeg:
               schema: {type: string, contentMediaType: image/jpeg}
@@ -217,6 +227,11 @@ paths:
               schema: {type: string, contentMediaType: image/png}
             image/webp:
               schema: {type: string, contentMediaType: image/webp}
+        "304":
+          description: Not modified (`If-None-Match` named this rendition's ETag); no body.
+          headers:
+            ETag: {schema: {type: string}}
+            Cache-Control: {schema: {type: string}}
         "400": {$ref: "#/components/responses/BadRequest"}
         "404": {$ref: "#/components/responses/NotFound"}
         "500": {$ref: "#/components/responses/Internal"}

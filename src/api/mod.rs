@@ -2,7 +2,8 @@
 //! routes for the web page, and the operations endpoints.
 //!
 //! Shape: one [`AppState`] behind an `Arc`; typed handlers that return [`ApiError`] on failure; CPU
-//! work (decoding, encoding, rendering) on the bounded [`pool::EncodePool`], never on the runtime;
+//! work (decoding, encoding) on the bounded [`pool::EncodePool`], image renders on a second one of
+//! their own at low priority, never on the runtime;
 //! searches on the gallery's current snapshot, so reads take no lock. The listener opens at once and
 //! `/readyz` turns ready when the gallery and the encoder are loaded.
 
@@ -19,6 +20,7 @@ pub mod ops;
 pub mod panoramas;
 pub mod pool;
 pub mod rate_limit;
+pub mod renditions;
 pub mod store;
 pub mod upload;
 pub mod web;
@@ -58,6 +60,9 @@ pub struct ServeConfig {
     /// Serve searches only: no admin routes, and the gallery opened read-only beside its writer.
     pub read_only: bool,
     pub encode_workers: usize,
+    /// Threads that render images (thumbnails, window views), at low OS priority and with
+    /// places of their own, so renders never take a photo's.
+    pub render_workers: usize,
     /// Requests waiting for the encode pool before it answers 503 (the hard cap).
     pub queue_depth: usize,
     /// A photo is admitted while its expected wait fits this; None: 3x the measured unloaded
@@ -109,6 +114,7 @@ impl ServeConfig {
             admin_token: None,
             read_only: false,
             encode_workers: 1,
+            render_workers: 1,
             queue_depth: 16,
             max_wait: None,
             rate_limit_per_minute: 0,
@@ -156,6 +162,10 @@ pub struct Service {
 pub struct AppState {
     pub config: ServeConfig,
     pub pool: pool::EncodePool,
+    /// Image renders' own pool (low priority; full: the image route answers 503).
+    pub renders: pool::EncodePool,
+    /// Rendered JPEGs, by ETag.
+    pub rendered: renditions::RenderCache,
     pub metrics: metrics::Metrics,
     pub rate_limit: Option<rate_limit::ClientLimiter>,
     service: OnceLock<Arc<Service>>,
@@ -168,10 +178,18 @@ impl AppState {
     pub fn new(config: ServeConfig) -> Self {
         let budget = config.max_wait.map_or(pool::WaitBudget::Auto, pool::WaitBudget::Fixed);
         let pool = pool::EncodePool::with_budget(config.encode_workers, config.queue_depth, budget);
+        let renders = pool::EncodePool::background(
+            "render",
+            config.render_workers,
+            renditions::RENDER_QUEUE,
+            renditions::RENDER_NICENESS,
+        );
         let rate_limit = rate_limit::ClientLimiter::new(config.rate_limit_per_minute, config.rate_limit_burst);
         Self {
             config,
             pool,
+            renders,
+            rendered: renditions::RenderCache::new(renditions::CACHE_BYTES),
             metrics: metrics::Metrics::default(),
             rate_limit,
             service: OnceLock::new(),

@@ -5,18 +5,22 @@ use std::collections::HashMap;
 use std::io::Cursor;
 
 use axum::Json;
-use axum::body::Body;
+use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, State};
-use axum::http::header;
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use futures_util::StreamExt;
 use image::RgbImage;
 use serde::Serialize;
+use tokio::io::AsyncReadExt;
 
 use super::SharedState;
 use super::error::{ApiError, ApiResult};
-use super::localize::{image_error, pool_error};
+use super::localize::image_error;
+use super::pool::PoolError;
+use super::renditions::{self, Rendition};
 use crate::encoder::preprocess;
-use crate::gallery::{BBox, PanoramaRecord, Store, StoreView};
+use crate::gallery::{BBox, ImageSource, PanoramaRecord, Store, StoreView};
 use crate::imageops::{self, ResizeFilter};
 
 #[derive(Debug, Serialize)]
@@ -123,12 +127,14 @@ pub async fn get_one(State(state): State<SharedState>, Path(id): Path<String>) -
     Ok(Json(PanoramaView::from(&*record)))
 }
 
-/// The stored image as ingested; `?max_width=W` a downscaled JPEG; `?window=K` window K's view as
-/// the encoder saw it.
+/// The stored image as ingested; `?max_width=W` a downscaled JPEG (at most W wide, one of
+/// `renditions::WIDTHS`); `?window=K` window K's view as the encoder saw it. The stored file is
+/// streamed as it is read; renders are cached by ETag and run on the render pool, never the photos'.
 pub async fn image(
     State(state): State<SharedState>,
     Path(id): Path<String>,
     Query(query): Query<HashMap<String, String>>,
+    headers: HeaderMap,
 ) -> ApiResult<Response> {
     let (service, record) = record(&state, &id)?;
     let window: Option<u32> = query
@@ -154,22 +160,47 @@ pub async fn image(
             return Err(ApiError::not_found(format!("panorama {} has no window {k}", record.id)));
         }
     }
-    // Through the store: a file of a gallery directory, or the database's row that every node reads.
-    let bytes = service.store.read_image(&record.image_path, &record.image_sha256).await?;
-    if window.is_none() && max_width.is_none_or(|w| w >= record.width) {
-        let content_type = match crate::image_kind::ImageKind::sniff(&bytes) {
-            Some(crate::image_kind::ImageKind::Png) => "image/png",
-            Some(crate::image_kind::ImageKind::Webp) => "image/webp",
-            _ => "image/jpeg",
-        };
-        return Ok(cached((content_type, bytes)));
+    let rendition = Rendition::asked(window, max_width, record.width);
+    let etag = rendition.etag(&record.image_sha256);
+    let revalidated = headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| renditions::if_none_match_names(v, &etag));
+    if revalidated {
+        return Ok(with_validators(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
+    if !rendition.is_stored_file()
+        && let Some(jpeg) = state.rendered.get(&etag)
+    {
+        return Ok(image_response("image/jpeg", Body::from(jpeg), &etag));
+    }
+    let gone = || ApiError::not_found(format!("panorama {}'s image is no longer stored", record.id));
+    if rendition.is_stored_file() {
+        // Through the store: a file of a gallery directory, or the database's row that every node reads.
+        let source = service
+            .store
+            .open_image(&record.image_path, &record.image_sha256)
+            .await
+            .map_err(store_error)?
+            .ok_or_else(gone)?;
+        return stored_file_response(source, &etag).await;
+    }
+    // The render's place first, then the image: at most the render pool's places hold one.
+    let admission = state.renders.admit().map_err(render_error)?;
+    let source = service
+        .store
+        .open_image(&record.image_path, &record.image_sha256)
+        .await
+        .map_err(store_error)?
+        .ok_or_else(gone)?;
     let limit = state.config.max_panorama_pixels;
     let jpeg = state
-        .pool
-        .run(move || -> ApiResult<Vec<u8>> {
+        .renders
+        .run_admitted(admission, move || -> ApiResult<Vec<u8>> {
+            let bytes = source.into_bytes_blocking().map_err(|e| ApiError::from(anyhow::Error::from(e)))?;
             let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
-            let view = match window {
+            drop(bytes);
+            let view = match rendition.window {
                 Some(k) => {
                     windows
                         .render_window(&panorama, coverage, k)
@@ -179,7 +210,7 @@ pub async fn image(
                 }
                 None => panorama,
             };
-            let view = match max_width {
+            let view = match rendition.width {
                 Some(w) if w < view.width() => {
                     let h = ((view.height() as f64 * w as f64 / view.width() as f64).round() as u32).max(1);
                     imageops::resize(&view, w, h, ResizeFilter::Bilinear, None).map_err(ApiError::from)?
@@ -189,18 +220,103 @@ pub async fn image(
             encode_jpeg(&view).map_err(ApiError::from)
         })
         .await
-        .map_err(pool_error)??;
-    Ok(cached(("image/jpeg", jpeg)))
+        .map_err(render_error)??;
+    let jpeg = Bytes::from(jpeg);
+    state.rendered.insert(&etag, jpeg.clone());
+    Ok(image_response("image/jpeg", Body::from(jpeg), &etag))
+}
+
+/// The read size of a streamed image: what a slow reader's response holds at a time.
+const STREAM_CHUNK: usize = 64 << 10;
+
+/// The stored file, sent as it is read (its first chunk read here, to name its type).
+async fn stored_file_response(source: ImageSource, etag: &str) -> ApiResult<Response> {
+    let len = source.len();
+    let (first, rest) = match source {
+        ImageSource::Bytes(bytes) => (Bytes::from(bytes), None),
+        ImageSource::File { mut file, len } => {
+            let mut first = vec![0; STREAM_CHUNK.min(usize::try_from(len).unwrap_or(usize::MAX))];
+            file.read_exact(&mut first).await.map_err(|e| ApiError::from(anyhow::Error::from(e)))?;
+            let left = len - first.len() as u64;
+            (Bytes::from(first), Some((file, left)))
+        }
+    };
+    let content_type = match crate::image_kind::ImageKind::sniff(&first) {
+        Some(crate::image_kind::ImageKind::Png) => "image/png",
+        Some(crate::image_kind::ImageKind::Webp) => "image/webp",
+        _ => "image/jpeg",
+    };
+    let body = match rest {
+        None => Body::from(first),
+        Some((file, left)) => {
+            let head = futures_util::stream::once(std::future::ready(Ok::<_, std::io::Error>(first)));
+            Body::from_stream(head.chain(file_chunks(file, left)))
+        }
+    };
+    let mut response = image_response(content_type, body, etag);
+    response.headers_mut().insert(header::CONTENT_LENGTH, HeaderValue::from(len));
+    Ok(response)
+}
+
+/// The next `left` bytes of `file`, a chunk at a time, each read when the last has been sent.
+fn file_chunks(
+    file: tokio::fs::File,
+    left: u64,
+) -> impl futures_util::Stream<Item = std::io::Result<Bytes>> + Send + 'static {
+    futures_util::stream::unfold((file, left), |(mut file, left)| async move {
+        if left == 0 {
+            return None;
+        }
+        let mut chunk = vec![0; STREAM_CHUNK.min(usize::try_from(left).unwrap_or(usize::MAX))];
+        match file.read(&mut chunk).await {
+            Ok(0) => Some((Err(std::io::Error::from(std::io::ErrorKind::UnexpectedEof)), (file, 0))),
+            Ok(n) => {
+                chunk.truncate(n);
+                Some((Ok(Bytes::from(chunk)), (file, left - n as u64)))
+            }
+            Err(e) => Some((Err(e), (file, 0))),
+        }
+    })
+}
+
+/// An image answer with its validators.
+fn image_response(content_type: &'static str, body: Body, etag: &str) -> Response {
+    let mut response = ([(header::CONTENT_TYPE, content_type)], body).into_response();
+    response = with_validators(response, etag);
+    response
+}
+
+/// How long a browser may reuse an image without asking. Private: a shared cache would keep
+/// serving a deleted panorama; short: a client asks again soon, and the ETag makes that a 304.
+const CACHE_CONTROL: &str = "private, max-age=300";
+
+fn with_validators(mut response: Response, etag: &str) -> Response {
+    let headers = response.headers_mut();
+    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static(CACHE_CONTROL));
+    if let Ok(etag) = HeaderValue::from_str(etag) {
+        headers.insert(header::ETAG, etag);
+    }
+    response
+}
+
+/// A store's error reading an image: 503 when the database's places for image reads are taken.
+fn store_error(err: anyhow::Error) -> ApiError {
+    if err.downcast_ref::<crate::pgstore::ImageReadsBusy>().is_some() {
+        return ApiError::busy("the server is busy reading other images; retry shortly", 1);
+    }
+    ApiError::from(err)
+}
+
+/// The render pool full: this route alone is refused.
+fn render_error(err: PoolError) -> ApiError {
+    match err {
+        PoolError::Panicked => ApiError::internal(&anyhow::anyhow!("an image render panicked")),
+        _ => ApiError::busy("the server is busy rendering other images; retry shortly", 1),
+    }
 }
 
 fn encode_jpeg(image: &RgbImage) -> anyhow::Result<Vec<u8>> {
     let mut out = Vec::new();
     image::codecs::jpeg::JpegEncoder::new_with_quality(Cursor::new(&mut out), 85).encode_image(image)?;
     Ok(out)
-}
-
-/// Stored images never change under an id (a re-ingest gets a new id), so caches may keep them.
-fn cached((content_type, bytes): (&'static str, Vec<u8>)) -> Response {
-    ([(header::CONTENT_TYPE, content_type), (header::CACHE_CONTROL, "public, max-age=86400")], Body::from(bytes))
-        .into_response()
 }

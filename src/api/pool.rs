@@ -144,6 +144,16 @@ impl EncodePool {
 
     /// `workers` threads, room for `queue` waiting jobs, photos admitted within `budget`.
     pub fn with_budget(workers: usize, queue: usize, budget: WaitBudget) -> Self {
+        Self::spawn("encode", workers, queue, budget, 0)
+    }
+
+    /// A pool for work that must yield the CPU to photos (image renders): its threads run at OS
+    /// niceness `nice` (Linux), so a flood of it slows photos little, and its places are its own.
+    pub fn background(name: &'static str, workers: usize, queue: usize, nice: i32) -> Self {
+        Self::spawn(name, workers, queue, WaitBudget::Auto, nice)
+    }
+
+    fn spawn(name: &'static str, workers: usize, queue: usize, budget: WaitBudget, nice: i32) -> Self {
         let workers = workers.max(1);
         let capacity = workers + queue;
         // Admission bounds what is sent, so the channel never refuses an admitted job.
@@ -152,8 +162,11 @@ impl EncodePool {
         for i in 0..workers {
             let rx = Arc::clone(&rx);
             std::thread::Builder::new()
-                .name(format!("panoloc-encode-{i}"))
+                .name(format!("panoloc-{name}-{i}"))
                 .spawn(move || {
+                    if nice != 0 {
+                        lower_this_threads_priority(nice);
+                    }
                     loop {
                         // The lock is held only while waiting for the next job, never while running one.
                         let job = match rx.lock().map(|r| r.recv()) {
@@ -259,6 +272,31 @@ impl EncodePool {
     }
 }
 
+/// Sets the calling thread's niceness (Linux: `setpriority` on a thread id affects that thread
+/// alone); elsewhere, or when refused, the thread keeps its priority.
+fn lower_this_threads_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain syscalls on the calling thread's own id.
+        let done = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, nice) };
+        if done != 0 {
+            tracing::warn!(nice, error = %std::io::Error::last_os_error(), "could not lower a thread's priority");
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
+/// The niceness of the calling thread (Linux), for tests.
+#[cfg(all(test, target_os = "linux"))]
+fn this_threads_niceness() -> i32 {
+    // SAFETY: as above; errno is cleared first because -1 is a valid niceness.
+    unsafe {
+        *libc::__errno_location() = 0;
+        libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -302,6 +340,20 @@ mod tests {
         assert_eq!(pool.depth(), 0);
         drop(pool.admit().unwrap());
         assert_eq!(pool.run(|| 3).await.unwrap(), 3);
+    }
+
+    #[cfg(target_os = "linux")]
+    #[tokio::test]
+    async fn a_background_pool_runs_its_jobs_at_the_niceness_asked_and_has_its_own_places() {
+        let photos = EncodePool::new(1, 0);
+        let renders = EncodePool::background("render", 1, 0, 10);
+        let base = this_threads_niceness();
+        assert_eq!(renders.run(this_threads_niceness).await.unwrap(), (base + 10).min(19));
+        assert_eq!(photos.run(this_threads_niceness).await.unwrap(), base);
+        let held = renders.admit().unwrap();
+        assert!(matches!(renders.admit(), Err(PoolError::Busy)));
+        assert_eq!(photos.depth(), 0, "a render's place is not a photo's");
+        drop(held);
     }
 
     #[tokio::test]

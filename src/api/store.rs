@@ -10,8 +10,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use crate::gallery::{
-    AddOutcome, BBox, CompactReport, EnqueueError, Gallery, GalleryConfig, GalleryStats, IndexedPanorama, IngestJob,
-    PanoramaRecord, Snapshot, Store, StoreView, Upload,
+    AddOutcome, BBox, CompactReport, EnqueueError, Gallery, GalleryConfig, GalleryStats, ImageSource, IndexedPanorama,
+    IngestJob, PanoramaRecord, Snapshot, Store, StoreView, Upload,
 };
 use crate::pgstore::{PgStore, PgView};
 
@@ -198,6 +198,9 @@ impl Store for ServedStore {
     }
     async fn read_image(&self, image_path: &str, image_sha256: &str) -> anyhow::Result<Vec<u8>> {
         each!(self, s => Store::read_image(s, image_path, image_sha256).await)
+    }
+    async fn open_image(&self, image_path: &str, image_sha256: &str) -> anyhow::Result<Option<ImageSource>> {
+        each!(self, s => Store::open_image(s, image_path, image_sha256).await)
     }
     async fn ping(&self) -> anyhow::Result<()> {
         each!(self, s => Store::ping(s).await)

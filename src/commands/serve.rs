@@ -30,6 +30,11 @@ pub struct ServeArgs {
     /// Threads that decode and encode photos.
     #[arg(long, default_value_t = 1, env = "PANOLOC_ENCODE_WORKERS")]
     pub encode_workers: usize,
+    /// Threads that render images for `GET /v1/panoramas/{id}/image` (thumbnails, window views),
+    /// at low OS priority (nice 10) and with their own queue of 4: past it a render is answered
+    /// 503 there, and a render never takes an encode thread's place.
+    #[arg(long, default_value_t = 1, env = "PANOLOC_RENDER_WORKERS")]
+    pub render_workers: usize,
     /// Requests that may wait for an encode thread, a hard cap; beyond it the server answers 503 at once.
     #[arg(long, default_value_t = 16, env = "PANOLOC_QUEUE_DEPTH")]
     pub queue_depth: usize,
@@ -121,6 +126,7 @@ impl ServeArgs {
             admin_token: self.admin_token.clone().filter(|t| !t.is_empty()),
             read_only: self.read_only,
             encode_workers: self.encode_workers.max(1),
+            render_workers: self.render_workers.max(1),
             queue_depth: self.queue_depth,
             max_wait: self.max_wait_ms.map(Duration::from_millis),
             rate_limit_per_minute: self.rate_limit_per_minute,

@@ -55,7 +55,7 @@ pub use merge::{MergePolicy, MergeReport};
 pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};
-pub use store::{BBox, SegmentView, Store, StoreView};
+pub use store::{BBox, ImageSource, SegmentView, Store, StoreView};
 pub use verify::{DiskBytes, GalleryStats};
 pub use write::{AddOutcome, IndexedPanorama, check_panorama};
 

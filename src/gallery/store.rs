@@ -218,9 +218,56 @@ pub trait Store: Send + Sync {
     /// `image_sha256`): a file in a gallery directory, a row that every node reads in a shared store.
     fn read_image(&self, image_path: &str, image_sha256: &str) -> impl Future<Output = anyhow::Result<Vec<u8>>> + Send;
 
+    /// A stored image to send to a client, named as [`Store::read_image`] names it: a directory's
+    /// file, opened (read as it is sent, so a slow reader holds a chunk, not the image), or a
+    /// database row's bytes. None when it is gone (purged by the writer beside a read-only reader).
+    fn open_image(
+        &self,
+        image_path: &str,
+        image_sha256: &str,
+    ) -> impl Future<Output = anyhow::Result<Option<ImageSource>>> + Send;
+
     /// Whether the store answers now (`/readyz`); a directory always does once open.
     fn ping(&self) -> impl Future<Output = anyhow::Result<()>> + Send {
         async { Ok(()) }
+    }
+}
+
+/// A stored image as [`Store::open_image`] hands it over.
+pub enum ImageSource {
+    /// An open file of `len` bytes, at its start.
+    File { file: tokio::fs::File, len: u64 },
+    /// The bytes themselves.
+    Bytes(Vec<u8>),
+}
+
+impl ImageSource {
+    /// Its length in bytes.
+    pub fn len(&self) -> u64 {
+        match self {
+            Self::File { len, .. } => *len,
+            Self::Bytes(bytes) => bytes.len() as u64,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Every byte, in memory, read on the calling thread (a pool's, which then decodes them), so
+    /// a job waiting for its turn holds an open file rather than the image.
+    pub fn into_bytes_blocking(self) -> std::io::Result<Vec<u8>> {
+        use std::io::Read;
+        match self {
+            Self::File { file, len } => {
+                let mut file =
+                    file.try_into_std().map_err(|_| std::io::Error::other("the image file is being read"))?;
+                let mut bytes = Vec::with_capacity(usize::try_from(len).unwrap_or(0));
+                file.read_to_end(&mut bytes)?;
+                Ok(bytes)
+            }
+            Self::Bytes(bytes) => Ok(bytes),
+        }
     }
 }
 
@@ -302,5 +349,15 @@ impl Store for Gallery {
     async fn read_image(&self, image_path: &str, _image_sha256: &str) -> anyhow::Result<Vec<u8>> {
         let path = self.dir().join(image_path);
         tokio::fs::read(&path).await.with_context(|| format!("reading {}", path.display()))
+    }
+    async fn open_image(&self, image_path: &str, _image_sha256: &str) -> anyhow::Result<Option<ImageSource>> {
+        let path = self.dir().join(image_path);
+        let file = match tokio::fs::File::open(&path).await {
+            Ok(file) => file,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("opening {}", path.display())),
+        };
+        let len = file.metadata().await.with_context(|| format!("reading {}", path.display()))?.len();
+        Ok(Some(ImageSource::File { file, len }))
     }
 }

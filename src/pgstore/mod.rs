@@ -31,8 +31,8 @@ pub use import::{ImportReport, PgImport};
 pub use view::PgView;
 
 use crate::gallery::{
-    AddOutcome, CompactReport, DiskBytes, EnqueueError, GalleryConfig, GalleryStats, IndexedPanorama, IngestJob,
-    LivePanoramas, PanoramaRecord, Store, StoreView, Upload, WindowSpan, check_panorama,
+    AddOutcome, CompactReport, DiskBytes, EnqueueError, GalleryConfig, GalleryStats, ImageSource, IndexedPanorama,
+    IngestJob, LivePanoramas, PanoramaRecord, Store, StoreView, Upload, WindowSpan, check_panorama,
 };
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("migrations/postgres");
@@ -84,7 +84,18 @@ pub struct PgStore {
     /// One reload of the view at a time.
     reload_lock: Arc<tokio::sync::Mutex<()>>,
     refresher: tokio::task::JoinHandle<()>,
+    /// Image reads for clients (`open_image`) that may hold a pooled connection at once: a quarter
+    /// of the pool, so a flood of them leaves the rest to searches, ingest and lease renewals.
+    client_image_reads: tokio::sync::Semaphore,
 }
+
+/// How long a client's image read waits for its turn before it is refused ([`ImageReadsBusy`]).
+const IMAGE_READ_WAIT: Duration = Duration::from_secs(1);
+
+/// Every place for clients' image reads stayed taken for [`IMAGE_READ_WAIT`]; retry shortly.
+#[derive(Debug, thiserror::Error)]
+#[error("too many image reads at once")]
+pub struct ImageReadsBusy;
 
 impl Drop for PgStore {
     fn drop(&mut self) {
@@ -125,7 +136,8 @@ impl PgStore {
         let current = Arc::new(ArcSwap::from_pointee(view));
         let reload_lock = Arc::new(tokio::sync::Mutex::new(()));
         let refresher = tokio::spawn(refresh_loop(pool.clone(), Arc::downgrade(&current), Arc::clone(&reload_lock)));
-        Ok(Self { pool, current, reload_lock, refresher })
+        let client_image_reads = tokio::sync::Semaphore::new((options.max_connections as usize / 4).max(1));
+        Ok(Self { pool, current, reload_lock, refresher, client_image_reads })
     }
 
     /// Reloads the view if the database has moved past it (other nodes' writes).
@@ -755,6 +767,15 @@ impl Store for PgStore {
     /// From the `images` table (the path is only its name there), so every node reads every upload.
     async fn read_image(&self, image_path: &str, image_sha256: &str) -> anyhow::Result<Vec<u8>> {
         self.image(image_sha256).await?.with_context(|| format!("the Postgres gallery holds no image {image_path}"))
+    }
+
+    /// The row's bytes, read while holding one of the places of `client_image_reads`.
+    async fn open_image(&self, _image_path: &str, image_sha256: &str) -> anyhow::Result<Option<ImageSource>> {
+        let _turn = tokio::time::timeout(IMAGE_READ_WAIT, self.client_image_reads.acquire())
+            .await
+            .map_err(|_| ImageReadsBusy)?
+            .context("the image read semaphore is closed")?;
+        Ok(self.image(image_sha256).await?.map(ImageSource::Bytes))
     }
 
     async fn ping(&self) -> anyhow::Result<()> {
