@@ -366,7 +366,7 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: conflict, message: "external id \"pano_1\" already belongs to panorama 3"}}
     TooLarge:
-      description: "The body is over the byte limit (payload_too_large; a declared Content-Length over it is refused before the body is read), or the image declares more pixels than allowed (image_too_large)."
+      description: "The body is over the byte limit (payload_too_large; a declared Content-Length over it is refused before the body is read), or the image declares more pixels than allowed, or would decode to more bytes than its budget (4 a pixel of the pixel limit; 16-bit samples and alpha count, a PNG that is not interlaced is read into 3 a pixel) (image_too_large)."
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}

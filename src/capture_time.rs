@@ -11,14 +11,18 @@
 
 use anyhow::{Context, bail};
 
+// A date's text is the client's (an upload field): quoted at most 64 characters.
+use crate::api::error::clip;
+
 /// Checks `text` and returns it in the stored form (see the module docs). Accepts `YYYY`,
 /// `YYYY-MM`, `YYYY-MM-DD`, EXIF's `YYYY:MM:DD HH:MM:SS`, and
 /// `YYYY-MM-DD[T ]HH:MM:SS[.fff][Z|±HH:MM|±HHMM]`.
 pub fn normalize(text: &str) -> anyhow::Result<String> {
     parse(text.trim()).with_context(|| {
         format!(
-            "captured_at {text:?} is not a date: expected RFC 3339 (2021-07-29T11:16:42Z), EXIF (2021:07:29 \
-             11:16:42) or a date (2021-07-29)"
+            "captured_at {:?} is not a date: expected RFC 3339 (2021-07-29T11:16:42Z), EXIF (2021:07:29 \
+             11:16:42) or a date (2021-07-29)",
+            clip(text)
         )
     })
 }
@@ -103,23 +107,23 @@ fn offset(text: &str) -> anyhow::Result<String> {
     }
     let (sign, rest) = text.split_at(1);
     if sign != "+" && sign != "-" {
-        bail!("unexpected {text:?} after the time");
+        bail!("unexpected {:?} after the time", clip(text));
     }
     let (hours, minutes) = match rest.len() {
         5 if rest.as_bytes()[2] == b':' => (&rest[0..2], &rest[3..5]),
         4 => (&rest[0..2], &rest[2..4]),
-        _ => bail!("offset {text:?} is not ±HH:MM"),
+        _ => bail!("offset {:?} is not ±HH:MM", clip(text)),
     };
     let (hours, minutes) = (digits(hours)?, digits(minutes)?);
     if hours > 23 || minutes > 59 {
-        bail!("offset {text:?} out of range");
+        bail!("offset {:?} out of range", clip(text));
     }
     Ok(format!("{sign}{hours:02}:{minutes:02}"))
 }
 
 fn digits(text: &str) -> anyhow::Result<u32> {
     if text.is_empty() || !text.bytes().all(|b| b.is_ascii_digit()) {
-        bail!("{text:?} is not a number");
+        bail!("{:?} is not a number", clip(text));
     }
     Ok(text.parse()?)
 }

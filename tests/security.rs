@@ -1,6 +1,6 @@
-//! Security (issue 17): per-client rate limiting of `/v1/localize` (429 `rate_limited` with
-//! Retry-After, off by default), CORS off unless origins are configured, and the admin token never
-//! in the server's log, even at debug.
+//! Security (issues 17 and 33): per-client rate limiting of `/v1/localize` (429 `rate_limited` with
+//! Retry-After, off by default), CORS off unless origins are configured, the admin token never in
+//! the server's log, even at trace, taken from a file, and its `Bearer` scheme in any case.
 
 mod common;
 
@@ -80,18 +80,14 @@ fn cors_is_off_unless_origins_are_configured() {
 }
 
 #[test]
-fn the_admin_token_never_appears_in_the_log_even_at_debug() {
+fn the_admin_token_never_appears_in_the_log_even_at_trace() {
     let (dir, gallery) = base_gallery_copy();
     let log_path = dir.path().join("serve.log");
     let log = std::fs::File::create(&log_path).unwrap();
     let wrong = "wrong-token-that-is-also-secret-4242";
-    let server = Server::start_with_stderr(
-        &gallery,
-        &[],
-        Some(ADMIN_TOKEN),
-        &[("PANOLOC_LOG", "debug"), ("RUST_LOG", "trace")],
-        Stdio::from(log),
-    );
+    // PANOLOC_LOG is the filter the binary reads (RUST_LOG is not): every target at trace.
+    let server =
+        Server::start_with_stderr(&gallery, &[], Some(ADMIN_TOKEN), &[("PANOLOC_LOG", "trace")], Stdio::from(log));
     // The token on every admin route, right and wrong, with a body the server refuses after reading.
     let tiny = {
         let mut out = Vec::new();
@@ -112,7 +108,74 @@ fn the_admin_token_never_appears_in_the_log_even_at_debug() {
     assert_eq!(server.terminate().code(), Some(0));
     let text = std::fs::read_to_string(&log_path).unwrap();
     assert!(text.contains("request") && text.contains("/v1/admin/panoramas"), "the log was not captured: {text}");
-    assert!(text.to_ascii_lowercase().contains("debug"), "no debug lines in the log: {text}");
+    // Trace for real: hyper's, axum's and panoloc's own lines at trace, and plenty of them.
+    let trace_lines = text.lines().filter(|l| l.contains("TRACE")).count();
+    assert!(trace_lines >= 50, "{trace_lines} trace lines in the log: {text}");
+    assert!(text.contains("DEBUG"), "no debug lines in the log: {text}");
     assert!(!text.contains(ADMIN_TOKEN), "the admin token is in the log");
     assert!(!text.contains(wrong), "a presented token is in the log");
+}
+
+/// `GET /v1/admin/jobs/999` with an `Authorization` header as given: the status (404 once authorized).
+fn job_status(server: &Server, authorization: &str) -> u16 {
+    let request = ureq::http::Request::builder()
+        .uri(server.url("/v1/admin/jobs/999"))
+        .header("authorization", authorization)
+        .body(Vec::new())
+        .unwrap();
+    server.agent.run(request).unwrap().status().as_u16()
+}
+
+#[test]
+fn the_admin_token_comes_from_a_file_its_scheme_in_any_case_and_the_flag_is_warned_of() {
+    let (dir, gallery) = base_gallery_copy();
+    let token_file = dir.path().join("admin_token");
+    std::fs::write(&token_file, format!("{ADMIN_TOKEN}\n")).unwrap();
+    let log_path = dir.path().join("serve.log");
+    let file_flag = ["--admin-token-file", token_file.to_str().unwrap()];
+    let server = Server::start_with_stderr(&gallery, &file_flag, None, &[], Stdio::from(std::fs::File::create(&log_path).unwrap()));
+    // RFC 6750 after RFC 9110: the scheme is case-insensitive; the trailing newline is not the token's.
+    for scheme in ["Bearer", "bearer", "BEARER", "bEaReR"] {
+        assert_eq!(job_status(&server, &format!("{scheme} {ADMIN_TOKEN}")), 404, "{scheme}");
+    }
+    assert_eq!(job_status(&server, &format!("Bearer  {ADMIN_TOKEN}")), 404, "two spaces");
+    for wrong in [format!("Bearer {ADMIN_TOKEN}x"), format!("Basic {ADMIN_TOKEN}"), format!("Bearer{ADMIN_TOKEN}"), ADMIN_TOKEN.into()] {
+        assert_eq!(job_status(&server, &wrong), 401, "{wrong}");
+    }
+    assert_eq!(server.terminate().code(), Some(0));
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(!log.contains("process list"), "a token from a file is not warned of: {log}");
+
+    // From the environment: no warning. On the command line: a warning at start.
+    for (flags, env_token, warned) in [(vec![], Some(ADMIN_TOKEN), false), (vec!["--admin-token", ADMIN_TOKEN], None, true)] {
+        let log_path = dir.path().join("serve-flag.log");
+        let log = Stdio::from(std::fs::File::create(&log_path).unwrap());
+        let server = Server::start_with_stderr(&gallery, &flags, env_token, &[], log);
+        assert_eq!(job_status(&server, &format!("Bearer {ADMIN_TOKEN}")), 404);
+        assert_eq!(server.terminate().code(), Some(0));
+        let log = std::fs::read_to_string(&log_path).unwrap();
+        assert_eq!(log.contains("WARN") && log.contains("process list"), warned, "flags {flags:?}: {log}");
+        assert!(!log.contains(ADMIN_TOKEN), "the token is in the log");
+    }
+
+    // A file and a token at once, or an empty file: the server refuses to start, saying why.
+    let both = common::server::panoloc()
+        .args(["serve", "--addr", "127.0.0.1:0", "--gallery"])
+        .arg(&gallery)
+        .args(file_flag)
+        .env("PANOLOC_ADMIN_TOKEN", ADMIN_TOKEN)
+        .output()
+        .unwrap();
+    assert!(!both.status.success());
+    assert!(String::from_utf8_lossy(&both.stderr).contains("give the admin token once"), "{both:?}");
+    std::fs::write(&token_file, "\n").unwrap();
+    let empty = common::server::panoloc()
+        .args(["serve", "--addr", "127.0.0.1:0", "--gallery"])
+        .arg(&gallery)
+        .args(file_flag)
+        .env_remove("PANOLOC_ADMIN_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!empty.status.success());
+    assert!(String::from_utf8_lossy(&empty.stderr).contains("is empty"), "{empty:?}");
 }

@@ -14,7 +14,7 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
 use super::SharedState;
-use super::error::{ApiError, ApiResult};
+use super::error::{ApiError, ApiResult, clip};
 use super::localize::{check_min_size, image_error, pool_error};
 use super::upload::read_upload;
 use crate::encoder::preprocess;
@@ -34,15 +34,18 @@ fn authorize(state: &SharedState, headers: &HeaderMap) -> ApiResult<()> {
             "admin routes are disabled: start the server with PANOLOC_ADMIN_TOKEN (and not --read-only)",
         ));
     };
-    let given = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .unwrap_or("");
+    let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(bearer_token).unwrap_or("");
     if !constant_time_eq(given.as_bytes(), expected.as_bytes()) {
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "a valid admin bearer token is required"));
     }
     Ok(())
+}
+
+/// The token of an `Authorization: Bearer <token>` value; the scheme's case does not matter (RFC 6750,
+/// after RFC 9110's auth-scheme), and one or more spaces may follow it.
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
 }
 
 /// Equal-length inputs take the same time whatever their contents; the length itself is not secret.
@@ -196,7 +199,11 @@ pub async fn ingest(
         .enqueue(Upload { meta, image_bytes: &upload.bytes, image_extension: upload.extension, image_sha256: sha256 })
         .await
         .map_err(|e| match e {
-            EnqueueError::ExternalIdTaken(..) => ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string()),
+            EnqueueError::ExternalIdTaken(external_id, id) => ApiError::new(
+                StatusCode::CONFLICT,
+                "conflict",
+                format!("external id {:?} already belongs to panorama {id}", clip(&external_id)),
+            ),
             EnqueueError::Other(e) => ApiError::from(e),
         })?;
     service.ingest_wakeup.notify_one();
@@ -223,7 +230,7 @@ pub async fn ingest(
 pub async fn job(State(state): State<SharedState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
     authorize(&state, &headers)?;
     let service = state.service()?;
-    let id: i64 = id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{id:?} is not a job id")))?;
+    let id: i64 = id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{:?} is not a job id", clip(&id))))?;
     let job = service.store.job(id).await?.ok_or_else(|| ApiError::not_found(format!("no job {id}")))?;
     Ok((StatusCode::OK, Json(JobView::from(&job))).into_response())
 }
@@ -243,7 +250,7 @@ pub async fn delete(
     authorize(&state, &headers)?;
     let service = state.service()?;
     let id: i64 =
-        id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{id:?} is not a panorama id")))?;
+        id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{:?} is not a panorama id", clip(&id))))?;
     if service.store.delete(id).await? || service.store.cancel_queued(id).await? {
         return Ok(Json(Deleted { panorama_id: id, deleted: true }));
     }

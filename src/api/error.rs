@@ -117,6 +117,18 @@ impl IntoResponse for ApiError {
     }
 }
 
+/// Most characters of a client's text an error message quotes.
+pub const MAX_QUOTED_CHARS: usize = 64;
+
+/// A client's text as an error message quotes it: its first [`MAX_QUOTED_CHARS`] characters, so a
+/// megabyte field, name or id is not echoed back whole.
+pub fn clip(text: &str) -> String {
+    match text.char_indices().nth(MAX_QUOTED_CHARS) {
+        Some((end, _)) => format!("{}...", &text[..end]),
+        None => text.to_string(),
+    }
+}
+
 /// The code of an error answer that only has a status (made by axum, tower-http or hyper).
 pub fn code_for_status(status: StatusCode) -> &'static str {
     match status.as_u16() {

@@ -17,6 +17,7 @@ pub mod memory;
 pub mod metrics;
 pub mod ops;
 pub mod panoramas;
+mod part_headers;
 pub mod pool;
 pub mod rate_limit;
 pub mod store;
@@ -273,14 +274,14 @@ fn cors_layer(origins: &[String]) -> Option<tower_http::cors::CorsLayer> {
 }
 
 async fn not_found(method: Method, uri: axum::http::Uri) -> ApiError {
-    ApiError::not_found(format!("no route for {method} {}", uri.path()))
+    ApiError::not_found(format!("no route for {method} {}", error::clip(uri.path())))
 }
 
 async fn method_not_allowed(method: Method, uri: axum::http::Uri) -> ApiError {
     ApiError::new(
         StatusCode::METHOD_NOT_ALLOWED,
         "method_not_allowed",
-        format!("{method} is not allowed on {}", uri.path()),
+        format!("{method} is not allowed on {}", error::clip(uri.path())),
     )
 }
 
@@ -313,8 +314,9 @@ async fn json_errors(response: Response) -> Response {
     }
     let (parts, body) = response.into_parts();
     let text = axum::body::to_bytes(body, 4096).await.map(|b| String::from_utf8_lossy(&b).trim().to_string());
+    // Rejections quote the client's text (a query string, a path segment): clipped, whole message.
     let message = match text {
-        Ok(text) if !text.is_empty() => text,
+        Ok(text) if !text.is_empty() => error::clip(&text),
         _ => status.canonical_reason().unwrap_or("error").to_string(),
     };
     let mut out = ApiError::new(status, error::code_for_status(status), message).into_response();

@@ -10,10 +10,12 @@
 use std::collections::HashMap;
 
 use axum::body::Bytes;
+use axum::extract::multipart::MultipartError;
 use axum::extract::{FromRequest, Multipart, Request};
 use axum::http::{StatusCode, header};
 
-use super::error::{ApiError, ApiResult};
+use super::error::{ApiError, ApiResult, clip};
+use super::part_headers;
 use crate::image_kind::{HEIF_UNSUPPORTED, ImageKind};
 
 /// Parts a form may have: an image and a handful of fields. Thousands of tiny parts are refused
@@ -36,15 +38,6 @@ impl UploadedImage {
                 ApiError::bad_request("invalid_field", format!("field {name}: cannot parse {:?}", clip(text)))
             }),
         }
-    }
-}
-
-/// A client's text as an error message quotes it: its first 64 characters, so a megabyte field is
-/// not echoed back whole.
-fn clip(text: &str) -> String {
-    match text.char_indices().nth(64) {
-        Some((end, _)) => format!("{}...", &text[..end]),
-        None => text.to_string(),
     }
 }
 
@@ -72,8 +65,9 @@ pub async fn read_upload(request: Request, limit: usize, query: HashMap<String, 
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "unsupported_media_type",
                 format!(
-                    "content type {declared} is not accepted; use multipart/form-data, image/jpeg, image/png or \
-                     image/webp"
+                    "content type {} is not accepted; use multipart/form-data, image/jpeg, image/png or \
+                     image/webp",
+                    clip(declared)
                 ),
             )),
         },
@@ -100,9 +94,19 @@ async fn read_multipart(
     limit: usize,
     mut fields: HashMap<String, String>,
 ) -> ApiResult<UploadedImage> {
+    let request = match request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) {
+        Some(content_type) => match multer::parse_boundary(content_type) {
+            Ok(boundary) => request.map(|body| {
+                axum::body::Body::from_stream(part_headers::bounded(body.into_data_stream(), &boundary))
+            }),
+            // Multipart::from_request refuses it below.
+            Err(_) => request,
+        },
+        None => request,
+    };
     let mut form = Multipart::from_request(request, &())
         .await
-        .map_err(|e| ApiError::bad_request("invalid_multipart", e.body_text()))?;
+        .map_err(|e| ApiError::bad_request("invalid_multipart", clip(&e.body_text())))?;
     let mut image = None;
     // The first file part under another name (`photo`, `file`...), for the error if `image` is missing.
     let mut stray_file: Option<String> = None;
@@ -112,7 +116,7 @@ async fn read_multipart(
         let field = match form.next_field().await {
             Ok(Some(field)) => field,
             Ok(None) => break,
-            Err(e) => return Err(multipart_error(e.status(), e.body_text(), limit)),
+            Err(e) => return Err(multipart_error(&e, limit)),
         };
         parts += 1;
         if parts > MAX_PARTS {
@@ -124,7 +128,7 @@ async fn read_multipart(
         let name = field.name().unwrap_or("").to_string();
         let declared = field.content_type().map(str::to_ascii_lowercase);
         let has_filename = field.file_name().is_some();
-        let data = field.bytes().await.map_err(|e| multipart_error(e.status(), e.body_text(), limit))?;
+        let data = field.bytes().await.map_err(|e| multipart_error(&e, limit))?;
         total += data.len();
         if total > limit {
             return Err(too_large(limit));
@@ -139,13 +143,13 @@ async fn read_multipart(
             stray_file.get_or_insert(name);
         } else if !name.is_empty() {
             let text = String::from_utf8(data.to_vec())
-                .map_err(|_| ApiError::bad_request("invalid_field", format!("field {name} is not UTF-8 text")))?;
+                .map_err(|_| ApiError::bad_request("invalid_field", format!("field {} is not UTF-8 text", clip(&name))))?;
             fields.insert(name, text);
         }
     }
     let (bytes, declared) = image.ok_or_else(|| match &stray_file {
         Some(name) => {
-            ApiError::bad_request("missing_image", format!("expected a file field named `image` (got `{name}`)"))
+            ApiError::bad_request("missing_image", format!("expected a file field named `image` (got `{}`)", clip(name)))
         }
         None => ApiError::bad_request("missing_image", "no `image` part in the form"),
     })?;
@@ -174,10 +178,18 @@ fn body_error(err: &axum::Error, limit: usize) -> ApiError {
     }
 }
 
-fn multipart_error(status: StatusCode, text: String, limit: usize) -> ApiError {
-    if status == StatusCode::PAYLOAD_TOO_LARGE {
-        too_large(limit)
-    } else {
-        ApiError::bad_request("invalid_multipart", text)
+fn multipart_error(err: &MultipartError, limit: usize) -> ApiError {
+    if err.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        return too_large(limit);
     }
+    if let Some(bound) = cause::<part_headers::PartHeadersTooLong>(err) {
+        return ApiError::bad_request("invalid_multipart", bound.to_string());
+    }
+    // multer's messages name the field, whose name is the client's.
+    ApiError::bad_request("invalid_multipart", clip(&err.body_text()))
+}
+
+/// The first error of type `E` among `err` and its sources.
+fn cause<'a, E: std::error::Error + 'static>(err: &'a (dyn std::error::Error + 'static)) -> Option<&'a E> {
+    std::iter::successors(Some(err), |e| e.source()).find_map(|e| e.downcast_ref::<E>())
 }

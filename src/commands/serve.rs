@@ -1,8 +1,10 @@
 //! `panoloc serve`: the HTTP service over one gallery (a directory, or `--database-url postgres://...`).
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::time::Duration;
 
+use anyhow::Context;
 use clap::Args;
 use panoloc::api::{self, ServeConfig};
 
@@ -18,9 +20,15 @@ pub struct ServeArgs {
     /// Address to listen on (port 0 picks a free port, printed on stdout).
     #[arg(long, default_value = "127.0.0.1:8080", env = "PANOLOC_ADDR")]
     pub addr: SocketAddr,
-    /// Bearer token of the admin routes; without one they are disabled.
+    /// Bearer token of the admin routes; without one they are disabled. Give it in the environment
+    /// (PANOLOC_ADMIN_TOKEN) or with --admin-token-file: as this flag it shows in the process list
+    /// to every user of the machine, and the server logs a warning at start.
     #[arg(long, env = "PANOLOC_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
+    /// A file that holds the admin token, read once at start (a trailing newline is trimmed): for
+    /// secrets mounted as files (Docker, Kubernetes). Not with PANOLOC_ADMIN_TOKEN or --admin-token.
+    #[arg(long, env = "PANOLOC_ADMIN_TOKEN_FILE", value_name = "PATH")]
+    pub admin_token_file: Option<PathBuf>,
     /// Open the gallery read-only (beside another process that writes); no admin routes. It serves
     /// the gallery as it was at start: restart it to see later writes (over a database, other
     /// nodes' writes show within a second). PANOLOC_READ_ONLY takes
@@ -118,7 +126,7 @@ impl ServeArgs {
             anyhow::bail!("--job-lease-s {} must be from 0.1 to 86400 seconds", self.job_lease_s);
         }
         Ok(ServeConfig {
-            admin_token: self.admin_token.clone().filter(|t| !t.is_empty()),
+            admin_token: self.admin_token()?,
             read_only: self.read_only,
             encode_workers: self.encode_workers.max(1),
             queue_depth: self.queue_depth,
@@ -146,6 +154,33 @@ impl ServeArgs {
             database_url: self.store.database_url.clone().filter(|u| !u.is_empty()),
             ..ServeConfig::new(self.store.dir.gallery.clone(), self.addr)
         })
+    }
+}
+
+impl ServeArgs {
+    /// The admin token from the environment, the flag or the file; a warning when it came from
+    /// the flag (clap fills the field from the variable too: a flag's value differs from it).
+    fn admin_token(&self) -> anyhow::Result<Option<String>> {
+        let token = self.admin_token.clone().filter(|t| !t.is_empty());
+        let Some(path) = &self.admin_token_file else {
+            if token.is_some() && std::env::var("PANOLOC_ADMIN_TOKEN").ok() != token {
+                tracing::warn!(
+                    "the admin token was given with --admin-token, which every user of this machine can read in \
+                     the process list; set PANOLOC_ADMIN_TOKEN or use --admin-token-file instead"
+                );
+            }
+            return Ok(token);
+        };
+        if token.is_some() {
+            anyhow::bail!("give the admin token once: --admin-token-file, or PANOLOC_ADMIN_TOKEN (--admin-token)");
+        }
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading the admin token file {}", path.display()))?;
+        let token = text.strip_suffix('\n').map_or(text.as_str(), |t| t.strip_suffix('\r').unwrap_or(t));
+        if token.is_empty() {
+            anyhow::bail!("the admin token file {} is empty", path.display());
+        }
+        Ok(Some(token.to_string()))
     }
 }
 

@@ -10,6 +10,7 @@ use std::path::Path;
 
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
+use image::metadata::Orientation;
 use image::{DynamicImage, ImageDecoder, ImageReader, RgbImage};
 
 use crate::image_kind::ImageKind;
@@ -84,15 +85,36 @@ fn normalise_into(image: &RgbImage, out: &mut [f32]) {
     }
 }
 
-/// An image whose header declares more pixels than allowed; nothing was decoded. Callers that
-/// answer "too large" rather than "bad image" look for it with `downcast_ref`.
+/// An image whose header declares more pixels than allowed, or whose decoded samples would take more
+/// bytes than the budget (`decoded_bytes`); nothing was decoded. Callers that answer "too large"
+/// rather than "bad image" look for it with `downcast_ref`.
 #[derive(Debug, thiserror::Error)]
-#[error("image is {width}x{height}, more than the limit of {limit} pixels")]
+#[error("{}", self.describe())]
 pub struct TooManyPixels {
     pub width: u32,
     pub height: u32,
     pub limit: u64,
+    /// (bytes the decoder would fill, the budget) when the bytes are what is over.
+    pub decoded_bytes: Option<(u64, u64)>,
 }
+
+impl TooManyPixels {
+    fn describe(&self) -> String {
+        let Self { width, height, limit, decoded_bytes } = self;
+        match decoded_bytes {
+            None => format!("image is {width}x{height}, more than the limit of {limit} pixels"),
+            Some((bytes, budget)) => format!(
+                "image is {width}x{height} and decodes to {bytes} bytes (16-bit samples and alpha count), more \
+                 than the budget of {budget} bytes"
+            ),
+        }
+    }
+}
+
+/// Bytes a decoder may fill per pixel of the pixel budget (RGBA8 at the budget): 16-bit samples
+/// and alpha count against it. PNGs that are not interlaced never reach it: they are read row by
+/// row straight into RGB8 ([`decode_png_rows`]).
+pub const DECODED_BYTES_PER_BUDGET_PIXEL: u64 = 4;
 
 /// Decodes an encoded image (JPEG, PNG or WebP), applies its EXIF orientation and converts it to RGB.
 ///
@@ -108,6 +130,11 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> anyhow::Result<RgbImage> {
         bail!("truncated JPEG: no end-of-image marker after the last scan");
     }
     let bytes = without_png_ancillary_blobs(bytes);
+    if ImageKind::sniff(&bytes) == Some(ImageKind::Png)
+        && let Some(image) = decode_png_rows(&bytes, max_pixels)?
+    {
+        return Ok(image);
+    }
     let reader = ImageReader::new(Cursor::new(&bytes[..])).with_guessed_format().context("reading image")?;
     decode_with(reader, max_pixels)
 }
@@ -175,12 +202,113 @@ fn decode_with<R: std::io::BufRead + std::io::Seek>(
         bail!("image has no pixels ({w}x{h})");
     }
     if u64::from(w) * u64::from(h) > max_pixels {
-        return Err(TooManyPixels { width: w, height: h, limit: max_pixels }.into());
+        return Err(TooManyPixels { width: w, height: h, limit: max_pixels, decoded_bytes: None }.into());
     }
-    let orientation = decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut image = DynamicImage::from_decoder(decoder).context("decoding image")?;
+    let budget = max_pixels.saturating_mul(DECODED_BYTES_PER_BUDGET_PIXEL);
+    if decoder.total_bytes() > budget {
+        let decoded_bytes = Some((decoder.total_bytes(), budget));
+        return Err(TooManyPixels { width: w, height: h, limit: max_pixels, decoded_bytes }.into());
+    }
+    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
+    // RGB8 first: the rotation then copies 3 bytes a pixel, not the decoder's 8.
+    let mut image = DynamicImage::ImageRgb8(DynamicImage::from_decoder(decoder).context("decoding image")?.into_rgb8());
     image.apply_orientation(orientation);
     Ok(image.into_rgb8())
+}
+
+/// A PNG that is not interlaced, decoded a row at a time into its oriented place in an RGB8
+/// buffer: the only full-size allocation is the result, whatever the bit depth and channels
+/// (a 16-bit RGBA image would take 8 bytes a pixel in the image crate's buffer, then as much
+/// again for a rotation). The same pixels as the image crate's decode, `into_rgb8` and orientation
+/// (EXPAND as it sets it, its rounding of 16-bit samples, alpha dropped). None: interlaced, for
+/// the general path.
+fn decode_png_rows(bytes: &[u8], max_pixels: u64) -> anyhow::Result<Option<RgbImage>> {
+    let mut decoder = png::Decoder::new(Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder.read_info().context("decoding image")?;
+    let info = reader.info();
+    let (w, h) = (info.width, info.height);
+    if info.interlaced {
+        return Ok(None);
+    }
+    if w == 0 || h == 0 {
+        bail!("image has no pixels ({w}x{h})");
+    }
+    if u64::from(w) * u64::from(h) > max_pixels {
+        return Err(TooManyPixels { width: w, height: h, limit: max_pixels, decoded_bytes: None }.into());
+    }
+    let orientation = info
+        .exif_metadata
+        .as_deref()
+        .and_then(Orientation::from_exif_chunk)
+        .unwrap_or(Orientation::NoTransforms);
+    let (color, depth) = reader.output_color_type();
+    let channels = color.samples();
+    let wide = depth == png::BitDepth::Sixteen;
+    let sample = |row: &[u8], i: usize| -> u8 {
+        if wide {
+            // The image crate's u16 -> u8: round(v * 255 / 65535).
+            ((u32::from(u16::from_be_bytes([row[2 * i], row[2 * i + 1]])) + 128) / 257) as u8
+        } else {
+            row[i]
+        }
+    };
+    let place = Placement::new(orientation, w, h);
+    let mut out = vec![0u8; w as usize * h as usize * 3];
+    let mut y = 0u32;
+    while let Some(row) = reader.next_row().context("decoding image")? {
+        anyhow::ensure!(y < h, "more rows than the header declares");
+        let row = row.data();
+        for x in 0..w as usize {
+            let at = x * channels;
+            let rgb = match channels {
+                1 | 2 => [sample(row, at); 3],
+                _ => [sample(row, at), sample(row, at + 1), sample(row, at + 2)],
+            };
+            let to = place.index(x as u32, y) * 3;
+            out[to..to + 3].copy_from_slice(&rgb);
+        }
+        y += 1;
+    }
+    anyhow::ensure!(y == h, "decoding image: {y} of {h} rows");
+    let (ow, oh) = place.dimensions;
+    Ok(Some(RgbImage::from_raw(ow, oh, out).expect("the buffer fits the oriented size")))
+}
+
+/// Where an EXIF orientation puts source pixel (x, y) of a `w` x `h` image, as image's
+/// `apply_orientation` does (rotations are clockwise, a flip follows its rotation).
+struct Placement {
+    orientation: Orientation,
+    w: usize,
+    h: usize,
+    dimensions: (u32, u32),
+}
+
+impl Placement {
+    fn new(orientation: Orientation, w: u32, h: u32) -> Self {
+        let turned = matches!(
+            orientation,
+            Orientation::Rotate90 | Orientation::Rotate270 | Orientation::Rotate90FlipH | Orientation::Rotate270FlipH
+        );
+        let dimensions = if turned { (h, w) } else { (w, h) };
+        Self { orientation, w: w as usize, h: h as usize, dimensions }
+    }
+
+    /// The pixel index in the oriented image.
+    fn index(&self, x: u32, y: u32) -> usize {
+        let (x, y, w, h) = (x as usize, y as usize, self.w, self.h);
+        let (ox, oy) = match self.orientation {
+            Orientation::NoTransforms => (x, y),
+            Orientation::Rotate90 => (h - 1 - y, x),
+            Orientation::Rotate180 => (w - 1 - x, h - 1 - y),
+            Orientation::Rotate270 => (y, w - 1 - x),
+            Orientation::FlipHorizontal => (w - 1 - x, y),
+            Orientation::FlipVertical => (x, h - 1 - y),
+            Orientation::Rotate90FlipH => (y, x),
+            Orientation::Rotate270FlipH => (h - 1 - y, w - 1 - x),
+        };
+        oy * self.dimensions.0 as usize + ox
+    }
 }
 
 #[cfg(test)]
@@ -231,6 +359,92 @@ mod tests {
         // Inflating the profile took 1.2 s on the code before the cap; the pixels take microseconds.
         assert!(took < std::time::Duration::from_millis(300), "decoding took {took:?}");
         assert!(matches!(without_png_ancillary_blobs(&png), std::borrow::Cow::Borrowed(_)), "nothing to drop");
+    }
+
+    /// A TIFF-structured EXIF block (big-endian) with one tag: Orientation = `n`.
+    fn exif_orientation(n: u16) -> Vec<u8> {
+        let mut exif = b"MM\0\x2a\0\0\0\x08".to_vec();
+        exif.extend_from_slice(&1u16.to_be_bytes());
+        exif.extend_from_slice(&[0x01, 0x12, 0, 3, 0, 0, 0, 1]);
+        exif.extend_from_slice(&n.to_be_bytes());
+        exif.extend_from_slice(&[0, 0, 0, 0, 0, 0]);
+        exif
+    }
+
+    /// The image crate's own decode, orientation and conversion: what `decode_png_rows` must match.
+    fn decoded_by_the_image_crate(png: &[u8]) -> RgbImage {
+        let mut decoder = ImageReader::new(Cursor::new(png)).with_guessed_format().unwrap().into_decoder().unwrap();
+        let orientation = decoder.orientation().unwrap();
+        let mut image = DynamicImage::from_decoder(decoder).unwrap();
+        image.apply_orientation(orientation);
+        image.into_rgb8()
+    }
+
+    #[test]
+    fn pngs_of_every_depth_and_orientation_decode_row_by_row_to_the_image_crates_pixels() {
+        let (w, h) = (7u32, 5u32);
+        let v = |x: u32, y: u32, c: u32| ((x * 7919 + y * 104_729 + c * 31_337) % 65_536) as u16;
+        let rgba16 = image::Rgba16Image::from_fn(w, h, |x, y| image::Rgba([v(x, y, 0), v(x, y, 1), v(x, y, 2), v(x, y, 3)]));
+        let base = DynamicImage::ImageRgba16(rgba16);
+        let images = [
+            DynamicImage::ImageLuma8(base.to_luma8()),
+            DynamicImage::ImageLumaA8(base.to_luma_alpha8()),
+            DynamicImage::ImageRgb8(base.to_rgb8()),
+            DynamicImage::ImageRgba8(base.to_rgba8()),
+            DynamicImage::ImageLuma16(base.to_luma16()),
+            DynamicImage::ImageLumaA16(base.to_luma_alpha16()),
+            DynamicImage::ImageRgb16(base.to_rgb16()),
+            base.clone(),
+        ];
+        let mut pngs: Vec<Vec<u8>> = images
+            .iter()
+            .map(|image| {
+                let mut out = Vec::new();
+                image.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).unwrap();
+                out
+            })
+            .collect();
+        // A 4-bit palette with transparency: EXPAND makes it RGBA.
+        let mut indexed = Vec::new();
+        {
+            let mut encoder = png::Encoder::new(&mut indexed, w, h);
+            encoder.set_color(png::ColorType::Indexed);
+            encoder.set_depth(png::BitDepth::Four);
+            encoder.set_palette((0..16u8).flat_map(|i| [i * 16, 255 - i * 16, i * 5]).collect::<Vec<_>>());
+            encoder.set_trns(vec![0u8, 128, 255]);
+            let mut writer = encoder.write_header().unwrap();
+            let row = w.div_ceil(2) as usize;
+            writer.write_image_data(&(0..row * h as usize).map(|i| (i * 37 % 256) as u8).collect::<Vec<_>>()).unwrap();
+        }
+        pngs.push(indexed);
+        for (kind, png) in pngs.iter().enumerate() {
+            for n in 1..=8 {
+                let png = with_chunk(png, b"eXIf", &exif_orientation(n));
+                let rows = decode_png_rows(&png, DEFAULT_MAX_PIXELS).unwrap().expect("not interlaced");
+                assert_eq!(rows, decoded_by_the_image_crate(&png), "image {kind}, orientation {n}");
+                assert_eq!(decode_image(&png, DEFAULT_MAX_PIXELS).unwrap(), rows);
+            }
+        }
+        let err = decode_png_rows(&pngs[7], 34).unwrap_err();
+        assert!(err.downcast_ref::<TooManyPixels>().is_some(), "{err}");
+    }
+
+    #[test]
+    fn a_decoder_buffer_past_the_byte_budget_is_refused_before_decoding() {
+        // The general path (an interlaced PNG takes it) with 16-bit RGBA: 8 bytes a pixel.
+        let image = DynamicImage::ImageRgba16(image::Rgba16Image::from_pixel(4, 4, image::Rgba([9, 8, 7, 6])));
+        let mut png = Vec::new();
+        image.write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        let general = |max_pixels| {
+            decode_with(ImageReader::new(Cursor::new(&png[..])).with_guessed_format().unwrap(), max_pixels)
+        };
+        assert!(general(32).is_ok(), "128 bytes fit 32 pixels' budget");
+        let err = general(16).unwrap_err();
+        let big = err.downcast_ref::<TooManyPixels>().unwrap_or_else(|| panic!("{err}"));
+        assert_eq!(big.decoded_bytes, Some((128, 64)));
+        assert!(err.to_string().contains("16-bit samples and alpha count"), "{err}");
+        // Row by row it fits 16 pixels: it never fills 8 bytes a pixel.
+        assert_eq!(decode_image(&png, 16).unwrap(), image.to_rgb8());
     }
 
     #[test]
