@@ -70,7 +70,7 @@ paths:
           content:
             application/json:
               schema: {$ref: "#/components/schemas/Ready"}
-              example: {status: ready, panoramas: 5, windows: 80, encoder: mobilenetv2/mean/224x224+crop/bilinear}
+              example: {status: ready, panoramas: 5, windows: 80, encoder: mobilenetv2/mean/224x224+crop/bilinear, ingest: ready}
         "503": {$ref: "#/components/responses/NotReady"}
   /metrics:
     get:
@@ -228,7 +228,9 @@ paths:
         The upload is decoded and checked (an equirectangular 2:1 image within the pixel limit), stored
         durably with its job, and acknowledged with 202; indexing follows in the background. `?wait=true`
         waits for indexing (up to most of the request timeout; still queued after that is a 202). Posting an
-        image that is already indexed or queued returns its existing job.
+        image that is already indexed, or queued with the same fields (a retry), returns its existing job;
+        posting one that is queued with other fields is a 409 `conflict` naming its job (the queued fields
+        would be lost otherwise: wait for the job, or delete its panorama and post again).
       operationId: ingestPanorama
       security: [{adminToken: []}]
       parameters:
@@ -284,7 +286,7 @@ paths:
   /v1/admin/panoramas/{id}:
     delete:
       summary: Delete a panorama (admin).
-      description: A searchable panorama leaves search at once (a tombstone until compaction); one still queued is cancelled.
+      description: A searchable panorama leaves search at once (a tombstone until compaction); one still queued, or being indexed, is cancelled and never becomes searchable, even across a crash.
       operationId: deletePanorama
       security: [{adminToken: []}]
       parameters:
@@ -360,7 +362,7 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: not_found, message: no searchable panorama 42}}
     Conflict:
-      description: The external id already belongs to another panorama.
+      description: The external id already belongs to another panorama, or the image is queued already with other fields (the message names its job).
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
@@ -441,13 +443,14 @@ components:
         status: {type: string, enum: [ok]}
     Ready:
       type: object
-      required: [status, panoramas, windows, encoder]
+      required: [status, panoramas, windows, encoder, ingest]
       additionalProperties: false
       properties:
         status: {type: string, enum: [ready]}
         panoramas: {type: integer, minimum: 0}
         windows: {type: integer, minimum: 0}
         encoder: {type: string}
+        ingest: {type: string, enum: [ready, disk_full, read_only], description: "disk_full: the last write of an upload or of the ingest worker met a full disk and none has succeeded since; searches are served, uploads get 507 and queued jobs wait for space."}
     PixelBox:
       type: object
       description: In stored-panorama pixels. `x + width` may pass the right edge; the box then wraps to column 0.

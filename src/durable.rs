@@ -43,10 +43,37 @@ pub fn publish(part: &Path, dest: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Creates `dir` and its missing parents durably: each new directory's entry is synced into its
+/// parent, so a file published inside survives a power loss with the directories above it.
+pub fn create_dir_all(dir: &Path) -> anyhow::Result<()> {
+    let mut missing = Vec::new();
+    let mut at = dir;
+    while !at.is_dir() {
+        missing.push(at);
+        match at.parent() {
+            Some(parent) if !parent.as_os_str().is_empty() => at = parent,
+            _ => break,
+        }
+    }
+    if missing.is_empty() {
+        return Ok(());
+    }
+    fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for created in missing.iter().rev() {
+        match created.parent() {
+            Some(parent) if !parent.as_os_str().is_empty() => sync_dir(parent)?,
+            _ => sync_dir(Path::new("."))?,
+        }
+    }
+    Ok(())
+}
+
 /// Makes renames and creations inside `dir` durable. A filesystem that cannot sync a directory at
 /// all (EINVAL, as some network and FUSE filesystems answer) is accepted; any other failure (EIO,
 /// ENOSPC) means the rename may not survive a crash, and is an error.
 pub fn sync_dir(dir: &Path) -> anyhow::Result<()> {
+    #[cfg(test)]
+    tests::SYNCED_DIRS.lock().unwrap().push(dir.to_path_buf());
     let result = File::open(dir).and_then(|d| d.sync_all());
     match result {
         Err(err) if err.kind() != std::io::ErrorKind::InvalidInput => {
@@ -62,8 +89,31 @@ pub fn is_part(path: &Path) -> bool {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// Every directory [`sync_dir`] was asked to sync, so tests can check a write's parents.
+    pub(crate) static SYNCED_DIRS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+    /// The directories under `root` synced so far.
+    pub(crate) fn synced_under(root: &Path) -> Vec<PathBuf> {
+        SYNCED_DIRS.lock().unwrap().iter().filter(|d| d.starts_with(root)).cloned().collect()
+    }
+
+    #[test]
+    fn each_new_directory_is_synced_into_its_parent() {
+        let root = tempfile::tempdir().unwrap();
+        let deep = root.path().join("a/b/c");
+        create_dir_all(&deep).unwrap();
+        assert!(deep.is_dir());
+        let synced = synced_under(root.path());
+        for parent in [root.path().to_path_buf(), root.path().join("a"), root.path().join("a/b")] {
+            assert!(synced.contains(&parent), "{} not synced: {synced:?}", parent.display());
+        }
+        let before = synced.len();
+        create_dir_all(&deep).unwrap();
+        assert_eq!(synced_under(root.path()).len(), before, "an existing directory needs no sync");
+    }
 
     #[test]
     fn a_directory_that_cannot_be_opened_is_an_error() {

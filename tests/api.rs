@@ -6,8 +6,8 @@ mod common;
 use std::time::{Duration, Instant};
 
 use common::server::{
-    ADMIN_TOKEN, BaseGallery, Part, Server, StoreKind, base_gallery_copy, error_code, multipart, multipart_parts,
-    rendered_view,
+    ADMIN_TOKEN, BaseGallery, Part, Server, StoreKind, base_gallery_copy, error_code, eventually, multipart,
+    multipart_parts, rendered_view,
 };
 use serde_json::Value;
 
@@ -49,6 +49,7 @@ over_both_stores!(
     admin_ingest_needs_the_token_then_indexes_and_deletes,
     a_partial_panorama_upload_declares_its_coverage,
     a_kill_during_ingest_loses_no_acknowledged_upload,
+    a_panorama_deleted_while_its_job_runs_never_becomes_searchable,
 );
 
 fn localize_returns_the_panorama_a_view_was_rendered_from(store: StoreKind) {
@@ -386,11 +387,146 @@ fn a_kill_during_ingest_loses_no_acknowledged_upload(store: StoreKind) {
     assert!(problems.is_empty(), "verify: {problems:?}");
 }
 
+/// Whether the process has stopped itself (SIGSTOP: state `T` in /proc/PID/stat).
+fn stopped(pid: u32) -> bool {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    stat.rfind(')').and_then(|i| stat[i + 1..].split_whitespace().next()) == Some("T")
+}
+
+/// DELETE lands while the worker encodes the upload: once it has answered `deleted: true`, the
+/// panorama never becomes searchable, even when the server dies just after the worker's commit
+/// would have landed (it stops itself there, `PANOLOC_STOP_AT_PHASE`, and is killed). Meanwhile a
+/// re-post of the queued image with other fields is a 409 naming its job; with the same, a retry.
+fn a_panorama_deleted_while_its_job_runs_never_becomes_searchable(store: StoreKind) {
+    let test = "a_panorama_deleted_while_its_job_runs_never_becomes_searchable";
+    let Some(base) = BaseGallery::copy(store, test) else { return };
+    let logs = tempfile::tempdir().unwrap();
+    let log = logs.path().join("serve.log");
+    let env = [("PANOLOC_TRACE_PHASES", "1"), ("PANOLOC_STOP_AT_PHASE", "ingest.job_done")];
+    let stderr = std::fs::File::create(&log).unwrap();
+    let server = Server::start_at(base.gallery(), &[], Some(ADMIN_TOKEN), &env, stderr.into());
+    let marks = |name: &str| {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        text.lines().filter(|l| l.strip_prefix("panoloc-phase ") == Some(name)).count()
+    };
+    let spec = common::openapi::Spec::load();
+    let pano5 = std::fs::read(&common::geovisio_panoramas()[4]).unwrap();
+    let (ct, body) = multipart(&[("lat", "48.8583"), ("lon", "2.2945")], Some((&pano5, "image/jpeg")));
+    let idle = marks("ingest.idle");
+    let (status, _, reply) = server.request("POST", "/v1/admin/panoramas", Some(&ct), Some(ADMIN_TOKEN), &body);
+    let job: Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!(status, 202, "{job}");
+    let (job_id, panorama_id) = (job["job_id"].as_i64().unwrap(), job["panorama_id"].as_i64().unwrap());
+    // Encoding a 5760x2880 panorama's 64 windows takes seconds: the requests below land inside it.
+    eventually(Duration::from_secs(60), "the worker encodes the upload", || marks("ingest.encode") == 1);
+
+    let (status, _, reply) = server.request("POST", "/v1/admin/panoramas", Some(&ct), Some(ADMIN_TOKEN), &body);
+    let again: Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!((status, again["job_id"].as_i64()), (202, Some(job_id)), "the same fields are a retry: {again}");
+    let (moved_ct, moved) = multipart(&[("lat", "10"), ("lon", "20")], Some((&pano5, "image/jpeg")));
+    let (status, _, reply) = server.request("POST", "/v1/admin/panoramas", Some(&moved_ct), Some(ADMIN_TOKEN), &moved);
+    let conflict: Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!((status, error_code(&conflict)), (409, "conflict"), "other fields are not dropped silently: {conflict}");
+    assert!(conflict["error"]["message"].as_str().unwrap().contains(&format!("job {job_id} ")), "{conflict}");
+    spec.validate_response("/v1/admin/panoramas", "post", 409, &conflict);
+
+    let delete = format!("/v1/admin/panoramas/{panorama_id}");
+    let (status, _, reply) = server.request("DELETE", &delete, None, Some(ADMIN_TOKEN), b"");
+    let deleted: Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!((status, deleted["deleted"].as_bool()), (200, Some(true)), "{deleted}");
+    assert_eq!(marks("ingest.job_done"), 0, "the DELETE landed while the job was running");
+    // The worker ends the job: refused at its commit (idle again), or committed and stopped there.
+    let pid = server.child.id();
+    eventually(Duration::from_secs(120), "the worker ends the job", || stopped(pid) || marks("ingest.idle") > idle);
+    server.kill();
+
+    let server = base.serve(&[], Some(ADMIN_TOKEN));
+    let (status, found) = server.json(&format!("/v1/panoramas/{panorama_id}"));
+    assert_eq!(status, 404, "a panorama deleted with `deleted: true` came back after a crash: {found}");
+    assert_eq!(server.json("/readyz").1["panoramas"], 4);
+    let (status, _, reply) = server.request("GET", &format!("/v1/admin/jobs/{job_id}"), None, Some(ADMIN_TOKEN), b"");
+    let job: Value = serde_json::from_slice(&reply).unwrap();
+    assert_eq!((status, job["state"].as_str()), (200, Some("cancelled")), "{job}");
+    drop(server);
+    let problems = base.verify();
+    assert!(problems.is_empty(), "verify: {problems:?}");
+}
+
+/// Sends `head` and then a body of `body_len` bytes (from another thread) while it reads the
+/// answer: the status, the JSON body, and whether the whole body went out (a reset breaks it).
+fn answer_while_sending(server: &Server, head: &str, body_len: usize) -> (u16, Value, std::io::Result<()>) {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(server.base.strip_prefix("http://").unwrap()).unwrap();
+    stream.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    stream.write_all(format!("{head}content-length: {body_len}\r\n\r\n").as_bytes()).unwrap();
+    let mut writer = stream.try_clone().unwrap();
+    let sender = std::thread::spawn(move || -> std::io::Result<()> {
+        let chunk = vec![0x5Au8; 64 << 10];
+        let mut left = body_len;
+        while left > 0 {
+            let n = left.min(chunk.len());
+            writer.write_all(&chunk[..n])?;
+            left -= n;
+        }
+        Ok(())
+    });
+    let (mut answer, mut buf) = (Vec::new(), [0u8; 8192]);
+    let (head_end, length) = loop {
+        if let Some(end) = answer.windows(4).position(|w| w == b"\r\n\r\n") {
+            let head = String::from_utf8_lossy(&answer[..end]).to_ascii_lowercase();
+            let length = head.lines().find_map(|l| l.strip_prefix("content-length:")).map(|v| v.trim().parse().unwrap());
+            if answer.len() >= end + 4 + length.unwrap_or(0) {
+                break (end + 4, length.unwrap_or(0));
+            }
+        }
+        let n = stream.read(&mut buf).unwrap_or_else(|e| panic!("reading the answer to {head:?}: {e}"));
+        assert!(n > 0, "closed before the answer to {head:?}: {:?}", String::from_utf8_lossy(&answer));
+        answer.extend_from_slice(&buf[..n]);
+    };
+    let status = String::from_utf8_lossy(&answer[9..12]).parse().unwrap();
+    let body = serde_json::from_slice(&answer[head_end..head_end + length]).unwrap_or(Value::Null);
+    (status, body, sender.join().unwrap())
+}
+
 #[test]
 fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
     let (_dir, gallery) = base_gallery_copy();
-    let server = Server::start(&gallery, &["--max-query-mb", "1"], None);
+    // One place in the encode pool, so a held upload makes the next one a 503.
+    let server = Server::start(
+        &gallery,
+        &["--max-query-mb", "1", "--queue-depth", "0", "--encode-workers", "1"],
+        Some(ADMIN_TOKEN),
+    );
     let spec = common::openapi::Spec::load();
+
+    // An early error reaches a client still sending a large body (15 MiB: more than the socket
+    // buffers hold, under the drain's 16 MiB): it reads the answer, and its body goes out whole.
+    let admin = |auth: &str, ct: &str| {
+        format!("POST /v1/admin/panoramas HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {auth}\r\ncontent-type: {ct}\r\n")
+    };
+    let big = 15 << 20;
+    let early = |what: &str, head: &str, want: (u16, &str)| {
+        let (status, body, sent) = answer_while_sending(&server, head, big);
+        assert_eq!((status, body["error"]["code"].as_str().unwrap_or_default()), want, "{what}: {body}");
+        assert!(sent.is_ok(), "{what}: the client was cut off while sending: {sent:?}");
+    };
+    early("a wrong token", &admin("wrong", "image/jpeg"), (401, "unauthorized"));
+    early("a declared length over the limit", "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\n", (413, "payload_too_large"));
+    early("a text body", &admin(ADMIN_TOKEN, "text/plain"), (415, "unsupported_media_type"));
+    {
+        // A photo holds the only place while its body arrives.
+        use std::io::Write;
+        let mut holder = std::net::TcpStream::connect(server.base.strip_prefix("http://").unwrap()).unwrap();
+        holder
+            .write_all(b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 200000\r\n\r\n\xFF\xD8")
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(500));
+        early("no place in the encode pool", &admin(ADMIN_TOKEN, "image/jpeg"), (503, "overloaded"));
+    }
+    eventually(Duration::from_secs(10), "the held place comes back", || {
+        server.request("POST", "/v1/localize", Some("image/jpeg"), None, b"").0 != 503
+    });
+
     let good = rendered_view(&common::geovisio_panoramas()[0], 30.0);
     let mut huge_png = Vec::new();
     {

@@ -103,7 +103,12 @@ impl Drop for Tmpfs {
 fn panoramas() -> Vec<Vec<u8>> {
     let source = panoloc::encoder::preprocess::open_image(&common::geovisio("5.jpg"), 1 << 30).unwrap();
     let small = image::imageops::resize(&source, 2048, 1024, image::imageops::FilterType::Triangle);
-    let variants = [small.clone(), image::imageops::flip_horizontal(&small), image::imageops::rotate180(&small)];
+    let variants = [
+        small.clone(),
+        image::imageops::flip_horizontal(&small),
+        image::imageops::rotate180(&small),
+        image::imageops::flip_vertical(&small),
+    ];
     variants
         .iter()
         .map(|v| {
@@ -204,7 +209,9 @@ fn full_disk_scenario() {
     // 1. No room for the image: a clean 507 with Retry-After, and nothing is stored.
     fs.leave_free(0);
     let (status, headers, body) = upload(&server, &images[2], false, 2);
-    println!("OLD: {status} {body} {:?}", headers.get("retry-after"));
+    assert_eq!((status, body["error"]["code"].as_str()), (507, Some("insufficient_storage")), "{body}");
+    let retry_after = headers.get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    assert!(retry_after.is_some_and(|s| s > 0), "a 507 says when to retry: {headers:?}");
     assert_eq!(served_panoramas(&server) as usize, panoramas_on_disk(&gallery));
 
     // 2. Acknowledged, then the disk fills before the worker has encoded the panorama, so its catalog
@@ -267,4 +274,41 @@ fn full_disk_scenario() {
     let (status, _) = server.json(&format!("/v1/panoramas/{second}"));
     assert_eq!(status, 200);
     assert!(part_files(&gallery).is_empty());
+
+    // 6. A restart on a full disk comes up. Killed with an upload queued, restarted with no byte
+    // free: opening writes nothing (the catalog's WAL stays as the killed server left it), the
+    // server serves what is there, an upload is a 507 and `/readyz` says ingest waits for space;
+    // once space is back the queued job is indexed.
+    let (status, _, body) = upload(&server, &images[2], false, 2);
+    assert_eq!(status, 202, "{body}");
+    let queued = body["job_id"].as_i64().unwrap();
+    server.kill();
+    fs.leave_free(0);
+    let wal = gallery.join("catalog.sqlite-wal");
+    let wal_before = std::fs::read(&wal).unwrap();
+    let log = root.path().join("restart.log");
+    let env = [("PANOLOC_TRACE_PHASES", "1")];
+    let stderr = std::fs::File::create(&log).unwrap().into();
+    let mut server = Server::launch(common::server::Gallery::Dir(&gallery), &[], Some(ADMIN_TOKEN), &env, stderr);
+    // The worker starts on the queued job once the gallery is open, and commits seconds later.
+    wait_until("the restarted server opens the gallery", Duration::from_secs(120), || {
+        let exited = server.child.try_wait().unwrap();
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        assert!(exited.is_none(), "the server exited on a full disk ({exited:?}): {text}");
+        text.contains("panoloc-phase ingest.encode")
+    });
+    assert!(std::fs::read(&wal).unwrap() == wal_before, "opening the gallery wrote to its catalog");
+    server.wait_ready(Duration::from_secs(60));
+    assert_eq!(served_panoramas(&server), 6);
+    let (status, headers, body) = upload(&server, &images[3], false, 3);
+    assert_eq!((status, body["error"]["code"].as_str()), (507, Some("insufficient_storage")), "{body}");
+    assert!(headers.get("retry-after").is_some(), "{headers:?}");
+    assert_eq!(server.json("/readyz").1["ingest"], "disk_full");
+    std::fs::remove_file(fs.0.join("ballast")).unwrap();
+    wait_until("the queued job is indexed once space is back", Duration::from_secs(180), || {
+        job_state(&server, queued) != "queued"
+    });
+    assert_eq!(job_state(&server, queued), "done");
+    assert_eq!(served_panoramas(&server), 7);
+    assert_eq!(server.json("/readyz").1["ingest"], "ready");
 }

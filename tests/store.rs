@@ -9,7 +9,8 @@ use common::Lcg;
 use common::synthetic::SyntheticPanorama as Synthetic;
 use panoloc::eval::synthetic::{self, ClusteredVectors, WINDOWS_PER_PANORAMA};
 use panoloc::gallery::{
-    Access, AddOutcome, Dtype, EnqueueError, Gallery, GalleryConfig, IndexedPanorama, JobState, Store, StoreView,
+    Access, AddOutcome, Dtype, EnqueueError, Gallery, GalleryConfig, IndexedPanorama, JobCancelled, JobState, Store,
+    StoreView,
 };
 use panoloc::pgstore::{AnnIndex, PgOptions, PgStore};
 use panoloc::search::{self, SearchParams};
@@ -110,6 +111,11 @@ async fn the_store_contract<S: Store>(store: &S, config: &GalleryConfig, vectors
     assert!(fresh && job.state == JobState::Queued, "{job:?}");
     let (again, fresh) = store.enqueue(upload.upload()).await.unwrap();
     assert!(!fresh && again.id == job.id, "re-posting a queued image returns its job");
+    let moved = Synthetic::new(upload.bytes.clone(), Some("queued"), Some((10.0, 20.0)), upload.descriptors.clone());
+    match store.enqueue(moved.upload()).await {
+        Err(EnqueueError::QueuedWithOtherFields(queued)) => assert_eq!(queued.id, job.id),
+        other => panic!("re-posting a queued image with other fields must be refused: {other:?}"),
+    }
     let clash = Synthetic { external_id: Some("queued".into()), ..synthetic(vectors, 2001, None) };
     assert!(
         matches!(store.enqueue(clash.upload()).await, Err(EnqueueError::ExternalIdTaken(_, id)) if id == job.panorama_id)
@@ -136,6 +142,10 @@ async fn the_store_contract<S: Store>(store: &S, config: &GalleryConfig, vectors
     let (c, _) = store.enqueue(cancelled.upload()).await.unwrap();
     assert!(store.cancel_queued(c.panorama_id).await.unwrap());
     assert!(!store.cancel_queued(c.panorama_id).await.unwrap());
+    // The worker's add of a cancelled job (deleted while it was indexed) is refused at its commit.
+    let late = store.add(cancelled.indexed(&plan, Some(c.panorama_id))).await;
+    assert!(late.as_ref().is_err_and(|e| e.is::<JobCancelled>()), "{}", describe(&late));
+    assert!(store.snapshot().panorama(c.panorama_id).is_none(), "a cancelled job's panorama is never searchable");
     assert!(store.queued_jobs().await.unwrap().is_empty());
     assert!(store.claim_job(Duration::from_secs(60)).await.unwrap().is_none());
 

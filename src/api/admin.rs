@@ -5,6 +5,7 @@
 //! after its image and job are durable; indexing follows in the background.
 
 use std::collections::HashMap;
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use axum::Json;
@@ -191,12 +192,19 @@ pub async fn ingest(
         .await
         .map_err(pool_error)??;
 
-    let (job, _new) = service
+    let enqueued = service
         .store
         .enqueue(Upload { meta, image_bytes: &upload.bytes, image_extension: upload.extension, image_sha256: sha256 })
-        .await
-        .map_err(|e| match e {
-            EnqueueError::ExternalIdTaken(..) => ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string()),
+        .await;
+    match &enqueued {
+        Ok((_, true)) => service.disk_full.store(false, Ordering::Relaxed),
+        Err(EnqueueError::Other(e)) if crate::gallery::is_disk_full(e) => service.disk_full.store(true, Ordering::Relaxed),
+        _ => {}
+    }
+    let (job, _new) = enqueued.map_err(|e| match e {
+            EnqueueError::ExternalIdTaken(..) | EnqueueError::QueuedWithOtherFields(_) => {
+                ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string())
+            }
             EnqueueError::Other(e) => ApiError::from(e),
         })?;
     service.ingest_wakeup.notify_one();
@@ -244,7 +252,11 @@ pub async fn delete(
     let service = state.service()?;
     let id: i64 =
         id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{id:?} is not a panorama id")))?;
-    if service.store.delete(id).await? || service.store.cancel_queued(id).await? {
+    // The job first: once it is cancelled its panorama cannot commit (the store checks in the
+    // commit's transaction), and one that committed before is tombstoned next. The other way round,
+    // a commit between the two would stay searchable after `deleted: true`.
+    let cancelled = service.store.cancel_queued(id).await?;
+    if service.store.delete(id).await? || cancelled {
         return Ok(Json(Deleted { panorama_id: id, deleted: true }));
     }
     Err(ApiError::not_found(format!("no panorama {id}")))

@@ -3,20 +3,22 @@
 //! It claims each job from the store (`Store::claim_job`, under a lease, so nodes that share a
 //! database never index the same job at once), reads its stored image through the store, decodes,
 //! renders and encodes its windows on a blocking thread, and adds the panorama under the id the job
-//! reserved. A job cancelled (deleted) while it was being indexed is deleted again right after.
+//! reserved. A job cancelled (deleted) while it was being indexed is refused by the store at its
+//! commit (or, cancelled just after it, tombstoned by the delete and again here).
 //! Failures are recorded on the job; they never stop the worker. A full disk, or a database out of
 //! reach, is not a failure of the job: this worker keeps it and retries it (with a growing pause,
 //! never a busy loop) until a write succeeds again. On shutdown it finishes the current job; the
 //! rest stay queued for the next start (or another node).
 
 use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use anyhow::Context;
 
 use super::Service;
 use crate::encoder::preprocess;
-use crate::gallery::{AddOutcome, IndexedPanorama, IngestJob, JobState, Store, is_disk_full};
+use crate::gallery::{AddOutcome, IndexedPanorama, IngestJob, JobCancelled, JobState, Store, is_disk_full};
 use crate::indexer;
 use crate::pgstore::is_unavailable;
 
@@ -89,8 +91,12 @@ pub async fn run_worker(
         let indexed = index_job(&service, job.clone(), max_pixels, &mut retained).await;
         drop(keeper);
         match indexed {
-            Ok(()) => pause = FULL_DISK_PAUSE,
+            Ok(()) => {
+                pause = FULL_DISK_PAUSE;
+                service.disk_full.store(false, Ordering::Relaxed);
+            }
             Err(JobError::Transient(err)) => {
+                service.disk_full.store(is_disk_full(&err), Ordering::Relaxed);
                 tracing::warn!(job = id, error = %format!("{err:#}"), pause_ms = pause.as_millis() as u64,
                     "disk full or store unavailable; the job stays queued");
                 held = Some(job);
@@ -181,6 +187,11 @@ async fn index_job(
     if let Err(err) = result {
         if is_transient(&err) {
             return Err(JobError::Transient(err));
+        }
+        if err.chain().any(|cause| cause.is::<JobCancelled>()) {
+            // Deleted while it was indexed: the store refused the commit; the job stays cancelled.
+            tracing::info!(job = job.id, panorama = job.panorama_id, "deleted while indexed; not stored");
+            return Ok(());
         }
         service.store.finish_job(job.id, Err(format!("{err:#}"))).await?;
         return Err(JobError::Failed(err));

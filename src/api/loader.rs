@@ -118,5 +118,6 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
         shared_map,
         ingest_wakeup: Notify::new(),
         job_finished: tokio::sync::broadcast::channel(64).0,
+        disk_full: Default::default(),
     })
 }

@@ -151,6 +151,9 @@ pub struct Service {
     pub ingest_wakeup: Notify,
     /// Sends each finished job id (for `?wait=true`).
     pub job_finished: tokio::sync::broadcast::Sender<i64>,
+    /// The last ingest write (an upload, or the worker's commit) met a full disk and none has
+    /// succeeded since: `/readyz` says so.
+    pub disk_full: AtomicBool,
 }
 
 pub struct AppState {

@@ -34,11 +34,19 @@ pub async fn readyz(State(state): State<SharedState>) -> ApiResult<Json<Value>> 
         }
     }
     let snapshot = service.store.snapshot();
+    let ingest = if state.config.read_only {
+        "read_only"
+    } else if service.disk_full.load(std::sync::atomic::Ordering::Relaxed) {
+        "disk_full"
+    } else {
+        "ready"
+    };
     Ok(Json(json!({
         "status": "ready",
         "panoramas": snapshot.panorama_count(),
         "windows": snapshot.live_window_count(),
         "encoder": service.encoder.id().0,
+        "ingest": ingest,
     })))
 }
 

@@ -66,13 +66,34 @@ pub struct Upload<'a> {
 pub enum EnqueueError {
     #[error("external id {0:?} already belongs to panorama {1}")]
     ExternalIdTaken(String, i64),
+    /// The image is queued already under other fields, which this upload would silently lose.
+    #[error(
+        "this image is already queued as job {} (panorama {}) with other fields; wait for that job, or delete \
+         panorama {} and upload it again",
+        .0.id, .0.panorama_id, .0.panorama_id
+    )]
+    QueuedWithOtherFields(Box<IngestJob>),
     #[error(transparent)]
     Other(#[from] anyhow::Error),
 }
 
+/// An image re-posted while its job is queued: the same job when the fields match (a retry),
+/// refused when they differ. Every store answers so.
+pub fn queued_again(job: IngestJob, meta: &PanoramaMeta) -> Result<(IngestJob, bool), EnqueueError> {
+    if &job.meta == meta { Ok((job, false)) } else { Err(EnqueueError::QueuedWithOtherFields(Box::new(job))) }
+}
+
+/// The add of a panorama whose ingest job was cancelled (the panorama deleted) while it was being
+/// indexed: refused in the commit's own transaction, so a panorama the admin was told is deleted
+/// never becomes searchable, whenever the process stops.
+#[derive(Debug, thiserror::Error)]
+#[error("the ingest job of panorama {0} was cancelled (the panorama deleted); it is not stored")]
+pub struct JobCancelled(pub i64);
+
 impl Gallery {
     /// Stores an upload durably and queues it for indexing. Idempotent per image: re-posting an
-    /// image that is indexed or queued returns its existing job (and `false`).
+    /// image that is indexed, or queued with the same fields, returns its existing job (and
+    /// `false`); queued with other fields, it is refused ([`EnqueueError::QueuedWithOtherFields`]).
     pub async fn enqueue(&self, upload: Upload<'_>) -> Result<(IngestJob, bool), EnqueueError> {
         self.ensure_writable()?;
         if let Some((lat, lon)) = upload.meta.position
@@ -89,7 +110,7 @@ impl Gallery {
             return Ok((self.catalog.record_done_job(id).await?, false));
         }
         if let Some(job) = self.catalog.queued_job_for_image(&upload.image_sha256).await? {
-            return Ok((job, false));
+            return queued_again(job, &upload.meta);
         }
         if let Some(external_id) = &upload.meta.external_id
             && let Some(id) = self.catalog.external_id_holder(external_id).await?
@@ -128,7 +149,8 @@ impl Gallery {
         self.catalog.finish_job(id, outcome).await
     }
 
-    /// Cancels the queued job that reserved `panorama_id`; false when there is none.
+    /// Cancels the queued job that reserved `panorama_id`; false when there is none. From then on
+    /// the job's panorama cannot commit: its add is refused with [`JobCancelled`].
     pub async fn cancel_queued(&self, panorama_id: i64) -> anyhow::Result<bool> {
         self.ensure_writable()?;
         let _guard = self.write_lock.lock().await;

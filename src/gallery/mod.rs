@@ -48,7 +48,7 @@ pub use ann::{DEFAULT_EF_CONSTRUCTION, GraphCodes};
 pub use catalog::PanoramaMeta;
 pub use compact::CompactReport;
 pub use disk::is_disk_full;
-pub use jobs::{EnqueueError, IngestJob, JobState, Upload};
+pub use jobs::{EnqueueError, IngestJob, JobCancelled, JobState, Upload, queued_again};
 pub use live::LivePanoramas;
 pub(crate) use live::bounding_boxes;
 pub use merge::{MergePolicy, MergeReport};

@@ -153,7 +153,8 @@ pub trait Store: Send + Sync {
     /// Makes one panorama searchable (see [`Store::add_many`]).
     fn add(&self, panorama: IndexedPanorama<'_>) -> impl Future<Output = anyhow::Result<AddOutcome>> + Send;
 
-    /// Makes a batch searchable in one transaction; one outcome per panorama, in input order.
+    /// Makes a batch searchable in one transaction; one outcome per panorama, in input order. A
+    /// panorama under a reserved id whose job was cancelled is refused (`JobCancelled`).
     fn add_many(
         &self,
         batch: Vec<IndexedPanorama<'_>>,
@@ -162,7 +163,8 @@ pub trait Store: Send + Sync {
     /// Tombstones a live panorama; false when there is none with this id.
     fn delete(&self, id: i64) -> impl Future<Output = anyhow::Result<bool>> + Send;
 
-    /// Stores an upload durably and queues it; false when the image was already indexed or queued.
+    /// Stores an upload durably and queues it; false when the image was already indexed or queued
+    /// (with the same fields; queued with others, [`EnqueueError::QueuedWithOtherFields`]).
     fn enqueue(&self, upload: Upload<'_>) -> impl Future<Output = Result<(IngestJob, bool), EnqueueError>> + Send;
 
     fn job(&self, id: i64) -> impl Future<Output = anyhow::Result<Option<IngestJob>>> + Send;
@@ -186,7 +188,8 @@ pub trait Store: Send + Sync {
     /// Records how a queued job ended; false when it was no longer queued.
     fn finish_job(&self, id: i64, outcome: Result<(), String>) -> impl Future<Output = anyhow::Result<bool>> + Send;
 
-    /// Cancels the queued job that reserved `panorama_id`; false when there is none.
+    /// Cancels the queued job that reserved `panorama_id`; false when there is none. An add under
+    /// that id then fails with `JobCancelled`, checked in the add's own transaction.
     fn cancel_queued(&self, panorama_id: i64) -> impl Future<Output = anyhow::Result<bool>> + Send;
 
     fn queued_job_count(&self) -> impl Future<Output = anyhow::Result<i64>> + Send;

@@ -2,7 +2,6 @@
 //! transaction) and deleting them (a tombstone).
 
 use std::collections::HashSet;
-use std::fs;
 use std::io::Write;
 use std::sync::Arc;
 
@@ -187,7 +186,8 @@ impl Gallery {
             off_the_workers(|| {
                 #[cfg(test)]
                 tests::slow_disk(&self.dir);
-                fs::create_dir_all(path.parent().expect("has a parent"))?;
+                // A new shard's entry in `images/` must be durable too, or the image vanishes with it.
+                durable::create_dir_all(path.parent().expect("has a parent"))?;
                 durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))
             })?;
         }
@@ -338,5 +338,29 @@ mod tests {
         let longest = ticker.await.unwrap();
         assert!(took >= Duration::from_secs(1), "the slow write ran: {took:?}");
         assert!(longest < Duration::from_millis(500), "the ticker waited {longest:?} while the image was written");
+    }
+
+    /// Before an upload is acknowledged, the new shard directory (`images/xx/`) is synced into
+    /// `images/`, not only the image into its shard: else a power loss can drop the shard's entry
+    /// and the acknowledged image with it.
+    #[tokio::test]
+    async fn an_upload_syncs_its_new_shard_into_images() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = GalleryConfig {
+            encoder: crate::encoder::EncoderId("mobilenetv2/mean/224x224/bilinear".into()),
+            windows: WindowConfig::ring(WindowKind::Band, 4, 64, 64),
+            dtype: Dtype::F32,
+        };
+        let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+        let bytes = b"an image's bytes".to_vec();
+        let sha256 = crate::sha256::hex(bytes.as_slice()).unwrap();
+        let upload = Upload { meta: PanoramaMeta::default(), image_bytes: &bytes, image_extension: "jpg", image_sha256: sha256.clone() };
+        gallery.enqueue(upload).await.unwrap();
+        let images = dir.path().join(IMAGES);
+        let shard = images.join(&sha256[..2]);
+        assert!(shard.join(format!("{sha256}.jpg")).is_file());
+        let synced = crate::durable::tests::synced_under(dir.path());
+        assert!(synced.contains(&shard), "the image's rename is synced in its shard: {synced:?}");
+        assert!(synced.contains(&images), "the new shard is synced into images/: {synced:?}");
     }
 }

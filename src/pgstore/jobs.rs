@@ -124,7 +124,7 @@ pub(super) async fn enqueue(pool: &PgPool, upload: Upload<'_>) -> Result<(Ingest
         return Ok((job, false));
     }
     if let Some(job) = job_where(&mut tx, "j.image_sha256 = $1 AND j.state = 'queued'", sha).await? {
-        return Ok((job, false));
+        return crate::gallery::queued_again(job, &upload.meta);
     }
     if let Some(external_id) = &upload.meta.external_id {
         let holder: Option<i64> = sqlx::query_scalar(

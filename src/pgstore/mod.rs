@@ -374,6 +374,18 @@ async fn live_duplicate(tx: &mut Transaction<'_, Postgres>, p: &IndexedPanorama<
 /// The panorama's image and row (not its windows), under its reserved id or a fresh one. A live
 /// panorama with the same image, or already under the reserved id (a job indexed twice), is a duplicate.
 async fn insert_panorama(tx: &mut Transaction<'_, Postgres>, p: &IndexedPanorama<'_>) -> anyhow::Result<Inserted> {
+    if let Some(id) = p.reserved_id {
+        // FOR SHARE: a cancel waits for this commit (and then finds the panorama to tombstone), or
+        // this add sees the cancel it waited for.
+        let states: Vec<String> =
+            sqlx::query_scalar("SELECT state FROM ingest_jobs WHERE panorama_id = $1 FOR SHARE")
+                .bind(id)
+                .fetch_all(&mut **tx)
+                .await?;
+        if states.iter().any(|s| s == "cancelled") {
+            return Ok(Inserted::Refused(crate::gallery::JobCancelled(id).into()));
+        }
+    }
     let existing = live_duplicate(tx, p).await?;
     if let Some(id) = existing {
         return Ok(Inserted::Duplicate(id));

@@ -134,7 +134,7 @@ impl LocalStore {
     pub fn write_file(&self, sha256: &str, bytes: &[u8]) -> anyhow::Result<()> {
         let path = self.path(sha256);
         let shard = path.parent().context("a shard directory")?;
-        fs::create_dir_all(shard).with_context(|| format!("creating {}", shard.display()))?;
+        durable::create_dir_all(shard)?;
         durable::write_atomic(&path, |f| Ok(f.write_all(bytes)?))
     }
 

@@ -282,9 +282,11 @@ impl Catalog {
             .synchronous(SqliteSynchronous::Full)
             .foreign_keys(true)
             .busy_timeout(Duration::from_secs(10));
-        let options = if writable {
+        let options = if writable && !path.exists() {
             // Takes effect only when the file is created (before the first table); kept so that every
             // catalog has the same layout. Sealing shrinks with a plain `VACUUM` (`shrink_after_seal`).
+            // Not on an existing catalog: there the pragma is a write (SQLite rewrites the header's
+            // vacuum flag in a transaction), and opening must need no free disk space.
             options.pragma("auto_vacuum", "incremental")
         } else {
             options
@@ -362,7 +364,8 @@ impl Catalog {
 
     /// Stores many panoramas, each with all its windows, in one transaction. Each panorama has its
     /// own savepoint, so one that fails (a unique violation) is left out and the rest commit; one
-    /// whose image a live panorama (or an earlier one of the batch) already has is not stored.
+    /// whose image a live panorama (or an earlier one of the batch) already has is not stored, nor
+    /// one whose reserving job was cancelled (`JobCancelled`).
     pub async fn insert_panoramas(
         &self,
         batch: &[(&NewPanorama, &[WindowInsert<'_>])],
@@ -372,6 +375,18 @@ impl Catalog {
             let conn = tx.conn();
             let mut out = Vec::with_capacity(batch.len());
             for (panorama, windows) in batch {
+                if let Some(id) = panorama.reserved_id {
+                    let cancelled: bool = sqlx::query_scalar(
+                        "SELECT EXISTS (SELECT 1 FROM ingest_jobs WHERE panorama_id = ? AND state = 'cancelled')",
+                    )
+                    .bind(id)
+                    .fetch_one(&mut *conn)
+                    .await?;
+                    if cancelled {
+                        out.push(Err(crate::gallery::JobCancelled(id).into()));
+                        continue;
+                    }
+                }
                 let existing = sqlx::query("SELECT id FROM panoramas WHERE image_sha256 = ? AND state = 'ready'")
                     .bind(&panorama.image_sha256)
                     .fetch_optional(&mut *conn)
