@@ -9,8 +9,12 @@ info:
     Every error is a JSON `Error` object with a stable `code`, including those the HTTP layer makes itself
     on any route: 400 `bad_request` (a malformed request line or header, a path id that is not UTF-8),
     414 `uri_too_long`, 431 `headers_too_large` (over 100 headers, or a request head over about 128 KiB), 408 `body_timeout` (a body
-    that did not arrive within the body read timeout; the connection is closed) and 503
-    `too_many_connections` with Retry-After (past the connection limit; the connection is closed).
+    that did not arrive within the body read timeout), 408 `body_too_slow` (a body that, after a 5 s grace,
+    arrives slower than the minimum body rate), 503 `overloaded` with Retry-After (the bodies arriving at
+    once would pass the server's body memory budget), each closing the connection, and 503
+    `too_many_connections` with Retry-After (past the connection limit, when no connection waiting on its
+    client is old enough to be evicted for the newcomer; the connection is closed). An evicted connection
+    is closed without an answer, as is a reader that takes a response slower than the minimum send rate.
     A connection whose request head is not complete within the header read timeout, or that stays
     idle past the idle timeout, is closed without an answer. `tests/api.rs` checks that the routes below
     are exactly the routes the server answers and that every example validates against its schema.
@@ -425,11 +429,11 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: rate_limited, message: too many requests from this client; retry in 10 s}}
     BodyTimeout:
-      description: "The body did not arrive within the body read timeout (body_timeout); the connection is closed."
+      description: "The body did not arrive within the body read timeout (body_timeout), or arrived slower than the minimum body rate after a grace (body_too_slow); the connection is closed."
       content:
         application/json:
           schema: {$ref: "#/components/schemas/Error"}
-          example: {error: {code: body_timeout, message: the request body did not arrive within 20 s}}
+          example: {error: {code: body_timeout, message: the request body did not arrive within 60 s}}
     InsufficientStorage:
       description: "The server's disk is full (insufficient_storage). Nothing was stored; retry after the Retry-After seconds."
       headers:

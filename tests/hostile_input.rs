@@ -204,12 +204,12 @@ fn a_16_bit_rgba_png_with_an_exif_rotation_decodes_in_the_memory_of_an_8_bit_rgb
     // 4096 x 4096, mostly flat: RGB8 is 48 MiB decoded; RGBA16 was 128 MiB, and as much again rotated.
     let side = 4096;
     let dot = |x: u32, y: u32| x % 512 == 0 && y % 512 == 0;
-    let rgba16 = image::Rgba16Image::from_fn(side, side, |x, y| {
+    let rgba16 = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(side, side, |x, y| {
         if dot(x, y) { image::Rgba([60_000, 100, 30_000, 65_535]) } else { image::Rgba([20_000, 40_000, 9_000, 50_000]) }
     });
     let attack = png(&image::DynamicImage::ImageRgba16(rgba16), Some(6));
     let control = png(&image::DynamicImage::ImageRgb8(image::DynamicImage::ImageRgba16(
-        image::Rgba16Image::from_fn(side, side, |x, y| image::Rgba([u16::from(dot(x, y)) * 9_000, 1, 2, 3])),
+        image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(side, side, |x, y| image::Rgba([u16::from(dot(x, y)) * 9_000, 1, 2, 3])),
     ).to_rgb8()), None);
     // A square image is decoded whole, then refused as a panorama (not 2:1): the decode is all it costs.
     let upload = |png: &[u8]| {
