@@ -474,7 +474,8 @@ fn answer_while_sending(server: &Server, head: &str, body_len: usize) -> (u16, V
     let (head_end, length) = loop {
         if let Some(end) = answer.windows(4).position(|w| w == b"\r\n\r\n") {
             let head = String::from_utf8_lossy(&answer[..end]).to_ascii_lowercase();
-            let length = head.lines().find_map(|l| l.strip_prefix("content-length:")).map(|v| v.trim().parse().unwrap());
+            let length =
+                head.lines().find_map(|l| l.strip_prefix("content-length:")).map(|v| v.trim().parse().unwrap());
             if answer.len() >= end + 4 + length.unwrap_or(0) {
                 break (end + 4, length.unwrap_or(0));
             }
@@ -502,7 +503,9 @@ fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
     // An early error reaches a client still sending a large body (15 MiB: more than the socket
     // buffers hold, under the drain's 16 MiB): it reads the answer, and its body goes out whole.
     let admin = |auth: &str, ct: &str| {
-        format!("POST /v1/admin/panoramas HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {auth}\r\ncontent-type: {ct}\r\n")
+        format!(
+            "POST /v1/admin/panoramas HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {auth}\r\ncontent-type: {ct}\r\n"
+        )
     };
     let big = 15 << 20;
     let early = |what: &str, head: &str, want: (u16, &str)| {
@@ -511,21 +514,49 @@ fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
         assert!(sent.is_ok(), "{what}: the client was cut off while sending: {sent:?}");
     };
     early("a wrong token", &admin("wrong", "image/jpeg"), (401, "unauthorized"));
-    early("a declared length over the limit", "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\n", (413, "payload_too_large"));
+    early(
+        "a declared length over the limit",
+        "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\n",
+        (413, "payload_too_large"),
+    );
     early("a text body", &admin(ADMIN_TOKEN, "text/plain"), (415, "unsupported_media_type"));
     {
-        // A photo holds the only place while its body arrives.
-        use std::io::Write;
-        let mut holder = std::net::TcpStream::connect(server.base.strip_prefix("http://").unwrap()).unwrap();
-        holder
-            .write_all(b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 200000\r\n\r\n\xFF\xD8")
+        // A photo that has arrived holds the only place while it decodes (a body still arriving
+        // holds none): a flat 6000 x 6000 PNG, small to send and long to decode. Once the pool's
+        // gauge shows it taken, an upload is refused before its body is read.
+        let mut slow = Vec::new();
+        image::RgbImage::from_pixel(6000, 6000, image::Rgb([90, 120, 150]))
+            .write_to(&mut std::io::Cursor::new(&mut slow), image::ImageFormat::Png)
             .unwrap();
-        std::thread::sleep(Duration::from_millis(500));
-        early("no place in the encode pool", &admin(ADMIN_TOKEN, "image/jpeg"), (503, "overloaded"));
+        assert!(slow.len() < 1 << 20, "{} B", slow.len());
+        let mut refused = None;
+        for _ in 0..5 {
+            let holder = {
+                let (base, slow) = (server.base.clone(), slow.clone());
+                std::thread::spawn(move || {
+                    ureq::post(&format!("{base}/v1/localize")).header("content-type", "image/png").send(&slow[..]).ok();
+                })
+            };
+            let taken = || {
+                let metrics = server.get("/metrics").unwrap().2;
+                String::from_utf8_lossy(&metrics).lines().any(|l| l == "panoloc_encode_queue_depth 1")
+            };
+            let start = std::time::Instant::now();
+            while !taken() && start.elapsed() < Duration::from_secs(10) {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            let (status, body, sent) = answer_while_sending(&server, &admin(ADMIN_TOKEN, "image/jpeg"), big);
+            holder.join().unwrap();
+            if status == 503 {
+                refused = Some((body, sent));
+                break;
+            }
+        }
+        // Five tries, each with the place seen taken first: the decode outlasting a request head is all it needs.
+        let (body, sent) = refused.expect("no try was refused while the only place was taken");
+        assert_eq!(body["error"]["code"], "overloaded", "{body}");
+        assert!(sent.is_ok(), "no place in the encode pool: the client was cut off while sending: {sent:?}");
     }
-    eventually(Duration::from_secs(10), "the held place comes back", || {
-        server.request("POST", "/v1/localize", Some("image/jpeg"), None, b"").0 != 503
-    });
 
     let good = rendered_view(&common::geovisio_panoramas()[0], 30.0);
     let mut huge_png = Vec::new();

@@ -109,7 +109,9 @@ fn trickled_bodies_from_many_addresses_hold_no_place_and_are_cut() {
     // One more trickler from its own address, to read what the server answers it.
     let mut observed = connect_from(addr, 250, None).unwrap();
     observed
-        .write_all(b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 1000000\r\n\r\n\xFF")
+        .write_all(
+            b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 1000000\r\n\r\n\xFF",
+        )
         .unwrap();
     let statuses = honest_localizes(&server, &photo, 12);
     let started = Instant::now();

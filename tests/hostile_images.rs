@@ -89,7 +89,10 @@ fn a_flood_of_renders_never_takes_a_photos_place() {
         served += s;
         refused += r;
     }
-    eprintln!("renders: {served} served, {refused} refused; honest: {:?}", honest.iter().map(|h| h.0).collect::<Vec<_>>());
+    eprintln!(
+        "renders: {served} served, {refused} refused; honest: {:?}",
+        honest.iter().map(|h| h.0).collect::<Vec<_>>()
+    );
     for (status, body) in &honest {
         assert_eq!(*status, 200, "an honest photo was refused under a render flood: {body}");
     }

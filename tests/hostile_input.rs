@@ -43,10 +43,8 @@ fn read_answer(stream: &mut TcpStream) -> (u16, serde_json::Value) {
         buf.extend_from_slice(&chunk[..n]);
     };
     let head = String::from_utf8_lossy(&buf[..head_end]).to_ascii_lowercase();
-    let length: usize = head
-        .lines()
-        .find_map(|l| l.strip_prefix("content-length:"))
-        .map_or(0, |v| v.trim().parse().unwrap());
+    let length: usize =
+        head.lines().find_map(|l| l.strip_prefix("content-length:")).map_or(0, |v| v.trim().parse().unwrap());
     while buf.len() < head_end + length {
         let n = stream.read(&mut chunk).unwrap();
         assert!(n > 0, "closed inside the body");
@@ -130,7 +128,9 @@ fn no_error_quotes_more_than_64_characters_of_the_clients_text() {
         out
     };
     let form = |parts: &[common::server::Part]| Some(multipart_parts(parts));
-    let upload = |captured_at: &str| Some(multipart(&[("lat", "1"), ("lon", "2"), ("captured_at", captured_at)], Some((&jpeg, "image/jpeg"))));
+    let upload = |captured_at: &str| {
+        Some(multipart(&[("lat", "1"), ("lon", "2"), ("captured_at", captured_at)], Some((&jpeg, "image/jpeg"))))
+    };
     let unended = {
         let head = format!("--{BOUNDARY}\r\ncontent-disposition: form-data; name=\"{long_name}\"\r\n\r\n");
         let content_type = format!("multipart/form-data; boundary={BOUNDARY}");
@@ -141,12 +141,30 @@ fn no_error_quotes_more_than_64_characters_of_the_clients_text() {
     let cases: Vec<Case> = vec![
         ("a part named with 1 MB", "POST", "/v1/localize".into(), form(&[(&mega, None, None, b"1")]), None),
         ("a part named with 8000 characters, its data unended", "POST", "/v1/localize".into(), unended, None),
-        ("a file part under a long name", "POST", "/v1/localize".into(), form(&[(&long_name, Some("p.jpg"), None, &jpeg)]), None),
-        ("a field of a long name, not UTF-8", "POST", "/v1/localize".into(), form(&[(&long_name, None, None, b"\xff\xfe")]), None),
+        (
+            "a file part under a long name",
+            "POST",
+            "/v1/localize".into(),
+            form(&[(&long_name, Some("p.jpg"), None, &jpeg)]),
+            None,
+        ),
+        (
+            "a field of a long name, not UTF-8",
+            "POST",
+            "/v1/localize".into(),
+            form(&[(&long_name, None, None, b"\xff\xfe")]),
+            None,
+        ),
         ("a long content type", "POST", "/v1/localize".into(), raw(&format!("image/{long_path}")), None),
         ("a long number", "POST", format!("/v1/localize?top_n={}", "9".repeat(30_000)), raw("image/jpeg"), None),
         ("a 1 MB captured_at", "POST", "/v1/admin/panoramas".into(), upload(&mega), admin),
-        ("1 MB after a captured_at's time", "POST", "/v1/admin/panoramas".into(), upload(&format!("2021-07-29T11:16:42+{mega}")), admin),
+        (
+            "1 MB after a captured_at's time",
+            "POST",
+            "/v1/admin/panoramas".into(),
+            upload(&format!("2021-07-29T11:16:42+{mega}")),
+            admin,
+        ),
         ("a long job id", "GET", format!("/v1/admin/jobs/{long_path}"), None, admin),
         ("a long job id, not UTF-8", "GET", format!("/v1/admin/jobs/%FF{long_path}"), None, admin),
         ("a long panorama id to delete", "DELETE", format!("/v1/admin/panoramas/{long_path}"), None, admin),
@@ -205,16 +223,29 @@ fn a_16_bit_rgba_png_with_an_exif_rotation_decodes_in_the_memory_of_an_8_bit_rgb
     let side = 4096;
     let dot = |x: u32, y: u32| x % 512 == 0 && y % 512 == 0;
     let rgba16 = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(side, side, |x, y| {
-        if dot(x, y) { image::Rgba([60_000, 100, 30_000, 65_535]) } else { image::Rgba([20_000, 40_000, 9_000, 50_000]) }
+        if dot(x, y) {
+            image::Rgba([60_000, 100, 30_000, 65_535])
+        } else {
+            image::Rgba([20_000, 40_000, 9_000, 50_000])
+        }
     });
     let attack = png(&image::DynamicImage::ImageRgba16(rgba16), Some(6));
-    let control = png(&image::DynamicImage::ImageRgb8(image::DynamicImage::ImageRgba16(
-        image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(side, side, |x, y| image::Rgba([u16::from(dot(x, y)) * 9_000, 1, 2, 3])),
-    ).to_rgb8()), None);
+    let control = png(
+        &image::DynamicImage::ImageRgb8(
+            image::DynamicImage::ImageRgba16(image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(
+                side,
+                side,
+                |x, y| image::Rgba([u16::from(dot(x, y)) * 9_000, 1, 2, 3]),
+            ))
+            .to_rgb8(),
+        ),
+        None,
+    );
     // A square image is decoded whole, then refused as a panorama (not 2:1): the decode is all it costs.
     let upload = |png: &[u8]| {
         let (content_type, body) = multipart(&[("lat", "1"), ("lon", "2")], Some((png, "image/png")));
-        let (status, _, answer) = server.request("POST", "/v1/admin/panoramas", Some(&content_type), Some(ADMIN_TOKEN), &body);
+        let (status, _, answer) =
+            server.request("POST", "/v1/admin/panoramas", Some(&content_type), Some(ADMIN_TOKEN), &body);
         let answer: serde_json::Value = serde_json::from_slice(&answer).unwrap();
         assert_eq!((status, answer["error"]["code"].as_str()), (400, Some("invalid_panorama")), "{answer}");
     };

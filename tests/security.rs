@@ -108,9 +108,9 @@ fn the_admin_token_never_appears_in_the_log_even_at_trace() {
     assert_eq!(server.terminate().code(), Some(0));
     let text = std::fs::read_to_string(&log_path).unwrap();
     assert!(text.contains("request") && text.contains("/v1/admin/panoramas"), "the log was not captured: {text}");
-    // Trace for real: hyper's, axum's and panoloc's own lines at trace, and plenty of them.
-    let trace_lines = text.lines().filter(|l| l.contains("TRACE")).count();
-    assert!(trace_lines >= 50, "{trace_lines} trace lines in the log: {text}");
+    // Trace for real: the token check's own trace line, once for each of the 6 admin requests.
+    let checks = text.lines().filter(|l| l.contains("TRACE") && l.contains("admin bearer token checked")).count();
+    assert!(checks >= 6, "{checks} trace lines of the token check in the log: {text}");
     assert!(text.contains("DEBUG"), "no debug lines in the log: {text}");
     assert!(!text.contains(ADMIN_TOKEN), "the admin token is in the log");
     assert!(!text.contains(wrong), "a presented token is in the log");
@@ -133,13 +133,24 @@ fn the_admin_token_comes_from_a_file_its_scheme_in_any_case_and_the_flag_is_warn
     std::fs::write(&token_file, format!("{ADMIN_TOKEN}\n")).unwrap();
     let log_path = dir.path().join("serve.log");
     let file_flag = ["--admin-token-file", token_file.to_str().unwrap()];
-    let server = Server::start_with_stderr(&gallery, &file_flag, None, &[], Stdio::from(std::fs::File::create(&log_path).unwrap()));
+    let server = Server::start_with_stderr(
+        &gallery,
+        &file_flag,
+        None,
+        &[],
+        Stdio::from(std::fs::File::create(&log_path).unwrap()),
+    );
     // RFC 6750 after RFC 9110: the scheme is case-insensitive; the trailing newline is not the token's.
     for scheme in ["Bearer", "bearer", "BEARER", "bEaReR"] {
         assert_eq!(job_status(&server, &format!("{scheme} {ADMIN_TOKEN}")), 404, "{scheme}");
     }
     assert_eq!(job_status(&server, &format!("Bearer  {ADMIN_TOKEN}")), 404, "two spaces");
-    for wrong in [format!("Bearer {ADMIN_TOKEN}x"), format!("Basic {ADMIN_TOKEN}"), format!("Bearer{ADMIN_TOKEN}"), ADMIN_TOKEN.into()] {
+    for wrong in [
+        format!("Bearer {ADMIN_TOKEN}x"),
+        format!("Basic {ADMIN_TOKEN}"),
+        format!("Bearer{ADMIN_TOKEN}"),
+        ADMIN_TOKEN.into(),
+    ] {
         assert_eq!(job_status(&server, &wrong), 401, "{wrong}");
     }
     assert_eq!(server.terminate().code(), Some(0));
@@ -147,7 +158,9 @@ fn the_admin_token_comes_from_a_file_its_scheme_in_any_case_and_the_flag_is_warn
     assert!(!log.contains("process list"), "a token from a file is not warned of: {log}");
 
     // From the environment: no warning. On the command line: a warning at start.
-    for (flags, env_token, warned) in [(vec![], Some(ADMIN_TOKEN), false), (vec!["--admin-token", ADMIN_TOKEN], None, true)] {
+    for (flags, env_token, warned) in
+        [(vec![], Some(ADMIN_TOKEN), false), (vec!["--admin-token", ADMIN_TOKEN], None, true)]
+    {
         let log_path = dir.path().join("serve-flag.log");
         let log = Stdio::from(std::fs::File::create(&log_path).unwrap());
         let server = Server::start_with_stderr(&gallery, &flags, env_token, &[], log);

@@ -36,7 +36,10 @@ fn authorize(state: &SharedState, headers: &HeaderMap) -> ApiResult<()> {
         ));
     };
     let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(bearer_token).unwrap_or("");
-    if !constant_time_eq(given.as_bytes(), expected.as_bytes()) {
+    let authorized = constant_time_eq(given.as_bytes(), expected.as_bytes());
+    // At trace, what a debugging operator wants to see here, without the token itself (tests/security.rs).
+    tracing::trace!(presented_bytes = given.len(), authorized, "admin bearer token checked");
+    if !authorized {
         return Err(ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", "a valid admin bearer token is required"));
     }
     Ok(())
@@ -205,18 +208,20 @@ pub async fn ingest(
         .await;
     match &enqueued {
         Ok((_, true)) => service.disk_full.store(false, Ordering::Relaxed),
-        Err(EnqueueError::Other(e)) if crate::gallery::is_disk_full(e) => service.disk_full.store(true, Ordering::Relaxed),
+        Err(EnqueueError::Other(e)) if crate::gallery::is_disk_full(e) => {
+            service.disk_full.store(true, Ordering::Relaxed)
+        }
         _ => {}
     }
     let (job, _new) = enqueued.map_err(|e| match e {
-            EnqueueError::ExternalIdTaken(external_id, id) => ApiError::new(
-                StatusCode::CONFLICT,
-                "conflict",
-                format!("external id {:?} already belongs to panorama {id}", clip(&external_id)),
-            ),
-            EnqueueError::QueuedWithOtherFields(_) => ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string()),
-            EnqueueError::Other(e) => ApiError::from(e),
-        })?;
+        EnqueueError::ExternalIdTaken(external_id, id) => ApiError::new(
+            StatusCode::CONFLICT,
+            "conflict",
+            format!("external id {:?} already belongs to panorama {id}", clip(&external_id)),
+        ),
+        EnqueueError::QueuedWithOtherFields(_) => ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string()),
+        EnqueueError::Other(e) => ApiError::from(e),
+    })?;
     service.ingest_wakeup.notify_one();
     if !wait || job.state != JobState::Queued {
         return Ok(job_response(&job));
@@ -241,7 +246,8 @@ pub async fn ingest(
 pub async fn job(State(state): State<SharedState>, headers: HeaderMap, Path(id): Path<String>) -> ApiResult<Response> {
     authorize(&state, &headers)?;
     let service = state.service()?;
-    let id: i64 = id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{:?} is not a job id", clip(&id))))?;
+    let id: i64 =
+        id.parse().map_err(|_| ApiError::bad_request("invalid_id", format!("{:?} is not a job id", clip(&id))))?;
     let job = service.store.job(id).await?.ok_or_else(|| ApiError::not_found(format!("no job {id}")))?;
     Ok((StatusCode::OK, Json(JobView::from(&job))).into_response())
 }

@@ -38,8 +38,8 @@ use hyper::body::Incoming;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use tokio::io::{AsyncRead, AsyncWrite, AsyncWriteExt, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::time::{Instant, Sleep};
 use tokio::sync::Notify;
+use tokio::time::{Instant, Sleep};
 use tower::ServiceExt;
 
 use super::body_limits::{Arriving, BodyCharge, BodyCutFlag, BodyLimits, BodyMemory, GuardedBody};

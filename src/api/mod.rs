@@ -420,9 +420,7 @@ fn body_cut_response(cut: body_limits::BodyCut, config: &ServeConfig) -> Respons
                 BODY_GRACE.as_secs()
             ),
         ),
-        BodyCut::OverBudget => {
-            ApiError::busy("the server holds too many request bodies in memory; retry shortly", 1)
-        }
+        BodyCut::OverBudget => ApiError::busy("the server holds too many request bodies in memory; retry shortly", 1),
     };
     let mut response = error.into_response();
     response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));

@@ -189,7 +189,8 @@ impl Finder {
             self.tail.clear();
         } else {
             let start = joined.len().saturating_sub(keep);
-            self.tail = if chunk.len() >= keep { chunk[chunk.len() - keep..].to_vec() } else { joined[start..].to_vec() };
+            self.tail =
+                if chunk.len() >= keep { chunk[chunk.len() - keep..].to_vec() } else { joined[start..].to_vec() };
         }
         found
     }

@@ -96,9 +96,8 @@ async fn read_multipart(
 ) -> ApiResult<UploadedImage> {
     let request = match request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) {
         Some(content_type) => match multer::parse_boundary(content_type) {
-            Ok(boundary) => request.map(|body| {
-                axum::body::Body::from_stream(part_headers::bounded(body.into_data_stream(), &boundary))
-            }),
+            Ok(boundary) => request
+                .map(|body| axum::body::Body::from_stream(part_headers::bounded(body.into_data_stream(), &boundary))),
             // Multipart::from_request refuses it below.
             Err(_) => request,
         },
@@ -142,15 +141,17 @@ async fn read_multipart(
             // A photo sent under another name: not a text field, and named in the error below.
             stray_file.get_or_insert(name);
         } else if !name.is_empty() {
-            let text = String::from_utf8(data.to_vec())
-                .map_err(|_| ApiError::bad_request("invalid_field", format!("field {} is not UTF-8 text", clip(&name))))?;
+            let text = String::from_utf8(data.to_vec()).map_err(|_| {
+                ApiError::bad_request("invalid_field", format!("field {} is not UTF-8 text", clip(&name)))
+            })?;
             fields.insert(name, text);
         }
     }
     let (bytes, declared) = image.ok_or_else(|| match &stray_file {
-        Some(name) => {
-            ApiError::bad_request("missing_image", format!("expected a file field named `image` (got `{}`)", clip(name)))
-        }
+        Some(name) => ApiError::bad_request(
+            "missing_image",
+            format!("expected a file field named `image` (got `{}`)", clip(name)),
+        ),
         None => ApiError::bad_request("missing_image", "no `image` part in the form"),
     })?;
     let extension = stored_extension(&bytes, declared.as_deref().and_then(ImageKind::from_media_type))?;

@@ -255,10 +255,12 @@ fn send_body(target: &Target, i: usize, head: &str, body: &[u8], stop: &AtomicBo
 }
 
 fn attacks(scale: usize) -> Vec<Attack> {
-    let photo_head = b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 1000000\r\n\r\n";
+    let photo_head =
+        b"POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: 1000000\r\n\r\n";
     let boundary = "hostileboundary";
     let endless_header = {
-        let mut body = format!("--{boundary}\r\ncontent-disposition: form-data; name=\"image\"\r\nx-pad: ").into_bytes();
+        let mut body =
+            format!("--{boundary}\r\ncontent-disposition: form-data; name=\"image\"\r\nx-pad: ").into_bytes();
         body.resize(15 << 20, b'a');
         Arc::new(body)
     };
@@ -269,7 +271,8 @@ fn attacks(scale: usize) -> Vec<Attack> {
         );
         Arc::new(body.into_bytes())
     };
-    let form_head = format!("POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: multipart/form-data; boundary={boundary}\r\n");
+    let form_head =
+        format!("POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: multipart/form-data; boundary={boundary}\r\n");
     let png_bomb = Arc::new(sixteen_bit_png(7071, 7071));
     let mut out = vec![
         Attack {

@@ -237,11 +237,8 @@ fn decode_png_rows(bytes: &[u8], max_pixels: u64) -> anyhow::Result<Option<RgbIm
     if u64::from(w) * u64::from(h) > max_pixels {
         return Err(TooManyPixels { width: w, height: h, limit: max_pixels, decoded_bytes: None }.into());
     }
-    let orientation = info
-        .exif_metadata
-        .as_deref()
-        .and_then(Orientation::from_exif_chunk)
-        .unwrap_or(Orientation::NoTransforms);
+    let orientation =
+        info.exif_metadata.as_deref().and_then(Orientation::from_exif_chunk).unwrap_or(Orientation::NoTransforms);
     let (color, depth) = reader.output_color_type();
     let channels = color.samples();
     let wide = depth == png::BitDepth::Sixteen;
@@ -384,7 +381,9 @@ mod tests {
     fn pngs_of_every_depth_and_orientation_decode_row_by_row_to_the_image_crates_pixels() {
         let (w, h) = (7u32, 5u32);
         let v = |x: u32, y: u32, c: u32| ((x * 7919 + y * 104_729 + c * 31_337) % 65_536) as u16;
-        let rgba16 = image::Rgba16Image::from_fn(w, h, |x, y| image::Rgba([v(x, y, 0), v(x, y, 1), v(x, y, 2), v(x, y, 3)]));
+        let rgba16 = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(w, h, |x, y| {
+            image::Rgba([v(x, y, 0), v(x, y, 1), v(x, y, 2), v(x, y, 3)])
+        });
         let base = DynamicImage::ImageRgba16(rgba16);
         let images = [
             DynamicImage::ImageLuma8(base.to_luma8()),
@@ -432,7 +431,11 @@ mod tests {
     #[test]
     fn a_decoder_buffer_past_the_byte_budget_is_refused_before_decoding() {
         // The general path (an interlaced PNG takes it) with 16-bit RGBA: 8 bytes a pixel.
-        let image = DynamicImage::ImageRgba16(image::Rgba16Image::from_pixel(4, 4, image::Rgba([9, 8, 7, 6])));
+        let image = DynamicImage::ImageRgba16(image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_pixel(
+            4,
+            4,
+            image::Rgba([9, 8, 7, 6]),
+        ));
         let mut png = Vec::new();
         image.write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
         let general = |max_pixels| {

@@ -354,7 +354,12 @@ mod tests {
         let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
         let bytes = b"an image's bytes".to_vec();
         let sha256 = crate::sha256::hex(bytes.as_slice()).unwrap();
-        let upload = Upload { meta: PanoramaMeta::default(), image_bytes: &bytes, image_extension: "jpg", image_sha256: sha256.clone() };
+        let upload = Upload {
+            meta: PanoramaMeta::default(),
+            image_bytes: &bytes,
+            image_extension: "jpg",
+            image_sha256: sha256.clone(),
+        };
         gallery.enqueue(upload).await.unwrap();
         let images = dir.path().join(IMAGES);
         let shard = images.join(&sha256[..2]);

@@ -389,11 +389,10 @@ async fn insert_panorama(tx: &mut Transaction<'_, Postgres>, p: &IndexedPanorama
     if let Some(id) = p.reserved_id {
         // FOR SHARE: a cancel waits for this commit (and then finds the panorama to tombstone), or
         // this add sees the cancel it waited for.
-        let states: Vec<String> =
-            sqlx::query_scalar("SELECT state FROM ingest_jobs WHERE panorama_id = $1 FOR SHARE")
-                .bind(id)
-                .fetch_all(&mut **tx)
-                .await?;
+        let states: Vec<String> = sqlx::query_scalar("SELECT state FROM ingest_jobs WHERE panorama_id = $1 FOR SHARE")
+            .bind(id)
+            .fetch_all(&mut **tx)
+            .await?;
         if states.iter().any(|s| s == "cancelled") {
             return Ok(Inserted::Refused(crate::gallery::JobCancelled(id).into()));
         }
