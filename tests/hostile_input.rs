@@ -221,7 +221,7 @@ fn a_16_bit_rgba_png_with_an_exif_rotation_decodes_in_the_memory_of_an_8_bit_rgb
     let server = Server::start(&gallery, &[], Some(ADMIN_TOKEN));
     // 4096 x 4096, mostly flat: RGB8 is 48 MiB decoded; RGBA16 was 128 MiB, and as much again rotated.
     let side = 4096;
-    let dot = |x: u32, y: u32| x % 512 == 0 && y % 512 == 0;
+    let dot = |x: u32, y: u32| x.is_multiple_of(512) && y.is_multiple_of(512);
     let rgba16 = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_fn(side, side, |x, y| {
         if dot(x, y) {
             image::Rgba([60_000, 100, 30_000, 65_535])

@@ -50,11 +50,14 @@ struct AttackFigures {
     rss_mb_after: Option<f64>,
 }
 
-/// An attack: a name and what each attacking thread does once (it is called again until stopped).
+/// What one attacking thread does once (thread `i`; it is called again until stopped).
+type AttackStep = Arc<dyn Fn(&Target, usize, &AtomicBool) + Send + Sync>;
+
+/// An attack: a name and its threads' step.
 struct Attack {
     name: &'static str,
     threads: usize,
-    run: Arc<dyn Fn(&Target, usize, &AtomicBool) + Send + Sync>,
+    run: AttackStep,
 }
 
 /// Where the attackers aim, and what they know of the gallery.
