@@ -89,8 +89,26 @@ fn trickle_body(server: SocketAddr, host: u8, gap: Duration, stop: &AtomicBool) 
 }
 
 /// Honest localize requests, one after another: their statuses.
+/// `count` photos, each on a new connection as a new phone would come (the test server's own
+/// client keeps its connection from the readiness poll, which would hold a slot from before the attack).
 fn honest_localizes(server: &Server, photo: &[u8], count: usize) -> Vec<u16> {
-    (0..count).map(|_| server.request("POST", "/v1/localize", Some("image/jpeg"), None, photo).0).collect()
+    let head = format!(
+        "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: image/jpeg\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        photo.len()
+    );
+    (0..count).map(|_| fresh_status(server, &[head.as_bytes(), photo].concat())).collect()
+}
+
+/// The status of `request` sent on a new connection from 127.0.0.1 (0 when the connection fails).
+fn fresh_status(server: &Server, request: &[u8]) -> u16 {
+    let answer = || -> std::io::Result<u16> {
+        let mut stream = connect_from(server_addr(server), 1, None)?;
+        stream.write_all(request)?;
+        let mut answer = Vec::new();
+        stream.read_to_end(&mut answer)?;
+        Ok(String::from_utf8_lossy(answer.get(9..12).unwrap_or_default()).parse().unwrap_or(0))
+    };
+    answer().unwrap_or(0)
 }
 
 #[test]
@@ -157,7 +175,9 @@ fn connections_held_open_at_the_limit_make_room_for_new_clients() {
     });
     std::thread::sleep(Duration::from_millis(1500));
     let statuses = honest_localizes(&server, &photo, 10);
-    let health = (0..10).map(|_| server.get("/healthz").unwrap().0).collect::<Vec<_>>();
+    let health = (0..10)
+        .map(|_| fresh_status(&server, b"GET /healthz HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n"))
+        .collect::<Vec<_>>();
     attackers.stop();
     assert!(statuses.iter().all(|&s| s == 200), "honest photos with every connection held: {statuses:?}");
     assert!(health.iter().all(|&s| s == 200), "/healthz with every connection held: {health:?}");
