@@ -161,12 +161,13 @@ fn slow_and_idle_clients_are_cut_and_others_are_served() {
 #[test]
 fn the_connection_limit_refuses_the_excess_at_once_and_idle_ones_make_room() {
     let (_dir, gallery) = base_gallery_copy();
-    let flags = ["--max-connections", "200", "--idle-timeout-s", "2", "--header-read-timeout-s", "30"];
+    let flags = ["--max-connections", "60", "--idle-timeout-s", "2", "--header-read-timeout-s", "30"];
     let server = Server::start(&gallery, &flags, None);
-    // 200 idle connections fill the server. While they are young (under 1 s, the age before a
-    // connection may be cut to make room), more are each refused with a JSON 503.
+    // 60 idle connections fill the server (few, so that opening them takes far less than the 1 s
+    // a connection must be open before it may be cut to make room; 200 once took over 0.7 s on 2
+    // loaded cores). While they are young, more are each refused with a JSON 503.
     let opened = Instant::now();
-    let idle: Vec<TcpStream> = (0..200).map(|_| connect(&server)).collect();
+    let idle: Vec<TcpStream> = (0..60).map(|_| connect(&server)).collect();
     let mut refused = 0;
     while refused < 20 && opened.elapsed() < Duration::from_millis(700) {
         let mut extra = connect(&server);
@@ -176,7 +177,7 @@ fn the_connection_limit_refuses_the_excess_at_once_and_idle_ones_make_room() {
         assert_eq!(answer.header("retry-after").as_deref(), Some("1"));
         refused += 1;
     }
-    assert!(refused > 0, "opening 200 connections took {:?}", opened.elapsed());
+    assert!(refused > 0, "opening 60 connections took {:?}", opened.elapsed());
     // Once they are older, each new connection takes the place of one of them.
     std::thread::sleep(Duration::from_millis(1000));
     for _ in 0..50 {
@@ -189,8 +190,8 @@ fn the_connection_limit_refuses_the_excess_at_once_and_idle_ones_make_room() {
         assert!(start.elapsed() < Duration::from_secs(8), "idle connections still open after the idle timeout");
         idle.retain_mut(|stream| closed_within(stream, Duration::from_millis(50)).is_none());
     }
-    // Hundreds of connections below the limit starve nobody.
-    let open: Vec<TcpStream> = (0..150).map(|_| connect(&server)).collect();
+    // Many connections below the limit starve nobody.
+    let open: Vec<TcpStream> = (0..45).map(|_| connect(&server)).collect();
     assert!(healthz_ok(&server));
     drop(open);
 }
