@@ -16,8 +16,11 @@ pub const WIDTHS: [u32; 19] =
 /// The bytes of rendered JPEGs kept (all panoramas together).
 pub const CACHE_BYTES: usize = 64 << 20;
 
-/// Renders that may wait for a render thread; past them the image route answers 503.
-pub const RENDER_QUEUE: usize = 4;
+/// Renders that may wait for a render thread; past them the image route answers 503 (the web page
+/// asks again). A result page asks for ten at once (thumbnails and window views), so the queue
+/// holds more than a page. A waiting render holds an open file, not a decoded image; over
+/// PostgreSQL it holds the image's bytes, which is why the queue stays short.
+pub const RENDER_QUEUE: usize = 16;
 
 /// OS niceness of the render threads: a flood of renders leaves the CPU to photos.
 pub const RENDER_NICENESS: i32 = 10;

@@ -39,7 +39,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 1, env = "PANOLOC_ENCODE_WORKERS")]
     pub encode_workers: usize,
     /// Threads that render images for `GET /v1/panoramas/{id}/image` (thumbnails, window views),
-    /// at low OS priority (nice 10) and with their own queue of 4: past it a render is answered
+    /// at low OS priority (nice 10) and with their own queue of 16: past it a render is answered
     /// 503 there, and a render never takes an encode thread's place.
     #[arg(long, default_value_t = 1, env = "PANOLOC_RENDER_WORKERS")]
     pub render_workers: usize,

@@ -6,6 +6,23 @@
 (function () {
   const SVG_NS = "http://www.w3.org/2000/svg";
   const THUMB_WIDTH = 512;
+
+  // Renders have a small pool of their own, so a page's ten images may find it full (503 with
+  // Retry-After): a failed image is asked for again, up to three times, after 1, 2 and 3 s.
+  function loadImage(img, url, onFail, tries = 3) {
+    let left = tries;
+    img.addEventListener("error", () => {
+      if (left > 0) {
+        left -= 1;
+        setTimeout(() => {
+          img.src = url;
+        }, 1000 * (tries - left));
+      } else {
+        onFail();
+      }
+    });
+    img.src = url;
+  }
   const $ = (sel, root) => (root || document).querySelector(sel);
 
   const form = $("#query");
@@ -189,7 +206,6 @@
     // The panorama thumbnail; the overlay's user space is the stored panorama's pixels.
     const id = encodeURIComponent(r.panorama_id);
     const thumb = $(".thumb", li);
-    thumb.src = `v1/panoramas/${id}/image?max_width=${THUMB_WIDTH}`;
     thumb.alt = `Panorama ${title}, with the matching window outlined`;
     const caption = $(".pano-caption", li);
     caption.textContent = `Window ${w.index} of the panorama, centred at yaw ${fixed(wrapDeg(w.yaw_deg), 1)}°`;
@@ -200,16 +216,15 @@
         caption.textContent += ` (the window outline needs the panorama's size: ${err.message})`;
       });
 
-    thumb.addEventListener("error", () => {
+    loadImage(thumb, `v1/panoramas/${id}/image?max_width=${THUMB_WIDTH}`, () => {
       thumb.dataset.failed = "true";
       caption.textContent += " (the panorama image could not be loaded)";
     });
 
     $(".query-view", li).src = photoUrl;
     const view = $(".window-view", li);
-    view.src = `v1/panoramas/${id}/image?window=${encodeURIComponent(w.index)}`;
     view.alt = `Window ${w.index} of ${title}, rendered as a photo`;
-    view.addEventListener("error", () => {
+    loadImage(view, `v1/panoramas/${id}/image?window=${encodeURIComponent(w.index)}`, () => {
       view.dataset.failed = "true";
       $(".window-caption", li).textContent += " (could not be loaded)";
     });
