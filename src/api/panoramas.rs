@@ -174,25 +174,21 @@ pub async fn image(
     {
         return Ok(image_response("image/jpeg", Body::from(jpeg), &etag));
     }
-    let gone = || ApiError::not_found(format!("panorama {}'s image is no longer stored", record.id));
-    if rendition.is_stored_file() {
-        // Through the store: a file of a gallery directory, or the database's row that every node reads.
-        let source = service
+    // Through the store: a file of a gallery directory, or the database's row that every node reads.
+    let open = || async {
+        service
             .store
             .open_image(&record.image_path, &record.image_sha256)
             .await
             .map_err(store_error)?
-            .ok_or_else(gone)?;
-        return stored_file_response(source, &etag).await;
+            .ok_or_else(|| ApiError::not_found(format!("panorama {}'s image is no longer stored", record.id)))
+    };
+    if rendition.is_stored_file() {
+        return stored_file_response(open().await?, &etag).await;
     }
     // The render's place first, then the image: at most the render pool's places hold one.
     let admission = state.renders.admit().map_err(render_error)?;
-    let source = service
-        .store
-        .open_image(&record.image_path, &record.image_sha256)
-        .await
-        .map_err(store_error)?
-        .ok_or_else(gone)?;
+    let source = open().await?;
     let limit = state.config.max_panorama_pixels;
     let jpeg = state
         .renders

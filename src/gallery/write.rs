@@ -283,6 +283,16 @@ mod tests {
     use crate::gallery::{Access, Dtype, PanoramaMeta, Upload};
     use crate::windows::{WindowConfig, WindowKind};
 
+    /// A writable gallery of four band windows, enough for tests of the upload path.
+    async fn small_gallery(dir: &Path) -> Gallery {
+        let config = GalleryConfig {
+            encoder: crate::encoder::EncoderId("mobilenetv2/mean/224x224/bilinear".into()),
+            windows: WindowConfig::ring(WindowKind::Band, 4, 64, 64),
+            dtype: Dtype::F32,
+        };
+        Gallery::open(dir, Access::Write, Some(&config)).await.unwrap()
+    }
+
     /// Galleries whose image writes take a second, as on a slow disk; only the test that adds one
     /// is slowed.
     static SLOW_DISKS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
@@ -299,12 +309,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 1)]
     async fn an_image_write_holds_no_async_worker() {
         let dir = tempfile::tempdir().unwrap();
-        let config = GalleryConfig {
-            encoder: crate::encoder::EncoderId("mobilenetv2/mean/224x224/bilinear".into()),
-            windows: WindowConfig::ring(WindowKind::Band, 4, 64, 64),
-            dtype: Dtype::F32,
-        };
-        let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+        let gallery = small_gallery(dir.path()).await;
         SLOW_DISKS.lock().unwrap().push(dir.path().to_path_buf());
         let stop = Arc::new(AtomicBool::new(false));
         let ticker = tokio::spawn({
@@ -346,12 +351,7 @@ mod tests {
     #[tokio::test]
     async fn an_upload_syncs_its_new_shard_into_images() {
         let dir = tempfile::tempdir().unwrap();
-        let config = GalleryConfig {
-            encoder: crate::encoder::EncoderId("mobilenetv2/mean/224x224/bilinear".into()),
-            windows: WindowConfig::ring(WindowKind::Band, 4, 64, 64),
-            dtype: Dtype::F32,
-        };
-        let gallery = Gallery::open(dir.path(), Access::Write, Some(&config)).await.unwrap();
+        let gallery = small_gallery(dir.path()).await;
         let bytes = b"an image's bytes".to_vec();
         let sha256 = crate::sha256::hex(bytes.as_slice()).unwrap();
         let upload = Upload {
