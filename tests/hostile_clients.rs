@@ -247,3 +247,61 @@ fn a_reader_slower_than_the_send_rate_is_cut() {
     // The pace is measured over 10 s windows once the server waits on the reader.
     assert!(cut > Duration::from_secs(5) && cut < Duration::from_secs(22), "cut after {cut:?}");
 }
+
+/// A flat 16-bit RGBA PNG: a few hundred KB on the wire, 8 bytes a pixel to decode.
+fn sixteen_bit_png(side: u32) -> Vec<u8> {
+    let image = image::ImageBuffer::<image::Rgba<u16>, Vec<u16>>::from_pixel(side, side, image::Rgba([30_000; 4]));
+    let mut out = Vec::new();
+    image::DynamicImage::ImageRgba16(image)
+        .write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
+    out
+}
+
+/// The status of a photo posted raw from `127.0.0.{host}` (0 when the connection fails).
+fn post_photo_from(server: SocketAddr, host: u8, content_type: &str, photo: &[u8]) -> u16 {
+    let answer = || -> std::io::Result<u16> {
+        let mut stream = connect_from(server, host, None)?;
+        let head = format!(
+            "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: {content_type}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+            photo.len()
+        );
+        stream.write_all(&[head.as_bytes(), photo].concat())?;
+        let mut answer = Vec::new();
+        stream.read_to_end(&mut answer)?;
+        Ok(String::from_utf8_lossy(answer.get(9..12).unwrap_or_default()).parse().unwrap_or(0))
+    };
+    answer().unwrap_or(0)
+}
+
+#[test]
+fn photos_costly_to_decode_run_on_their_own_lane_and_never_shed_honest_photos() {
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &["--encode-workers", "1"], None);
+    let photo = rendered_view(&common::geovisio_panoramas()[0], 30.0);
+    assert_eq!(honest_localizes(&server, &photo, 1), [200], "unloaded");
+
+    // 4 addresses post valid 5000 x 5000 16-bit RGBA photos back to back: 200 MB of samples each
+    // (under the 50 Mpx budget), far more decoding than an honest photo's whole answer.
+    let bomb = Arc::new(sixteen_bit_png(5000));
+    let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let attackers = {
+        let (addr, bomb, seen) = (server_addr(&server), Arc::clone(&bomb), Arc::clone(&seen));
+        Attackers::start(4, move |host, _| {
+            let status = post_photo_from(addr, host, "image/png", &bomb);
+            seen.lock().unwrap().push(status);
+        })
+    };
+    common::server::eventually(Duration::from_secs(60), "a heavy photo is answered", || {
+        seen.lock().unwrap().contains(&200)
+    });
+    let statuses = honest_localizes(&server, &photo, 12);
+    attackers.stop();
+    let seen = seen.lock().unwrap().clone();
+
+    assert!(statuses.iter().all(|&s| s == 200), "honest photos beside a flood of heavy ones: {statuses:?}");
+    // The heavy photos are served one at a time with one waiting, the rest refused on their lane.
+    assert!(seen.contains(&200), "no heavy photo was answered: {seen:?}");
+    assert!(seen.contains(&503), "four clients never filled the heavy lane's two places: {seen:?}");
+    assert!(seen.iter().all(|&s| s == 200 || s == 503), "{seen:?}");
+}

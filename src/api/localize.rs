@@ -18,6 +18,15 @@ use crate::localize::{self, LocalizeResponse};
 use crate::photo_exif::PhotoExif;
 use crate::search::{GpsPrior, SearchParams};
 
+/// Decoded bytes past which a photo is heavy: 48 MiB, 16 Mpx of RGB8 (a 12 Mpx phone photo is
+/// 36 MB; a 16-bit RGBA photo counts 8 bytes a pixel). Its decode alone takes many photos' time.
+pub const HEAVY_PHOTO_BYTES: u64 = 48 << 20;
+/// The heavy lane: one thread at nice 10, one photo running and one waiting; past that, 503 for
+/// heavy photos alone (at most two decoded heavy photos in memory).
+pub const HEAVY_WORKERS: usize = 1;
+pub const HEAVY_QUEUE: usize = 1;
+pub const HEAVY_NICENESS: i32 = 10;
+
 /// The smallest photo side that can be localized (the encoder sees 224 x 224).
 pub const MIN_PHOTO_SIDE: u32 = 32;
 
@@ -49,34 +58,30 @@ pub async fn localize(
     state.pool.would_admit_by_wait().map_err(pool_error)?;
     let upload = read_upload(request, state.config.max_query_bytes, query).await?;
     let params = search_params(&upload, &state)?;
-    let admission = state.pool.admit_by_wait().map_err(pool_error)?;
+    let heavy = preprocess::decoded_bytes(&upload.bytes).is_some_and(|bytes| bytes > state.config.heavy_photo_bytes);
     let max_pixels = state.config.max_query_pixels;
     let snapshot = service.store.snapshot();
-    let (answer, took) = state
-        .pool
-        .run_admitted(admission, move || {
-            let start = Instant::now();
-            let photo = preprocess::decode_image(&upload.bytes, max_pixels).map_err(image_error)?;
-            check_min_size(photo.width(), photo.height(), MIN_PHOTO_SIDE, MIN_PHOTO_SIDE, "photo")?;
-            let decode_ms = start.elapsed().as_secs_f64() * 1e3;
-            let reranker = service.reranker.as_ref();
-            let calibration = service.calibration.as_ref();
-            let exif = PhotoExif::read(&upload.bytes);
-            let answer = localize::localize(
-                &service.encoder,
-                &snapshot,
-                &photo,
-                &exif,
-                &params,
-                reranker,
-                calibration,
-                decode_ms,
-            )
-            .map_err(ApiError::from)?;
-            Ok::<_, ApiError>((answer, start.elapsed()))
-        })
-        .await
-        .map_err(pool_error)??;
+    let job = move || {
+        let start = Instant::now();
+        let photo = preprocess::decode_image(&upload.bytes, max_pixels).map_err(image_error)?;
+        check_min_size(photo.width(), photo.height(), MIN_PHOTO_SIDE, MIN_PHOTO_SIDE, "photo")?;
+        let decode_ms = start.elapsed().as_secs_f64() * 1e3;
+        let reranker = service.reranker.as_ref();
+        let calibration = service.calibration.as_ref();
+        let exif = PhotoExif::read(&upload.bytes);
+        let answer =
+            localize::localize(&service.encoder, &snapshot, &photo, &exif, &params, reranker, calibration, decode_ms)
+                .map_err(ApiError::from)?;
+        Ok::<_, ApiError>((answer, start.elapsed()))
+    };
+    if heavy {
+        // Its own places and a low priority: what it costs is not what the encode pool measures.
+        let heavy_bytes = state.config.heavy_photo_bytes;
+        let (answer, _) = state.heavy.run(job).await.map_err(|e| heavy_pool_error(e, heavy_bytes))??;
+        return Ok(Json(answer));
+    }
+    let admission = state.pool.admit_by_wait().map_err(pool_error)?;
+    let (answer, took) = state.pool.run_admitted(admission, job).await.map_err(pool_error)??;
     // Only photos that were searched: a quick refusal of a bad image says nothing of the queue's pace.
     state.pool.record_service(took);
     Ok(Json(answer))
@@ -104,6 +109,21 @@ pub fn image_error(err: anyhow::Error) -> ApiError {
         return ApiError::new(StatusCode::PAYLOAD_TOO_LARGE, "image_too_large", big.to_string());
     }
     ApiError::bad_request("invalid_image", format!("{err:#}"))
+}
+
+/// The heavy lane is full: the message says how to avoid it.
+fn heavy_pool_error(err: PoolError, heavy_bytes: u64) -> ApiError {
+    match err {
+        PoolError::Busy | PoolError::WaitTooLong { .. } => ApiError::busy(
+            format!(
+                "the server is busy decoding other large photos; retry shortly, or send one that decodes to \
+                 at most {:.1} Mpx of 8-bit RGB",
+                heavy_bytes as f64 / 3e6
+            ),
+            1,
+        ),
+        other => pool_error(other),
+    }
 }
 
 pub fn pool_error(err: PoolError) -> ApiError {

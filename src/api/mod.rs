@@ -2,8 +2,8 @@
 //! routes for the web page, and the operations endpoints.
 //!
 //! Shape: one [`AppState`] behind an `Arc`; typed handlers that return [`ApiError`] on failure; CPU
-//! work (decoding, encoding) on the bounded [`pool::EncodePool`], image renders on a second one of
-//! their own at low priority, never on the runtime;
+//! work (decoding, encoding) on the bounded [`pool::EncodePool`], photos costly to decode and image
+//! renders on pools of their own at low priority, never on the runtime;
 //! searches on the gallery's current snapshot, so reads take no lock. The listener opens at once and
 //! `/readyz` turns ready when the gallery and the encoder are loaded.
 
@@ -82,6 +82,9 @@ pub struct ServeConfig {
     /// Largest admin upload.
     pub max_upload_bytes: usize,
     pub max_query_pixels: u64,
+    /// A photo whose decoded samples would pass this many bytes is localized on the heavy lane
+    /// ([`AppState::heavy`]), never on the encode pool.
+    pub heavy_photo_bytes: u64,
     pub max_panorama_pixels: u64,
     pub request_timeout: Duration,
     /// A request head must be complete within this (hyper's header read timeout).
@@ -134,6 +137,7 @@ impl ServeConfig {
             max_query_bytes: 16 << 20,
             max_upload_bytes: 128 << 20,
             max_query_pixels: 50_000_000,
+            heavy_photo_bytes: localize::HEAVY_PHOTO_BYTES,
             max_panorama_pixels: preprocess::DEFAULT_MAX_PIXELS,
             request_timeout: Duration::from_secs(30),
             header_read_timeout: Duration::from_secs(10),
@@ -182,6 +186,9 @@ pub struct Service {
 pub struct AppState {
     pub config: ServeConfig,
     pub pool: pool::EncodePool,
+    /// Photos costly to decode (over `heavy_photo_bytes`), whole jobs on a pool of their own at low
+    /// priority: a flood of them takes neither the encode pool's places nor much of its CPU.
+    pub heavy: pool::EncodePool,
     /// Image renders' own pool (low priority; full: the image route answers 503).
     pub renders: pool::EncodePool,
     /// Rendered JPEGs, by ETag.
@@ -204,10 +211,17 @@ impl AppState {
             renditions::RENDER_QUEUE,
             renditions::RENDER_NICENESS,
         );
+        let heavy = pool::EncodePool::background(
+            "heavy",
+            localize::HEAVY_WORKERS,
+            localize::HEAVY_QUEUE,
+            localize::HEAVY_NICENESS,
+        );
         let rate_limit = rate_limit::ClientLimiter::new(config.rate_limit_per_minute, config.rate_limit_burst);
         Self {
             config,
             pool,
+            heavy,
             renders,
             rendered: renditions::RenderCache::new(renditions::CACHE_BYTES),
             metrics: metrics::Metrics::default(),

@@ -74,6 +74,12 @@ pub struct ServeArgs {
     /// Most pixels a photo may declare (decoded or not).
     #[arg(long, default_value_t = 50_000_000, env = "PANOLOC_MAX_QUERY_PIXELS")]
     pub max_query_pixels: u64,
+    /// A photo that decodes to more than this many MiB (16-bit samples and alpha count; 48 is
+    /// 16 Mpx of 8-bit RGB) is decoded and encoded on a lane of its own, one at a time at low OS
+    /// priority (nice 10) with one waiting: a flood of such photos is answered 503 there and never
+    /// takes the encode pool's places.
+    #[arg(long, default_value_t = panoloc::api::localize::HEAVY_PHOTO_BYTES >> 20, env = "PANOLOC_HEAVY_PHOTO_MB")]
+    pub heavy_photo_mb: u64,
     /// Most pixels an uploaded panorama may declare.
     #[arg(long, default_value_t = panoloc::encoder::preprocess::DEFAULT_MAX_PIXELS, env = "PANOLOC_MAX_PANORAMA_PIXELS")]
     pub max_panorama_pixels: u64,
@@ -160,6 +166,7 @@ impl ServeArgs {
             max_query_bytes: self.max_query_mb << 20,
             max_upload_bytes: self.max_upload_mb << 20,
             max_query_pixels: self.max_query_pixels,
+            heavy_photo_bytes: self.heavy_photo_mb << 20,
             max_panorama_pixels: self.max_panorama_pixels,
             request_timeout: Duration::from_secs(self.request_timeout_s.max(1)),
             header_read_timeout: Duration::from_secs(self.header_read_timeout_s.max(1)),

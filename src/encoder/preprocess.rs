@@ -139,6 +139,16 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> anyhow::Result<RgbImage> {
     decode_with(reader, max_pixels)
 }
 
+/// The bytes decoding `bytes` would fill (width x height x the decoder's bytes a pixel, 16-bit
+/// samples and alpha counted), read from its header alone; None when the header does not say.
+/// The server sends photos that are costly to decode to a lane of their own (`api::localize`).
+pub fn decoded_bytes(bytes: &[u8]) -> Option<u64> {
+    let bytes = without_png_ancillary_blobs(bytes);
+    let reader = ImageReader::new(Cursor::new(&bytes[..])).with_guessed_format().ok()?;
+    reader.format()?;
+    Some(reader.into_decoder().ok()?.total_bytes())
+}
+
 /// PNG chunks that are dropped before decoding: the ICC profile and the text chunks. They are never
 /// used (pixels are read as sRGB), and a compressed one can inflate to hundreds of MiB (the `png`
 /// crate bounds it only by the 512 MiB allocation limit), holding a decode thread for a second or more.
@@ -331,6 +341,20 @@ mod tests {
         out.extend_from_slice(&crc.sum().to_be_bytes());
         out.extend_from_slice(&png[ihdr_end..]);
         out
+    }
+
+    #[test]
+    fn the_decoded_bytes_are_read_from_the_header_with_16_bit_samples_and_alpha_counted() {
+        let rgb = RgbImage::from_pixel(40, 30, image::Rgb([1, 2, 3]));
+        assert_eq!(decoded_bytes(&png_bytes(&rgb)), Some(40 * 30 * 3));
+        let rgba16 = DynamicImage::ImageRgba16(image::ImageBuffer::from_pixel(40, 30, image::Rgba([9u16; 4])));
+        let mut png = Vec::new();
+        rgba16.write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        assert_eq!(decoded_bytes(&png), Some(40 * 30 * 8));
+        let mut jpeg = Vec::new();
+        rgb.write_to(&mut Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+        assert_eq!(decoded_bytes(&jpeg), Some(40 * 30 * 3));
+        assert_eq!(decoded_bytes(b"not an image at all"), None);
     }
 
     #[test]
