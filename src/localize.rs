@@ -141,7 +141,7 @@ pub fn rank(
     let start = Instant::now();
     let reranked = matches!((reranker, &local), (Some(_), Some(_)));
     let mut hits = match (reranker, &local) {
-        (Some(reranker), Some(local)) => reranker.rerank(hits, local),
+        (Some(reranker), Some(local)) => reranker.rerank(snapshot, hits, local),
         _ => rerank::unranked(hits),
     };
     let mut margins = rank_margins(&hits, reranked);

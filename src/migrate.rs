@@ -22,10 +22,12 @@ use std::time::Instant;
 use anyhow::{Context, bail, ensure};
 use serde::Serialize;
 
-use crate::gallery::{Access, AddOutcome, Gallery, GalleryConfig, IndexedPanorama, PanoramaRecord, Store, StoreView};
+use crate::gallery::{
+    Access, AddOutcome, Gallery, GalleryConfig, IndexedPanorama, LocalFeatureView, LocalLayout, PanoramaRecord, Store,
+    StoreView,
+};
 use crate::pgstore::{self, PgImport, PgOptions, PgStore};
 use crate::progress::{Progress, Unit};
-use crate::rerank::store::LocalStore;
 
 /// Panoramas sealed into one segment at most while a directory is filled (as bulk `index` does).
 const SEAL_THRESHOLD: usize = 1 << 16;
@@ -66,8 +68,8 @@ pub struct MigrateReport {
     pub image_bytes: u64,
     pub calibration: bool,
     pub window_encoding: Option<String>,
-    /// Whether the source had local features (re-ranking), which are not copied.
-    pub source_local_features: bool,
+    /// Panoramas whose local features (re-ranking's) were copied with them.
+    pub local_features: usize,
     pub seconds: f64,
 }
 
@@ -84,14 +86,13 @@ pub async fn migrate(from: &Location, to: &Location, batch: Option<u64>) -> anyh
     let mut report = match from {
         Location::Dir(dir) => {
             let gallery = Gallery::open(dir, Access::ReadOnly, None).await?;
-            let local = !matches!(LocalStore::open(dir, &gallery.config().encoder), Ok(None));
-            let report = copy_store(&gallery, from, to, local, batch).await;
+            let report = copy_store(&gallery, from, to, batch).await;
             gallery.close().await;
             report
         }
         Location::Postgres(url) => {
             let store = PgStore::open(url, None, &PgOptions::default()).await?;
-            copy_store(&store, from, to, false, batch).await
+            copy_store(&store, from, to, batch).await
         }
     }?;
     report.seconds = start.elapsed().as_secs_f64();
@@ -103,7 +104,6 @@ async fn copy_store(
     source: &impl Store,
     from: &Location,
     to: &Location,
-    local: bool,
     batch: Option<u64>,
 ) -> anyhow::Result<MigrateReport> {
     let queued = source.queued_job_count().await?;
@@ -117,10 +117,10 @@ async fn copy_store(
     let calibration = source.stored_calibration().await?;
     let window_encoding = source.window_encoding().await?;
     let view = source.snapshot();
-    let mut sink = Sink::begin(to, &config).await?;
+    let mut sink = Sink::begin(to, &config, view.local_layout()).await?;
     let copied = copy_panoramas(source, &*view, &mut sink, batch).await;
-    let (written, image_bytes) = match copied {
-        Ok(image_bytes) => (sink.finish(calibration.as_deref(), window_encoding.as_deref()).await?, image_bytes),
+    let (written, (image_bytes, local_features)) = match copied {
+        Ok(copied) => (sink.finish(calibration.as_deref(), window_encoding.as_deref()).await?, copied),
         Err(err) => {
             if let Err(cleanup) = sink.abort().await {
                 tracing::warn!("cleaning up after the failed migration: {cleanup:#}");
@@ -146,20 +146,22 @@ async fn copy_store(
         image_bytes,
         calibration: calibration.is_some(),
         window_encoding,
-        source_local_features: local && matches!(to, Location::Postgres(_)),
+        local_features,
         seconds: 0.0,
     })
 }
 
 /// Every live panorama of `view` into `sink`, `batch` at a time (by default, about [`BATCH_VALUES`]
-/// descriptor values); the images' bytes.
+/// descriptor values), with its local features when it has them; the images' bytes and the
+/// panoramas whose local features were copied.
 async fn copy_panoramas(
     source: &impl Store,
     view: &impl StoreView,
     sink: &mut Sink,
     batch: Option<u64>,
-) -> anyhow::Result<u64> {
+) -> anyhow::Result<(u64, usize)> {
     let mut image_bytes = 0;
+    let mut local_copied = 0;
     let panoramas: Vec<&Arc<PanoramaRecord>> = view.panoramas().collect();
     let per_panorama = view.dim().unwrap_or(1) * (view.live_window_count() / panoramas.len().max(1)).max(1);
     let batch = match batch {
@@ -171,7 +173,9 @@ async fn copy_panoramas(
         let descriptors = view.window_descriptors(chunk)?;
         let mut images = Vec::with_capacity(chunk.len());
         let mut windows = Vec::with_capacity(chunk.len());
+        let mut local = Vec::with_capacity(chunk.len());
         for p in chunk {
+            local.push(view.local_blob(p)?);
             let bytes = source.read_image(&p.image_path, &p.image_sha256).await?;
             let sha256 = crate::sha256::hex(bytes.as_slice())?;
             ensure!(sha256 == p.image_sha256, "panorama {}: its stored image does not match its sha256", p.id);
@@ -184,7 +188,8 @@ async fn copy_panoramas(
             .zip(&images)
             .zip(&windows)
             .zip(&descriptors)
-            .map(|(((p, image), windows), descriptors)| IndexedPanorama {
+            .zip(&local)
+            .map(|((((p, image), windows), descriptors), local)| IndexedPanorama {
                 meta: crate::gallery::PanoramaMeta {
                     external_id: p.external_id.clone(),
                     position: p.position,
@@ -200,13 +205,15 @@ async fn copy_panoramas(
                 windows,
                 descriptors,
                 reserved_id: Some(p.id),
+                local_features: local.as_deref(),
             })
             .collect();
+        local_copied += local.iter().filter(|l| l.is_some()).count();
         sink.add(batch).await?;
         progress.inc(chunk.len() as u64);
     }
     progress.finish();
-    Ok(image_bytes)
+    Ok((image_bytes, local_copied))
 }
 
 /// Where the copy goes while it is made.
@@ -217,10 +224,14 @@ enum Sink {
 
 impl Sink {
     /// Refuses a destination that is not empty (or whose settings differ) before writing anything.
-    async fn begin(to: &Location, config: &GalleryConfig) -> anyhow::Result<Self> {
+    /// With `local`, the destination keeps local features of that layout.
+    async fn begin(to: &Location, config: &GalleryConfig, local: Option<&LocalLayout>) -> anyhow::Result<Self> {
         match to {
             Location::Postgres(url) => {
-                let import = PgImport::begin(url, config, &PgOptions::default()).await?;
+                let mut import = PgImport::begin(url, config, &PgOptions::default()).await?;
+                if let Some(layout) = local {
+                    import.set_local_layout(layout).await?;
+                }
                 Ok(Self::Postgres { import, url: url.clone() })
             }
             Location::Dir(target) => {
@@ -234,6 +245,9 @@ impl Sink {
                 );
                 let mut gallery = Gallery::open(&staging, Access::Write, Some(config)).await?;
                 gallery.set_seal_threshold(SEAL_THRESHOLD);
+                if let Some(layout) = local {
+                    gallery.set_local_layout(layout).await?;
+                }
                 Ok(Self::Dir { gallery, staging, target: target.clone() })
             }
         }

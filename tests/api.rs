@@ -70,8 +70,11 @@ fn localize_returns_the_panorama_a_view_was_rendered_from(store: StoreKind) {
             assert_eq!(results.len(), 3);
             let top = &results[0];
             total += 1;
+            // Re-ranked over either store: the local features are kept in the store.
+            assert!(top["inliers"].as_u64().is_some(), "not re-ranked: {top}");
             if top["panorama_id"].as_i64() == Some(*id) {
                 own_first += 1;
+                assert!(top["inliers"].as_u64() > Some(0), "no verified match with its own panorama: {top}");
                 // Yaw within half a stride (11.25°) of the rendered yaw.
                 let err = (top["yaw_deg"].as_f64().unwrap() - yaw).rem_euclid(360.0);
                 assert!(err.min(360.0 - err) < 11.25, "yaw {} vs {yaw}", top["yaw_deg"]);

@@ -42,6 +42,7 @@ async fn the_margin_is_over_another_place_whatever_top_n_is() {
             windows: &plan,
             descriptors,
             reserved_id: None,
+            local_features: None,
         })
         .collect();
     for outcome in gallery.add_many(batch).await.unwrap() {

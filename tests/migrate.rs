@@ -182,7 +182,7 @@ fn a_gallery_moves_to_postgres_and_back_unchanged_and_a_full_destination_is_refu
     );
     assert_eq!(report["image_bytes"].as_u64(), Some(29 * 32), "{report}");
     assert_eq!((report["calibration"].as_bool(), report["window_encoding"].as_str()), (Some(true), Some("per-window")));
-    assert_eq!(report["source_local_features"].as_bool(), Some(false));
+    assert_eq!(report["local_features"].as_u64(), Some(0));
     assert!(report["seconds"].as_f64().unwrap() > 0.0, "{report}");
     let pg = rt.block_on(PgStore::open(&url, None, &PgOptions::default())).unwrap();
     assert_eq!(pg.config(), config);
@@ -290,18 +290,19 @@ fn localize_answers_the_same_from_the_copies() {
     let (tmp, gallery) = base_gallery_copy();
     let report = succeeded(&migrate(&gallery, &url, &[]));
     assert_eq!(report["panoramas"].as_u64(), Some(4), "{report}");
-    assert_eq!(report["source_local_features"].as_bool(), Some(true), "the default encoder stores local features");
+    assert_eq!(report["local_features"].as_u64(), Some(4), "the default encoder stores local features, copied too");
     let back = tmp.path().join("back");
-    assert_eq!(succeeded(&migrate(&url, &back, &[]))["panoramas"].as_u64(), Some(4));
+    let report = succeeded(&migrate(&url, &back, &[]));
+    assert_eq!((report["panoramas"].as_u64(), report["local_features"].as_u64()), (Some(4), Some(4)), "{report}");
     let verify = panoloc().args(["gallery", "verify", "--gallery"]).arg(&back).output().unwrap();
     assert!(verify.status.success(), "{}", String::from_utf8_lossy(&verify.stdout));
 
     let photo = tmp.path().join("photo.jpg");
     std::fs::write(&photo, rendered_view(&common::geovisio("2.jpg"), 100.0)).unwrap();
-    // Re-ranking off: a Postgres gallery has no local features to re-rank by.
+    // Re-ranked (the default) in each: the local features moved with the panoramas.
     let localize = |store: &[&OsStr]| {
         let out = panoloc()
-            .args(["localize", "--json", "--rerank", "0", "--top-n", "3"])
+            .args(["localize", "--json", "--top-n", "3"])
             .args(store)
             .arg(&photo)
             .env_remove("PANOLOC_DATABASE_URL")
@@ -309,6 +310,9 @@ fn localize_answers_the_same_from_the_copies() {
             .unwrap();
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         let answers: Value = serde_json::from_slice(&out.stdout).unwrap();
+        let inliers: Vec<Option<u64>> =
+            answers[0]["results"].as_array().unwrap().iter().map(|r| r["inliers"].as_u64()).collect();
+        assert!(inliers.iter().all(Option::is_some), "not re-ranked: {inliers:?}");
         common::server::ranked_results(&answers[0])
     };
     let want = localize(&[OsStr::new("--gallery"), gallery.as_os_str()]);

@@ -220,7 +220,7 @@ struct EncodedJob {
     height: u32,
     plan: Vec<crate::windows::Window>,
     descriptors: Vec<Vec<f32>>,
-    /// The sidecar's local-features file, written before the add (see `rerank::store`).
+    /// The local-features blob, added with the panorama.
     local_features: Option<Vec<u8>>,
 }
 
@@ -239,35 +239,21 @@ async fn add_job(
             encode_job(service, job, max_pixels).await?
         }
     };
-    let outcome = match (&encoded.local_features, &service.local_features) {
-        // A retry after a full disk may find the file stored already (it is named by the image).
-        (Some(bytes), Some(store)) if !store.contains(&job.image_sha256) => {
-            let (store, bytes, sha256) = (store.clone(), bytes.clone(), job.image_sha256.clone());
-            tokio::task::spawn_blocking(move || store.write_file(&sha256, &bytes))
-                .await
-                .context("the local-features writer panicked")?
-        }
-        _ => Ok(()),
-    };
-    let outcome = match outcome {
-        Ok(()) => {
-            service
-                .store
-                .add(IndexedPanorama {
-                    meta: job.meta.clone(),
-                    width: encoded.width,
-                    height: encoded.height,
-                    image_bytes: &encoded.bytes,
-                    image_extension: &encoded.extension,
-                    image_sha256: job.image_sha256.clone(),
-                    windows: &encoded.plan,
-                    descriptors: &encoded.descriptors,
-                    reserved_id: Some(job.panorama_id),
-                })
-                .await
-        }
-        Err(err) => Err(err),
-    };
+    let outcome = service
+        .store
+        .add(IndexedPanorama {
+            meta: job.meta.clone(),
+            width: encoded.width,
+            height: encoded.height,
+            image_bytes: &encoded.bytes,
+            image_extension: &encoded.extension,
+            image_sha256: job.image_sha256.clone(),
+            windows: &encoded.plan,
+            descriptors: &encoded.descriptors,
+            reserved_id: Some(job.panorama_id),
+            local_features: encoded.local_features.as_deref(),
+        })
+        .await;
     let outcome = match outcome {
         Err(err) if is_transient(&err) => {
             *retained = Some(encoded);

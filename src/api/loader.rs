@@ -17,7 +17,7 @@ use tokio::sync::Notify;
 
 use super::{AppState, ServeConfig, Service, store};
 use crate::encoder::{Encoder, EncoderConfig};
-use crate::gallery::{Access, Gallery, Store};
+use crate::gallery::{Access, Gallery, LocalFeatureView, Store};
 use crate::pgstore::is_unavailable;
 use crate::weights;
 
@@ -87,24 +87,17 @@ async fn load(config: &ServeConfig) -> anyhow::Result<Service> {
     })
     .await
     .context("loading the encoder")??;
-    // Local features (re-ranking, and uploads' own) live in a sidecar beside a gallery directory;
-    // a database has none, so it is served without them, as a directory without the sidecar is.
-    let (reranker, local_features) = match store.dir() {
-        Some(dir) => (
-            crate::rerank::Reranker::open(
-                dir,
-                &gallery_config.encoder,
-                crate::rerank::RerankParams::with_k(config.rerank),
-            )?,
-            crate::rerank::store::LocalStore::open(dir, encoder.id())?,
-        ),
-        None => {
-            if config.rerank > 0 {
-                tracing::info!("re-ranking by local features is off: they are kept beside a gallery directory only");
-            }
-            (None, None)
-        }
-    };
+    // Local features (re-ranking, and uploads' own) are kept in either store.
+    let view = store.snapshot();
+    let reranker = crate::rerank::Reranker::for_view(
+        &view,
+        &gallery_config.encoder,
+        crate::rerank::RerankParams::with_k(config.rerank),
+    )?;
+    let local_features = view
+        .local_layout()
+        .map(|layout| crate::rerank::codec::LocalCodec::for_layout(layout, encoder.id()))
+        .transpose()?;
     let calibration = crate::localize::calibration(&store, reranker.as_ref()).await?;
     // The window encoding is kept in either store, so uploads are encoded as the indexer encoded
     // the gallery, whichever store holds it.

@@ -171,7 +171,7 @@ pub struct Service {
     pub reranker: Option<crate::rerank::Reranker>,
     /// The gallery's local-features sidecar, when it has one at start: uploads get theirs too
     /// (a directory's only: it lives beside the gallery).
-    pub local_features: Option<crate::rerank::store::LocalStore>,
+    pub local_features: Option<crate::rerank::codec::LocalCodec>,
     /// The gallery encodes band windows from one shared feature map.
     pub shared_map: bool,
     /// Wakes the ingest worker.

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use crate::gallery::{
     AddOutcome, BBox, CompactReport, EnqueueError, Gallery, GalleryConfig, GalleryStats, ImageSource, IndexedPanorama,
-    IngestJob, PanoramaRecord, Snapshot, Store, StoreView, Upload,
+    IngestJob, LocalFeatureView, LocalLayout, PanoramaRecord, Snapshot, Store, StoreView, Upload,
 };
 use crate::pgstore::{PgStore, PgView};
 
@@ -41,14 +41,6 @@ impl ServedStore {
     /// looks for work on its own, not only when this node's uploads wake it.
     pub fn is_shared(&self) -> bool {
         matches!(self, Self::Postgres(_))
-    }
-
-    /// The gallery directory, for what lives beside it (local features); None for a database.
-    pub fn dir(&self) -> Option<&std::path::Path> {
-        match self {
-            Self::Embedded(g) => Some(g.dir()),
-            Self::Postgres(_) => None,
-        }
     }
 
     /// One merge of the embedded gallery's segments, if its policy picks any (see
@@ -85,6 +77,18 @@ impl ServedView {
             Self::Embedded(s) => s.segment_count(),
             Self::Postgres(_) => 0,
         }
+    }
+}
+
+impl LocalFeatureView for ServedView {
+    fn local_layout(&self) -> Option<&LocalLayout> {
+        each!(self, v => v.local_layout())
+    }
+    fn local_windows(&self, wanted: &[(&PanoramaRecord, u32)]) -> anyhow::Result<Vec<Option<Vec<i8>>>> {
+        each!(self, v => v.local_windows(wanted))
+    }
+    fn local_blob(&self, panorama: &PanoramaRecord) -> anyhow::Result<Option<Vec<u8>>> {
+        each!(self, v => v.local_blob(panorama))
     }
 }
 
@@ -195,6 +199,12 @@ impl Store for ServedStore {
     }
     async fn set_window_encoding(&self, encoding: &str) -> anyhow::Result<()> {
         each!(self, s => Store::set_window_encoding(s, encoding).await)
+    }
+    async fn set_local_layout(&self, layout: &LocalLayout) -> anyhow::Result<()> {
+        each!(self, s => Store::set_local_layout(s, layout).await)
+    }
+    async fn put_local_features(&self, panorama: &PanoramaRecord, blob: &[u8]) -> anyhow::Result<()> {
+        each!(self, s => Store::put_local_features(s, panorama, blob).await)
     }
     async fn read_image(&self, image_path: &str, image_sha256: &str) -> anyhow::Result<Vec<u8>> {
         each!(self, s => Store::read_image(s, image_path, image_sha256).await)

@@ -81,6 +81,7 @@ async fn fill(store: &PgStore, args: &PriorBenchArgs, config: &GalleryConfig, rn
                     windows: &plan,
                     descriptors: &descriptors[i],
                     reserved_id: None,
+                    local_features: None,
                 })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;

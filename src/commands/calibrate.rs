@@ -53,7 +53,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let snapshot = gallery.snapshot();
     let config = EncoderConfig::from_id(&snapshot.config().encoder)?;
     let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
-    let reranker = args.search.reranker(&gallery)?;
+    let reranker = args.search.reranker(&*gallery.snapshot())?;
     let ranking = reranker.as_ref().map(|r| r.ranking());
     let params = args.search.params(args.top_n);
     let mut samples = Vec::new();

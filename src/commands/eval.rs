@@ -74,11 +74,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         // The searches wait on this runtime's workers from this thread (see `panoloc::pgstore::PgView`).
         let rt = postgres_runtime()?;
         let store = rt.block_on(PgStore::open(url, None, &PgOptions::default()))?;
-        // Local features live beside a gallery directory; a Postgres gallery is not re-ranked.
-        return evaluate(&args, &queries, &*store.snapshot(), None, None);
+        let snapshot = store.snapshot();
+        let reranker = args.search.reranker(&*snapshot)?;
+        return evaluate(&args, &queries, &*snapshot, reranker.as_ref(), None);
     }
     let gallery = runtime()?.block_on(Gallery::open(&args.store.dir.gallery, Access::ReadOnly, None))?;
-    let reranker = args.search.reranker(&gallery)?;
+    let reranker = args.search.reranker(&*gallery.snapshot())?;
     let image_path = |p: &PanoramaRecord| gallery.image_path(p);
     evaluate(&args, &queries, &*Store::snapshot(&gallery), reranker.as_ref(), Some(&image_path))
 }

@@ -110,7 +110,7 @@ pub fn run(command: GalleryCommand) -> anyhow::Result<()> {
                 let gallery = Gallery::open(&dir.gallery, Access::Write, None).await?;
                 let config = EncoderConfig::from_id(&gallery.config().encoder)?;
                 let encoder = Encoder::load(config, weights::var_builder(config.model, &Device::Cpu)?)?;
-                let report = indexer::local_features(&gallery, &encoder, true)?;
+                let report = indexer::local_features(&gallery, &encoder, true).await?;
                 println!("{}", serde_json::to_string(&report)?);
             }
             GalleryCommand::Migrate(args) => super::migrate::run(args).await?,

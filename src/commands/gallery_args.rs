@@ -170,10 +170,11 @@ impl SearchArgs {
         SearchParams { top_n, ann_k: self.ann_k, ef: self.ef, exact: self.exact, prior: None }
     }
 
-    /// The gallery's re-ranker for these flags; None when off or the gallery has no local features.
-    pub fn reranker(&self, gallery: &panoloc::gallery::Gallery) -> anyhow::Result<Option<Reranker>> {
+    /// The re-ranker for these flags over a view of either store; None when off or the gallery
+    /// keeps no local features.
+    pub fn reranker(&self, view: &dyn panoloc::gallery::StoreView) -> anyhow::Result<Option<Reranker>> {
         let params = RerankParams { weight: self.rerank_weight, ..RerankParams::with_k(self.rerank) };
-        Reranker::open(gallery.dir(), &gallery.config().encoder, params)
+        Reranker::for_view(view, &view.config().encoder, params)
     }
 }
 

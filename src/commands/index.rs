@@ -84,13 +84,14 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
     let config = args.windows.gallery_config(&encoder_config)?;
     let encoder = Arc::new(Encoder::load(encoder_config, weights::var_builder(encoder_config.model, &Device::Cpu)?)?);
     let options = IndexOptions { shared_map: args.shared_map, ..Default::default() };
+    let local = match args.local_features && indexer::has_local_features(&encoder) {
+        true => Some(indexer::local_codec(&encoder)?),
+        false => None,
+    };
     if let Some(url) = &args.store.database_url {
-        if args.local_features && indexer::has_local_features(&encoder) {
-            tracing::warn!("local features are kept beside a gallery directory; a Postgres gallery is not re-ranked");
-        }
         return postgres_runtime()?.block_on(async {
             let store = PgStore::open(url, Some(&config), &PgOptions::default()).await?;
-            let mut report = indexer::index(&store, encoder, sources, options, None).await?;
+            let mut report = indexer::index(&store, encoder, sources, options, local).await?;
             report.failed.extend(rejected);
             print_report(&args, &report)
         });
@@ -100,10 +101,6 @@ pub fn run(args: IndexArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let mut gallery = Gallery::open(gallery_dir, Access::Write, Some(&config)).await?;
         gallery.set_seal_threshold(args.seal_threshold);
-        let local = match args.local_features && indexer::has_local_features(&encoder) {
-            true => Some(indexer::local_store(gallery_dir, &encoder)?),
-            false => None,
-        };
         let mut report = indexer::index(&gallery, encoder, sources, options, local).await?;
         report.failed.extend(rejected);
         let discarded = created && report.added == 0;

@@ -56,12 +56,12 @@ pub fn run(args: LocalizeArgs) -> anyhow::Result<()> {
     if let Some(url) = &args.store.database_url {
         let rt = postgres_runtime()?;
         let store = rt.block_on(PgStore::open(url, None, &PgOptions::default()))?;
-        // Local features live beside a gallery directory; a Postgres gallery is not re-ranked.
-        return localize_all(&args, &params, &rt, &store, None);
+        let reranker = args.search.reranker(&*store.snapshot())?;
+        return localize_all(&args, &params, &rt, &store, reranker);
     }
     let rt = runtime()?;
     let gallery = rt.block_on(Gallery::open(&args.store.dir.gallery, Access::ReadOnly, None))?;
-    let reranker = args.search.reranker(&gallery)?;
+    let reranker = args.search.reranker(&*gallery.snapshot())?;
     localize_all(&args, &params, &rt, &gallery, reranker)
 }
 

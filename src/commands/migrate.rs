@@ -21,22 +21,9 @@ pub struct MigrateArgs {
 pub async fn run(args: MigrateArgs) -> anyhow::Result<()> {
     let (from, to) = (Location::parse(&args.from), Location::parse(&args.to));
     let report = migrate::migrate(&from, &to, args.batch).await?;
-    if report.source_local_features {
-        eprintln!(
-            "note: the source's local features (for --rerank) were not copied: the Postgres store keeps none, so \
-             a Postgres gallery is searched without re-ranking"
-        );
-    }
-    if let Location::Dir(dir) = &to {
-        eprintln!(
-            "note: local features (for --rerank) are not copied; `panoloc gallery local-features --gallery {}` \
-             stores them from the copied images",
-            dir.display()
-        );
-    }
     eprintln!(
-        "migrated {} panoramas ({} windows) from {} to {} in {:.1} s",
-        report.panoramas, report.windows, report.from, report.to, report.seconds
+        "migrated {} panoramas ({} windows, {} with local features) from {} to {} in {:.1} s",
+        report.panoramas, report.windows, report.local_features, report.from, report.to, report.seconds
     );
     println!("{}", serde_json::to_string(&report)?);
     Ok(())

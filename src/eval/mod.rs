@@ -382,7 +382,7 @@ pub fn evaluate(
             };
             let start = Instant::now();
             let ranked = match (reranker, &local) {
-                (Some(reranker), Some(local)) => reranker.rerank(ranked, local),
+                (Some(reranker), Some(local)) => reranker.rerank(snapshot, ranked, local),
                 _ => rerank::unranked(ranked),
             };
             timing.rerank = start.elapsed().as_secs_f64() * 1e3;

@@ -142,6 +142,7 @@ pub async fn fill_gallery_timed(
                     windows: &plan,
                     descriptors,
                     reserved_id: None,
+                    local_features: None,
                 })
             })
             .collect::<anyhow::Result<Vec<_>>>()?;

@@ -5,6 +5,7 @@
 //! - `catalog.sqlite`: what is indexed (see `migrations/sqlite`); the single source of truth.
 //! - `segments/seg-NNNNNN.seg` and `segments/seg-NNNNNN.ann/`: sealed rows and their graph.
 //! - `images/ab/<sha256>.<ext>`: each panorama as it was ingested.
+//! - `local/`: the windows' local features for re-ranking, when the gallery keeps them ([`local`]).
 //! - `LOCK`: held by the one process that may write.
 //!
 //! Crash safety: a panorama becomes searchable in one catalog transaction that holds all of its
@@ -21,6 +22,7 @@ mod graph;
 mod hnsw;
 mod jobs;
 mod live;
+pub mod local;
 mod merge;
 mod open;
 mod preflight;
@@ -55,7 +57,8 @@ pub use merge::{MergePolicy, MergeReport};
 pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};
-pub use store::{BBox, ImageSource, SegmentView, Store, StoreView};
+pub use local::{LocalLayout, values as local_values};
+pub use store::{BBox, ImageSource, LocalFeatureView, SegmentView, Store, StoreView};
 pub use verify::{DiskBytes, GalleryStats};
 pub use write::{AddOutcome, IndexedPanorama, check_panorama};
 
@@ -194,7 +197,7 @@ impl Gallery {
             SEGMENTS,
             IMAGES,
             TABLES,
-            crate::rerank::store::DIR,
+            local::DIR,
             LOCK,
         ] {
             remove_quietly(&dir.join(name));

@@ -315,6 +315,7 @@ pub(super) async fn load_snapshot(
         panoramas,
         segments: segments.into_iter().map(|(id, s)| (id, Arc::new(s))).collect(),
         head: Head { entries: head.into_iter().map(|(id, e)| (id, Arc::new(e))).collect() },
+        local: super::local::LocalFiles::open(dir)?.map(Arc::new),
     };
     Ok((snapshot, state.data_version))
 }
@@ -474,6 +475,7 @@ mod tests {
                     windows: &plan,
                     descriptors: &descriptors,
                     reserved_id: None,
+                    local_features: None,
                 })
                 .await
                 .unwrap();

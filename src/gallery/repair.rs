@@ -531,6 +531,7 @@ mod tests {
                     windows: &plan,
                     descriptors: &descriptors,
                     reserved_id: None,
+                    local_features: None,
                 })
                 .await
                 .unwrap();

@@ -12,7 +12,8 @@ use serde::Serialize;
 use super::ann::AnnIndex;
 use super::live::LivePanoramas;
 use super::segment::{Segment, dot};
-use super::store::{BBox, SegmentView, StoreView};
+use super::local::LocalLayout;
+use super::store::{BBox, LocalFeatureView, SegmentView, StoreView};
 use crate::windows::{Coverage, Window, WindowConfig};
 
 /// How a gallery was built; fixed at creation, and checked whenever it is opened.
@@ -151,6 +152,8 @@ pub struct Snapshot {
     pub(super) panoramas: LivePanoramas,
     pub(super) segments: imbl::OrdMap<i64, Arc<SealedSegment>>,
     pub(super) head: Head,
+    /// The local-features sidecar, when the gallery keeps one.
+    pub(super) local: Option<Arc<super::local::LocalFiles>>,
 }
 
 impl Snapshot {
@@ -220,6 +223,21 @@ impl Snapshot {
     /// Whether a panorama's windows go round in a circle: its last window neighbours its first.
     pub fn windows_wrap(&self, panorama: &PanoramaRecord) -> bool {
         self.config.windows.cyclic && panorama.coverage.is_none_or(|c| c.wraps())
+    }
+}
+
+impl LocalFeatureView for Snapshot {
+    fn local_layout(&self) -> Option<&LocalLayout> {
+        self.local.as_deref().map(super::local::LocalFiles::layout)
+    }
+
+    fn local_windows(&self, wanted: &[(&PanoramaRecord, u32)]) -> anyhow::Result<Vec<Option<Vec<i8>>>> {
+        let Some(files) = &self.local else { return Ok(vec![None; wanted.len()]) };
+        wanted.par_iter().map(|(p, index)| files.read_window(&p.image_sha256, *index)).collect()
+    }
+
+    fn local_blob(&self, panorama: &PanoramaRecord) -> anyhow::Result<Option<Vec<u8>>> {
+        self.local.as_ref().map_or(Ok(None), |files| files.read(&panorama.image_sha256))
     }
 }
 

@@ -18,6 +18,7 @@ use anyhow::Context;
 
 use super::Gallery;
 use super::compact::CompactReport;
+use super::local::LocalLayout;
 use super::jobs::{EnqueueError, IngestJob, JobState, Upload};
 use super::snapshot::{GalleryConfig, PanoramaRecord, Snapshot};
 use super::verify::GalleryStats;
@@ -51,8 +52,33 @@ impl BBox {
     }
 }
 
+/// The windows' local features (re-ranking's input, `gallery::local`), as a view reads them.
+pub trait LocalFeatureView {
+    /// What the stored features are; None when the gallery keeps none (then search does not re-rank).
+    fn local_layout(&self) -> Option<&LocalLayout>;
+
+    /// The values of each (panorama, window index) asked, in that order; None where none are
+    /// stored. One round trip for all of them in a networked store.
+    fn local_windows(&self, wanted: &[(&PanoramaRecord, u32)]) -> anyhow::Result<Vec<Option<Vec<i8>>>>;
+
+    /// A panorama's whole blob (what `gallery migrate` copies); None when none is stored.
+    fn local_blob(&self, panorama: &PanoramaRecord) -> anyhow::Result<Option<Vec<u8>>>;
+}
+
+impl<T: LocalFeatureView + ?Sized> LocalFeatureView for Arc<T> {
+    fn local_layout(&self) -> Option<&LocalLayout> {
+        (**self).local_layout()
+    }
+    fn local_windows(&self, wanted: &[(&PanoramaRecord, u32)]) -> anyhow::Result<Vec<Option<Vec<i8>>>> {
+        (**self).local_windows(wanted)
+    }
+    fn local_blob(&self, panorama: &PanoramaRecord) -> anyhow::Result<Option<Vec<u8>>> {
+        (**self).local_blob(panorama)
+    }
+}
+
 /// The read side: one consistent view of the gallery, held for the whole of one search.
-pub trait StoreView: Send + Sync {
+pub trait StoreView: LocalFeatureView + Send + Sync {
     /// How the gallery was built.
     fn config(&self) -> &GalleryConfig;
 
@@ -217,6 +243,17 @@ pub trait Store: Send + Sync {
     /// Records how the windows are encoded; one encoding for good.
     fn set_window_encoding(&self, encoding: &str) -> impl Future<Output = anyhow::Result<()>> + Send;
 
+    /// Fixes what the gallery's local features are, once for good (the same layout again is a
+    /// no-op, another is refused); panoramas may then carry their blobs ([`IndexedPanorama`]).
+    fn set_local_layout(&self, layout: &LocalLayout) -> impl Future<Output = anyhow::Result<()>> + Send;
+
+    /// Stores the local features of a live panorama indexed without them (`gallery local-features`).
+    fn put_local_features(
+        &self,
+        panorama: &PanoramaRecord,
+        blob: &[u8],
+    ) -> impl Future<Output = anyhow::Result<()>> + Send;
+
     /// A stored image's bytes as ingested, named as a panorama or a job names it (`image_path`,
     /// `image_sha256`): a file in a gallery directory, a row that every node reads in a shared store.
     fn read_image(&self, image_path: &str, image_sha256: &str) -> impl Future<Output = anyhow::Result<Vec<u8>>> + Send;
@@ -348,6 +385,16 @@ impl Store for Gallery {
     }
     fn set_window_encoding(&self, encoding: &str) -> impl Future<Output = anyhow::Result<()>> + Send {
         Gallery::set_window_encoding(self, encoding)
+    }
+    fn set_local_layout(&self, layout: &LocalLayout) -> impl Future<Output = anyhow::Result<()>> + Send {
+        Gallery::set_local_layout(self, layout)
+    }
+    fn put_local_features(
+        &self,
+        panorama: &PanoramaRecord,
+        blob: &[u8],
+    ) -> impl Future<Output = anyhow::Result<()>> + Send {
+        Gallery::put_local_features(self, panorama, blob)
     }
     async fn read_image(&self, image_path: &str, _image_sha256: &str) -> anyhow::Result<Vec<u8>> {
         let path = self.dir().join(image_path);

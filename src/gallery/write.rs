@@ -5,12 +5,13 @@ use std::collections::HashSet;
 use std::io::Write;
 use std::sync::Arc;
 
-use anyhow::ensure;
+use anyhow::{Context, ensure};
 use serde::Serialize;
 
 use super::catalog::{Inserted, NewPanorama, PanoramaMeta, PanoramaRow};
 use super::open::record_from_row;
-use super::snapshot::{GalleryConfig, HeadEntry, WindowSpan};
+use super::local::{LocalFiles, LocalLayout};
+use super::snapshot::{GalleryConfig, HeadEntry, PanoramaRecord, WindowSpan};
 use super::{Gallery, IMAGES, remove_quietly};
 use crate::durable;
 use crate::windows::Window;
@@ -53,6 +54,9 @@ pub struct IndexedPanorama<'a> {
     pub descriptors: &'a [Vec<f32>],
     /// The id its ingest job reserved (see [`Gallery::enqueue`]); None for a fresh id.
     pub reserved_id: Option<i64>,
+    /// Its windows' local features for re-ranking, a blob of the gallery's layout
+    /// ([`super::local`]), stored with it; None when the gallery keeps none.
+    pub local_features: Option<&'a [u8]>,
 }
 
 impl Gallery {
@@ -101,6 +105,12 @@ impl Gallery {
                     continue;
                 }
             };
+            // Before the commit, so a committed panorama has its features.
+            if let Err(err) = self.store_local_features(panorama) {
+                self.discard_new_image(&image);
+                outcomes[i] = Some(Err(err));
+                continue;
+            }
             news.push(NewPanorama {
                 meta: panorama.meta.clone(),
                 width: panorama.width,
@@ -192,6 +202,41 @@ impl Gallery {
             })?;
         }
         Ok(StoredImage { path: relative, created })
+    }
+
+    /// Writes a panorama's local features into the sidecar, checked against its layout.
+    fn store_local_features(&self, panorama: &IndexedPanorama<'_>) -> anyhow::Result<()> {
+        let Some(blob) = panorama.local_features else { return Ok(()) };
+        let snapshot = self.snapshot();
+        let files = snapshot.local.as_ref().context("the gallery keeps no local features (no layout was set)")?;
+        files.layout().check_blob(blob, panorama.windows.len())?;
+        crate::phase::mark("add.local_write");
+        off_the_workers(|| files.write(&panorama.image_sha256, blob))
+    }
+
+    /// Fixes the layout of the gallery's local features (see [`super::Store::set_local_layout`]).
+    pub async fn set_local_layout(&self, layout: &LocalLayout) -> anyhow::Result<()> {
+        self.ensure_writable()?;
+        let _guard = self.write_lock.lock().await;
+        let current = self.snapshot();
+        if let Some(files) = &current.local {
+            ensure!(files.layout() == layout, "the gallery's local features are {:?}, not {layout:?}", files.layout());
+            return Ok(());
+        }
+        let files = off_the_workers(|| LocalFiles::create(&self.dir, layout))?;
+        let mut next = (*current).clone();
+        next.local = Some(Arc::new(files));
+        self.current.store(Arc::new(next));
+        Ok(())
+    }
+
+    /// Stores the local features of a live panorama indexed without them.
+    pub async fn put_local_features(&self, panorama: &PanoramaRecord, blob: &[u8]) -> anyhow::Result<()> {
+        self.ensure_writable()?;
+        let snapshot = self.snapshot();
+        let files = snapshot.local.as_ref().context("the gallery keeps no local features (no layout was set)")?;
+        files.layout().check_blob(blob, panorama.windows.count() as usize)?;
+        off_the_workers(|| files.write(&panorama.image_sha256, blob))
     }
 
     /// Removes an image this process just stored when the transaction that would have named it

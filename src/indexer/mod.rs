@@ -10,7 +10,7 @@ pub mod fit;
 pub mod sources;
 
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -21,9 +21,9 @@ use serde::Serialize;
 pub use sources::{SourcePanorama, discover, scan};
 
 use crate::encoder::{Descriptor, Encoder, preprocess};
-use crate::gallery::{AddOutcome, Gallery, IndexedPanorama, Store, StoreView};
+use crate::gallery::{AddOutcome, IndexedPanorama, LocalFeatureView, Store, StoreView};
 use crate::progress::{Progress, Unit};
-use crate::rerank::store::{LocalMeta, LocalStore};
+use crate::rerank::codec::LocalCodec;
 use crate::windows::{Coverage, Window, WindowConfig, WindowKind, crop_wrapped};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -87,6 +87,7 @@ struct Prepared {
     height: u32,
     windows: Vec<Window>,
     descriptors: Vec<Vec<f32>>,
+    local_features: Option<Vec<u8>>,
 }
 
 enum Work {
@@ -96,14 +97,13 @@ enum Work {
 }
 
 /// Indexes `sources` into `gallery` with `encoder` (which must be the gallery's), then seals. With
-/// `local` (see [`local_store`]), each window's local features are stored there for re-ranking
-/// before the panorama's commit.
+/// `local` (see [`local_codec`]), each panorama's local features are stored with it for re-ranking.
 pub async fn index(
     gallery: &impl Store,
     encoder: Arc<Encoder>,
     sources: Vec<SourcePanorama>,
     options: IndexOptions,
-    local: Option<LocalStore>,
+    local: Option<LocalCodec>,
 ) -> anyhow::Result<IndexReport> {
     let config = gallery.config();
     config.encoder.ensure_same(encoder.id())?;
@@ -114,14 +114,8 @@ pub async fn index(
     if local.is_some() && options.shared_map {
         bail!("local features need per-window encoding, not a shared map");
     }
-    if let Some(store) = &local {
-        let missing = gallery.snapshot().panoramas().filter(|p| !store.contains(&p.image_sha256)).count();
-        if missing > 0 {
-            tracing::warn!(
-                missing,
-                "panoramas without local features are not re-ranked; `panoloc gallery local-features` adds them"
-            );
-        }
+    if let Some(codec) = &local {
+        gallery.set_local_layout(codec.layout()).await?;
     }
     let encoding = if options.shared_map { "shared-map" } else { "per-window" };
     gallery.set_window_encoding(encoding).await?;
@@ -167,6 +161,7 @@ pub async fn index(
                         windows: &p.windows,
                         descriptors: &p.descriptors,
                         reserved_id: None,
+                        local_features: p.local_features.as_deref(),
                     })
                     .await;
                 match outcome {
@@ -240,7 +235,7 @@ fn encode(
     encoder: &Encoder,
     r: Rendered,
     options: &IndexOptions,
-    local: Option<&LocalStore>,
+    local: Option<&LocalCodec>,
 ) -> Result<Prepared, IndexFailure> {
     let encoded = if options.shared_map {
         encode_band(encoder, &r.panorama, &r.windows).map(|d| (d, None))
@@ -248,11 +243,8 @@ fn encode(
         encode_windows(encoder, &r.crops, local)
     };
     let (descriptors, local_features) = encoded.map_err(|e| fail(&r.source, e))?;
-    if let (Some(store), Some(bytes)) = (local, local_features) {
-        // Before the caller commits the panorama, so a committed panorama has its features.
-        store.write_file(&r.sha256, &bytes).map_err(|e| fail(&r.source, e))?;
-    }
     Ok(Prepared {
+        local_features,
         source: r.source,
         bytes: r.bytes,
         sha256: r.sha256,
@@ -268,34 +260,33 @@ pub fn has_local_features(encoder: &Encoder) -> bool {
     encoder.config().model == crate::weights::ModelKind::Dinov2S14
 }
 
-/// The sidecar of local features of the gallery in `dir`, created for `encoder`'s patch features.
-pub fn local_store(dir: &Path, encoder: &Encoder) -> anyhow::Result<LocalStore> {
+/// The pinned local-features codec of `encoder`'s patch features (DINOv2's 384-d, one a 14 px patch).
+pub fn local_codec(encoder: &Encoder) -> anyhow::Result<LocalCodec> {
     let config = encoder.config();
     let (w, h) = (config.preprocess.width, config.preprocess.height);
     if !has_local_features(encoder) {
         bail!("local features are a transformer's patch features; {} has none", config.model);
     }
-    let meta = LocalMeta::pinned(encoder.id().clone(), 384, ((h / 14) as usize, (w / 14) as usize));
-    LocalStore::create(dir, meta)
+    Ok(LocalCodec::pinned(encoder.id().clone(), 384, ((h / 14) as usize, (w / 14) as usize)))
 }
 
-/// Encodes one panorama's rendered windows and, with `local` (the gallery's sidecar), their
-/// local-features file, not yet stored: `index`, `gallery local-features` and the ingest worker
-/// all encode through here.
+/// Encodes one panorama's rendered windows and, with `local`, their local-features blob for the
+/// store: `index`, `gallery local-features` and the ingest worker all encode through here.
 fn encode_windows(
     encoder: &Encoder,
     crops: &[image::RgbImage],
-    local: Option<&LocalStore>,
+    local: Option<&LocalCodec>,
 ) -> anyhow::Result<(Vec<Descriptor>, Option<Vec<u8>>)> {
-    let Some(store) = local else {
+    let Some(codec) = local else {
         return Ok((encoder.encode_images(crops)?, None));
     };
     let (descriptors, patches) = encoder.encode_images_with_patches(crops)?;
     let patches = patches.context("the encoder gave no patch features")?;
-    if patches.grid != store.meta().grid {
-        bail!("windows give a {:?} patch grid; the local features are {:?}", patches.grid, store.meta().grid);
+    let grid = codec.layout().grid;
+    if patches.grid != grid {
+        bail!("windows give a {:?} patch grid; the local features are {grid:?}", patches.grid);
     }
-    Ok((descriptors, Some(store.encode_panorama(&patches.images)?)))
+    Ok((descriptors, Some(codec.encode_panorama(&patches.images)?)))
 }
 
 /// What [`local_features`] did.
@@ -308,32 +299,40 @@ pub struct LocalFeaturesReport {
     pub seconds: f64,
 }
 
-/// Stores the local features of every live panorama of `gallery` that has none yet, from its
-/// stored image (rendered as at indexing): what turns re-ranking on for a gallery indexed without.
-pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> anyhow::Result<LocalFeaturesReport> {
+/// Stores the local features of every live panorama of `gallery` (either store) that has none yet,
+/// from its stored image (rendered as at indexing): what turns re-ranking on for a gallery indexed
+/// without.
+pub async fn local_features(
+    gallery: &impl Store,
+    encoder: &Encoder,
+    progress: bool,
+) -> anyhow::Result<LocalFeaturesReport> {
     let config = gallery.config();
     config.encoder.ensure_same(encoder.id())?;
-    let store = local_store(gallery.dir(), encoder)?;
+    let codec = local_codec(encoder)?;
+    gallery.set_local_layout(codec.layout()).await?;
     let snapshot = gallery.snapshot();
-    let todo: Vec<_> = snapshot.panoramas().filter(|p| !store.contains(&p.image_sha256)).cloned().collect();
+    let live: Vec<_> = snapshot.panoramas().cloned().collect();
+    let first_windows: Vec<_> = live.iter().map(|p| (&**p, 0)).collect();
+    let stored = snapshot.local_windows(&first_windows)?;
+    let todo: Vec<_> = live.iter().zip(stored).filter(|(_, s)| s.is_none()).map(|(p, _)| p).collect();
     let mut report = LocalFeaturesReport {
-        already_there: snapshot.panorama_count() - todo.len(),
-        bytes_per_window: store.meta().window_bytes(),
+        already_there: live.len() - todo.len(),
+        bytes_per_window: codec.layout().window_bytes(),
         ..Default::default()
     };
     let start = Instant::now();
     let shown = Progress::new("local features", todo.len() as u64, Unit::Items("panoramas"), progress);
-    for p in &todo {
-        let path = gallery.image_path(p);
-        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    for p in todo {
+        let bytes = gallery.read_image(&p.image_path, &p.image_sha256).await?;
         let panorama = preprocess::decode_image(&bytes, preprocess::DEFAULT_MAX_PIXELS)?;
         let (windows, crops) = config.windows.render_covering(&panorama, p.coverage)?;
-        let stored = snapshot.windows_of(p)?;
-        if windows.len() != stored.len() {
-            bail!("panorama {} renders {} windows, the gallery holds {}", p.id, windows.len(), stored.len());
+        let planned = snapshot.windows_of(p)?;
+        if windows.len() != planned.len() {
+            bail!("panorama {} renders {} windows, the gallery holds {}", p.id, windows.len(), planned.len());
         }
-        let (_, bytes) = encode_windows(encoder, &crops, Some(&store))?;
-        store.write_file(&p.image_sha256, &bytes.context("no local features encoded")?)?;
+        let (_, blob) = encode_windows(encoder, &crops, Some(&codec))?;
+        gallery.put_local_features(p, &blob.context("no local features encoded")?).await?;
         report.written += 1;
         report.windows += windows.len();
         shown.inc(1);
@@ -343,7 +342,7 @@ pub fn local_features(gallery: &Gallery, encoder: &Encoder, progress: bool) -> a
     Ok(report)
 }
 
-/// Re-encodes a stored panorama for [`Gallery::repair`] (whose segment was damaged), decoded, cut
+/// Re-encodes a stored panorama for [`crate::gallery::Gallery::repair`] (whose segment was damaged), decoded, cut
 /// and encoded as indexing did, so its descriptors are the ones it had.
 pub fn reencode(encoder: &Encoder, request: &crate::gallery::Reencode<'_>) -> anyhow::Result<crate::gallery::Encoded> {
     request.config.encoder.ensure_same(encoder.id())?;
@@ -370,22 +369,21 @@ fn show_counts(progress: &Progress, report: &IndexReport) {
 pub struct EncodedPanorama {
     pub windows: Vec<Window>,
     pub descriptors: Vec<Vec<f32>>,
-    /// The local-features file for the gallery's sidecar (when one was asked for), not yet stored:
-    /// the caller writes it with [`LocalStore::write_file`] before it commits the panorama.
+    /// The local-features blob (when one was asked for), for the caller to add with the panorama.
     pub local_features: Option<Vec<u8>>,
 }
 
 /// Renders and encodes the windows of one decoded panorama (of the declared `coverage`; None: a
 /// full 2:1 one): what the service's ingest worker runs for each upload. `shared_map` as in
 /// [`IndexOptions`], for a panorama that covers 360° (a partial one is rendered window by window).
-/// With `local` (the gallery's sidecar), the windows' local features are encoded too.
+/// With `local`, the windows' local features are encoded too.
 pub fn encode_panorama(
     encoder: &Encoder,
     config: &WindowConfig,
     panorama: &image::RgbImage,
     coverage: Option<Coverage>,
     shared_map: bool,
-    local: Option<&LocalStore>,
+    local: Option<&LocalCodec>,
 ) -> anyhow::Result<EncodedPanorama> {
     let (width, height) = panorama.dimensions();
     // The shared map pads the band cyclically, which a partial panorama cannot be.

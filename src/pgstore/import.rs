@@ -13,10 +13,10 @@ use serde::Serialize;
 use sqlx::{PgPool, Postgres, Row, Transaction};
 
 use super::{
-    CALIBRATION, CONFIG, DIM, Inserted, PgOptions, WINDOW_ENCODING, bump_generation, connect, copy, fix_dimension,
-    insert_panorama, redacted,
+    CALIBRATION, CONFIG, DIM, Inserted, LOCAL_LAYOUT, PgOptions, WINDOW_ENCODING, bump_generation, check_local, connect,
+    copy, fix_dimension, insert_panorama, redacted, store_local_features,
 };
-use crate::gallery::{GalleryConfig, IndexedPanorama, check_panorama};
+use crate::gallery::{GalleryConfig, IndexedPanorama, LocalLayout, check_panorama};
 
 /// How long the import waits for another writer's locks before it gives up.
 const LOCK_TIMEOUT: &str = "10s";
@@ -36,6 +36,7 @@ pub struct PgImport {
     tx: Transaction<'static, Postgres>,
     config: GalleryConfig,
     dim: Option<usize>,
+    local: Option<LocalLayout>,
     max_id: i64,
     report: ImportReport,
 }
@@ -52,7 +53,7 @@ impl PgImport {
         // than the service's per-statement limit.
         sqlx::query("SET LOCAL statement_timeout = 0").execute(&mut *tx).await?;
         sqlx::query(&format!("SET LOCAL lock_timeout = '{LOCK_TIMEOUT}'")).execute(&mut *tx).await?;
-        sqlx::query("LOCK TABLE gallery_meta, panoramas, windows, images, ingest_jobs IN EXCLUSIVE MODE")
+        sqlx::query("LOCK TABLE gallery_meta, panoramas, windows, images, ingest_jobs, local_features IN EXCLUSIVE MODE")
             .execute(&mut *tx)
             .await
             .with_context(|| format!("locking the gallery tables of {} (another writer is busy?)", redacted(url)))?;
@@ -76,11 +77,12 @@ impl PgImport {
         let held = sqlx::query(
             "SELECT (SELECT count(*) FROM panoramas) AS panoramas, (SELECT count(*) FROM images) AS images, \
              (SELECT count(*) FROM ingest_jobs) AS jobs, \
-             (SELECT count(*) FROM gallery_meta WHERE key IN ($1, $2, $3)) AS settings",
+             (SELECT count(*) FROM gallery_meta WHERE key IN ($1, $2, $3, $4)) AS settings",
         )
         .bind(CALIBRATION)
         .bind(WINDOW_ENCODING)
         .bind(DIM)
+        .bind(LOCAL_LAYOUT)
         .fetch_one(&mut *tx)
         .await?;
         let count = |column: &str| held.try_get::<i64, _>(column);
@@ -89,7 +91,8 @@ impl PgImport {
         if panoramas + images + jobs + settings > 0 {
             bail!(
                 "refusing to migrate: {} is not empty ({panoramas} panoramas, tombstones included; {images} images; \
-                 {jobs} ingest jobs; {settings} settings among calibration, window encoding and descriptor length); migrate \
+                 {jobs} ingest jobs; {settings} settings among calibration, window encoding, descriptor length and local \
+                 features); migrate \
                  into an empty database",
                 redacted(url)
             );
@@ -99,7 +102,15 @@ impl PgImport {
             .bind(serde_json::to_string(config)?)
             .execute(&mut *tx)
             .await?;
-        Ok(Self { pool, tx, config: config.clone(), dim: None, max_id: 0, report: ImportReport::default() })
+        Ok(Self {
+            pool,
+            tx,
+            config: config.clone(),
+            dim: None,
+            local: None,
+            max_id: 0,
+            report: ImportReport::default(),
+        })
     }
 
     /// Adds a batch, each panorama under the id it had in its source (`reserved_id`, required),
@@ -110,7 +121,9 @@ impl PgImport {
         let mut rows = copy::WindowRows::default();
         for p in batch {
             let id = p.reserved_id.context("an imported panorama keeps its id: reserved_id is required")?;
-            check_panorama(p, &self.config, self.dim).with_context(|| format!("panorama {id}"))?;
+            check_panorama(p, &self.config, self.dim)
+                .and_then(|()| check_local(p, self.local.as_ref()))
+                .with_context(|| format!("panorama {id}"))?;
             self.dim = self.dim.or_else(|| p.descriptors.first().map(Vec::len));
             match insert_panorama(&mut self.tx, p).await.with_context(|| format!("panorama {id}"))? {
                 Inserted::Added(record) => ensure!(record.id == id, "panorama {id} was stored as {}", record.id),
@@ -119,6 +132,9 @@ impl PgImport {
             }
             for (window, descriptor) in p.windows.iter().zip(p.descriptors) {
                 rows.push(id, window, descriptor)?;
+            }
+            if let Some(blob) = p.local_features {
+                store_local_features(&mut self.tx, id, blob).await?;
             }
             self.max_id = self.max_id.max(id);
             self.report.panoramas += 1;
@@ -136,6 +152,13 @@ impl PgImport {
     /// The gallery's confidence calibration (JSON), as the source kept it.
     pub async fn set_calibration(&mut self, json: &str) -> anyhow::Result<()> {
         self.set_meta(CALIBRATION, json).await
+    }
+
+    /// What the source's local features are; set before the panoramas that carry them.
+    pub async fn set_local_layout(&mut self, layout: &LocalLayout) -> anyhow::Result<()> {
+        self.set_meta(LOCAL_LAYOUT, &serde_json::to_string(layout)?).await?;
+        self.local = Some(layout.clone());
+        Ok(())
     }
 
     /// How the source's windows were encoded (`per-window` or `shared-map`).

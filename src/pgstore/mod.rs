@@ -32,7 +32,7 @@ pub use view::PgView;
 
 use crate::gallery::{
     AddOutcome, CompactReport, DiskBytes, EnqueueError, GalleryConfig, GalleryStats, ImageSource, IndexedPanorama,
-    IngestJob, LivePanoramas, PanoramaRecord, Store, StoreView, Upload, WindowSpan, check_panorama,
+    IngestJob, LivePanoramas, LocalLayout, PanoramaRecord, Store, StoreView, Upload, WindowSpan, check_panorama,
 };
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("migrations/postgres");
@@ -43,6 +43,7 @@ const CONFIG: &str = "config";
 const DIM: &str = "dim";
 const CALIBRATION: &str = "calibration";
 const WINDOW_ENCODING: &str = "window_encoding";
+const LOCAL_LAYOUT: &str = "local_layout";
 const GENERATION: &str = "generation";
 /// The columns a [`PanoramaRecord`] is read from.
 const PANORAMA_COLUMNS: &str = "p.id, p.external_id, p.lat, p.lon, p.heading_deg, p.captured_at, p.width, p.height, \
@@ -210,7 +211,7 @@ impl PgStore {
         let mut dim = view.dim;
         let mut checked = Vec::with_capacity(batch.len());
         for panorama in &batch {
-            let check = check_panorama(panorama, &config, dim);
+            let check = check_panorama(panorama, &config, dim).and_then(|()| check_local(panorama, view.local.as_ref()));
             if check.is_ok() {
                 dim = dim.or_else(|| panorama.descriptors.first().map(Vec::len));
             }
@@ -242,6 +243,9 @@ impl PgStore {
                 Inserted::Added(record) => {
                     for (window, descriptor) in panorama.windows.iter().zip(panorama.descriptors) {
                         rows.push(record.id, window, descriptor)?;
+                    }
+                    if let Some(blob) = panorama.local_features {
+                        store_local_features(&mut tx, record.id, blob).await?;
                     }
                     outcomes.push(Ok(AddOutcome::Added(record.id)));
                     added.push(*record);
@@ -455,6 +459,26 @@ async fn lost_race(tx: &mut Transaction<'_, Postgres>, p: &IndexedPanorama<'_>) 
     })
 }
 
+/// Refuses local features a gallery without a layout, or of another layout, would keep.
+fn check_local(panorama: &IndexedPanorama<'_>, layout: Option<&LocalLayout>) -> anyhow::Result<()> {
+    let Some(blob) = panorama.local_features else { return Ok(()) };
+    let layout = layout.context("the gallery keeps no local features (no layout was set)")?;
+    layout.check_blob(blob, panorama.windows.len())
+}
+
+/// A panorama's local features, in its add's transaction (a second write replaces the first).
+async fn store_local_features(tx: &mut Transaction<'_, Postgres>, panorama_id: i64, blob: &[u8]) -> anyhow::Result<()> {
+    sqlx::query(
+        "INSERT INTO local_features (panorama_id, blob) VALUES ($1, $2)          ON CONFLICT (panorama_id) DO UPDATE SET blob = EXCLUDED.blob",
+    )
+    .bind(panorama_id)
+    .bind(blob)
+    .execute(&mut **tx)
+    .await
+    .context("storing the local features")?;
+    Ok(())
+}
+
 /// Stores an image once per sha256.
 async fn store_image(
     tx: &mut Transaction<'_, Postgres>,
@@ -516,6 +540,10 @@ async fn load_view(pool: &PgPool, config: Arc<GalleryConfig>) -> anyhow::Result<
         .await?;
     let dim: Option<String> =
         sqlx::query_scalar("SELECT value FROM gallery_meta WHERE key = $1").bind(DIM).fetch_optional(&mut *tx).await?;
+    let local: Option<String> = sqlx::query_scalar("SELECT value FROM gallery_meta WHERE key = $1")
+        .bind(LOCAL_LAYOUT)
+        .fetch_optional(&mut *tx)
+        .await?;
     let rows = sqlx::query(&format!(
         "SELECT {PANORAMA_COLUMNS} FROM panoramas p JOIN images i ON i.sha256 = p.image_sha256 \
          WHERE p.state = 'ready' ORDER BY p.id"
@@ -531,6 +559,7 @@ async fn load_view(pool: &PgPool, config: Arc<GalleryConfig>) -> anyhow::Result<
         config,
         panoramas,
         dim: dim.map(|d| d.parse()).transpose()?,
+        local: local.map(|json| serde_json::from_str(&json).context("the stored local-features layout")).transpose()?,
         generation: generation.parse()?,
         pool: pool.clone(),
         runtime: tokio::runtime::Handle::current(),
@@ -596,6 +625,7 @@ impl Store for PgStore {
             return Ok(false);
         }
         sqlx::query("DELETE FROM windows WHERE panorama_id = $1").bind(id).execute(&mut *tx).await?;
+        sqlx::query("DELETE FROM local_features WHERE panorama_id = $1").bind(id).execute(&mut *tx).await?;
         let generation = bump_generation(&mut tx).await?;
         tx.commit().await?;
         self.publish(generation, |view| {
@@ -773,6 +803,40 @@ impl Store for PgStore {
 
     async fn set_window_encoding(&self, encoding: &str) -> anyhow::Result<()> {
         set_meta_once(&self.pool, WINDOW_ENCODING, encoding).await.context("window encoding")
+    }
+
+    async fn set_local_layout(&self, layout: &LocalLayout) -> anyhow::Result<()> {
+        let json = serde_json::to_string(layout)?;
+        let mut tx = self.pool.begin().await?;
+        let inserted = sqlx::query("INSERT INTO gallery_meta (key, value) VALUES ($1, $2) ON CONFLICT (key) DO NOTHING")
+            .bind(LOCAL_LAYOUT)
+            .bind(&json)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected()
+            == 1;
+        if !inserted {
+            let stored: String = sqlx::query_scalar("SELECT value FROM gallery_meta WHERE key = $1")
+                .bind(LOCAL_LAYOUT)
+                .fetch_one(&mut *tx)
+                .await?;
+            let stored: LocalLayout = serde_json::from_str(&stored).context("the stored local-features layout")?;
+            ensure!(&stored == layout, "the gallery's local features are {stored:?}, not {layout:?}");
+            return Ok(());
+        }
+        let generation = bump_generation(&mut tx).await?;
+        tx.commit().await?;
+        let layout = layout.clone();
+        self.publish(generation, move |view| view.local = Some(layout)).await
+    }
+
+    async fn put_local_features(&self, panorama: &PanoramaRecord, blob: &[u8]) -> anyhow::Result<()> {
+        let layout = self.snapshot().local.clone().context("the gallery keeps no local features (no layout was set)")?;
+        layout.check_blob(blob, panorama.windows.count() as usize)?;
+        let mut tx = self.pool.begin().await?;
+        store_local_features(&mut tx, panorama.id, blob).await?;
+        tx.commit().await?;
+        Ok(())
     }
 
     /// From the `images` table (the path is only its name there), so every node reads every upload.

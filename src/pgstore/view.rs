@@ -16,7 +16,7 @@ use sqlx::PgPool;
 use tokio::runtime::{Handle, RuntimeFlavor};
 
 use super::ann::AnnIndex;
-use crate::gallery::{BBox, GalleryConfig, LivePanoramas, PanoramaRecord, StoreView};
+use crate::gallery::{BBox, GalleryConfig, LivePanoramas, LocalFeatureView, LocalLayout, PanoramaRecord, StoreView};
 
 /// One consistent view of a Postgres gallery's metadata, as of `generation`.
 #[derive(Clone)]
@@ -24,6 +24,8 @@ pub struct PgView {
     pub(super) config: Arc<GalleryConfig>,
     pub(super) panoramas: LivePanoramas,
     pub(super) dim: Option<usize>,
+    /// What the stored local features are, once a layout was set.
+    pub(super) local: Option<LocalLayout>,
     /// The store's write counter this view reflects.
     pub(super) generation: i64,
     pub(super) pool: PgPool,
@@ -45,6 +47,60 @@ impl PgView {
     /// The write counter this view reflects.
     pub fn generation(&self) -> i64 {
         self.generation
+    }
+}
+
+impl LocalFeatureView for PgView {
+    fn local_layout(&self) -> Option<&LocalLayout> {
+        self.local.as_ref()
+    }
+
+    /// One query for every window asked, each read with substring() (the blobs are stored
+    /// uncompressed, so only the window's own pages are read).
+    fn local_windows(&self, wanted: &[(&PanoramaRecord, u32)]) -> anyhow::Result<Vec<Option<Vec<i8>>>> {
+        let Some(layout) = &self.local else { return Ok(vec![None; wanted.len()]) };
+        if wanted.is_empty() {
+            return Ok(Vec::new());
+        }
+        let ids: Vec<i64> = wanted.iter().map(|(p, _)| p.id).collect();
+        let starts: Vec<i32> = wanted
+            .iter()
+            .map(|&(_, index)| i32::try_from(layout.window_range(index).start + 1))
+            .collect::<Result<_, _>>()?;
+        let length = i32::try_from(layout.window_bytes())?;
+        let rows: Vec<(i32, Vec<u8>)> = self.wait(async {
+            sqlx::query_as(
+                "SELECT w.ord::int, substring(f.blob FROM w.start FOR $3) FROM \
+                 unnest($1::bigint[], $2::int[]) WITH ORDINALITY AS w(id, start, ord) \
+                 JOIN local_features f ON f.panorama_id = w.id",
+            )
+            .bind(&ids)
+            .bind(&starts)
+            .bind(length)
+            .fetch_all(&self.pool)
+            .await
+            .context("the Postgres gallery's local features")
+        })?;
+        let mut out = vec![None; wanted.len()];
+        for (ord, bytes) in rows {
+            // A window past the blob's end reads short: none stored for it.
+            if let Some(slot) = out.get_mut((ord - 1) as usize)
+                && bytes.len() == layout.window_bytes()
+            {
+                *slot = Some(crate::gallery::local_values(&bytes));
+            }
+        }
+        Ok(out)
+    }
+
+    fn local_blob(&self, panorama: &PanoramaRecord) -> anyhow::Result<Option<Vec<u8>>> {
+        self.wait(async {
+            sqlx::query_scalar("SELECT blob FROM local_features WHERE panorama_id = $1")
+                .bind(panorama.id)
+                .fetch_optional(&self.pool)
+                .await
+                .context("the Postgres gallery's local features")
+        })
     }
 }
 

@@ -10,12 +10,12 @@
 //! - [`rerank`] re-orders the top K hits by `score + weight * inliers / patches` (the cosine plus
 //!   the verified share of the query's patches); the hits below K keep their order.
 //!
-//! The windows' features are stored beside the gallery ([`store`]); a gallery without them is
-//! searched without re-ranking.
+//! The windows' features are kept in the gallery's store, either one (`gallery::local`), in the
+//! form [`codec`] writes; a gallery without them is searched without re-ranking.
 
-pub mod store;
+pub mod codec;
 
-use std::path::Path;
+use std::collections::HashMap;
 
 use anyhow::{Context, ensure};
 use image::RgbImage;
@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::encoder::{Descriptor, Encoder, EncoderId, PatchFeatures};
+use crate::gallery::{LocalFeatureView, PanoramaRecord};
 use crate::rng::Rng;
 use crate::search::Hit;
 
@@ -408,25 +409,29 @@ pub fn rerank(
     out
 }
 
-/// Re-ranking as `localize` and `eval` run it: a gallery's sidecar and the parameters.
+/// Re-ranking as `localize` and `eval` run it: the gallery's local-features codec and the parameters.
 #[derive(Debug, Clone)]
 pub struct Reranker {
-    pub store: store::LocalStore,
+    pub codec: codec::LocalCodec,
     pub params: RerankParams,
 }
 
 impl Reranker {
-    /// The re-ranker of the gallery in `gallery_dir`; None when `params.k` is 0 or the gallery
-    /// stores no local features (then search runs as before).
-    pub fn open(gallery_dir: &Path, encoder: &EncoderId, params: RerankParams) -> anyhow::Result<Option<Self>> {
+    /// The re-ranker of a gallery, from one of its views; None when `params.k` is 0 or the gallery
+    /// keeps no local features (then search runs as before). Refuses features of another encoder.
+    pub fn for_view(
+        view: &dyn LocalFeatureView,
+        encoder: &EncoderId,
+        params: RerankParams,
+    ) -> anyhow::Result<Option<Self>> {
         if params.k == 0 {
             return Ok(None);
         }
-        let store = store::LocalStore::open(gallery_dir, encoder)?;
-        if store.is_none() {
-            tracing::info!(gallery = %gallery_dir.display(), "no local features stored: re-ranking is off");
-        }
-        Ok(store.map(|store| Self { store, params }))
+        let Some(layout) = view.local_layout() else {
+            tracing::info!("the gallery keeps no local features: re-ranking is off");
+            return Ok(None);
+        };
+        Ok(Some(Self { codec: codec::LocalCodec::for_layout(layout, encoder)?, params }))
     }
 
     /// The ranking it produces, as a calibration names it ([`RerankParams::ranking`]).
@@ -441,23 +446,31 @@ impl Reranker {
 
     /// The query's local features from the first image of `patches`.
     pub fn query_features(&self, patches: &PatchFeatures) -> anyhow::Result<LocalFeatures> {
-        let meta = self.store.meta();
+        let layout = self.codec.layout();
         let first = patches.images.first().context("no query patches")?;
-        ensure!(patches.dim == meta.in_dim, "query patches are {}-d, the gallery's {}-d", patches.dim, meta.in_dim);
-        Ok(self.store.projection().apply(first, patches.grid))
+        ensure!(patches.dim == layout.in_dim, "query patches are {}-d, the gallery's {}-d", patches.dim, layout.in_dim);
+        Ok(self.codec.projection().apply(first, patches.grid))
     }
 
-    /// Re-ranks `hits` (as search ranked them) against the query's features, reading each
-    /// candidate's best window from the sidecar.
-    pub fn rerank(&self, hits: Vec<Hit>, query: &LocalFeatures) -> Vec<Reranked> {
-        let window = |h: &Hit| match self.store.read_window(&h.panorama.image_sha256, h.window.index) {
-            Ok(features) => features,
+    /// Re-ranks `hits` (as search ranked them) against the query's features, reading the top K
+    /// candidates' best windows from `view` in one call. Unreadable features are logged, and
+    /// those hits keep their cosine.
+    pub fn rerank(&self, view: &dyn LocalFeatureView, hits: Vec<Hit>, query: &LocalFeatures) -> Vec<Reranked> {
+        let k = self.params.k.min(hits.len());
+        let wanted: Vec<(&PanoramaRecord, u32)> = hits[..k].iter().map(|h| (&*h.panorama, h.window.index)).collect();
+        let features: HashMap<(i64, u32), LocalFeatures> = match view.local_windows(&wanted) {
+            Ok(found) => wanted
+                .iter()
+                .zip(found)
+                .filter_map(|(&(p, index), values)| Some(((p.id, index), self.codec.decode_window(&values?))))
+                .collect(),
             Err(err) => {
-                tracing::warn!(panorama = h.panorama.id, error = %format!("{err:#}"), "local features unreadable");
-                None
+                tracing::warn!(error = %format!("{err:#}"), "local features unreadable: not re-ranked");
+                HashMap::new()
             }
         };
-        rerank(hits, query, window, &self.params)
+        drop(wanted);
+        rerank(hits, query, |h| features.get(&(h.panorama.id, h.window.index)).cloned(), &self.params)
     }
 }
 

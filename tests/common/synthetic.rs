@@ -40,6 +40,7 @@ impl SyntheticPanorama {
             windows: plan,
             descriptors: &self.descriptors,
             reserved_id,
+            local_features: None,
         }
     }
 
