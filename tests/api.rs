@@ -495,7 +495,8 @@ fn bad_requests_get_clean_errors_and_the_server_keeps_serving() {
     // One place in the encode pool, so a held upload makes the next one a 503.
     let server = Server::start(
         &gallery,
-        &["--max-query-mb", "1", "--queue-depth", "0", "--encode-workers", "1"],
+        // No heavy lane: the 6000 x 6000 PNG below must take the encode pool's one place.
+        &["--max-query-mb", "1", "--queue-depth", "0", "--encode-workers", "1", "--heavy-photo-mb", "1024"],
         Some(ADMIN_TOKEN),
     );
     let spec = common::openapi::Spec::load();
