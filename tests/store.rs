@@ -9,8 +9,8 @@ use common::Lcg;
 use common::synthetic::SyntheticPanorama as Synthetic;
 use panoloc::eval::synthetic::{self, ClusteredVectors, WINDOWS_PER_PANORAMA};
 use panoloc::gallery::{
-    Access, AddOutcome, Dtype, EnqueueError, Gallery, GalleryConfig, IndexedPanorama, JobCancelled, JobState, Store,
-    StoreView,
+    Access, AddOutcome, Dtype, EnqueueError, Gallery, GalleryConfig, IndexedPanorama, JobCancelled, JobState,
+    LocalFeatureView, LocalLayout, Store, StoreView,
 };
 use panoloc::pgstore::{AnnIndex, PgOptions, PgStore};
 use panoloc::search::{self, SearchParams};
@@ -169,6 +169,61 @@ async fn the_store_contract<S: Store>(store: &S, config: &GalleryConfig, vectors
     assert_eq!(store.verify().await.unwrap(), Vec::<String>::new());
     let query = vectors.noisy(&ps[9].descriptors[0]);
     assert_eq!(answer(&*store.snapshot(), &query, &params, config)[0], ids[9]);
+
+    the_local_features_contract(store, config, vectors).await;
+}
+
+/// Local features (re-ranking's input) are kept by the store: one layout for good, a blob with
+/// its panorama, read back a window at a time, refused in another shape, gone with the panorama.
+async fn the_local_features_contract<S: Store>(store: &S, config: &GalleryConfig, vectors: &mut ClusteredVectors) {
+    let plan = config.windows.plan(2048, 1024).unwrap();
+    let layout =
+        LocalLayout { encoder: config.encoder.clone(), projection: "rp4-s1".into(), in_dim: 8, dim: 4, grid: (2, 3) };
+    let blob = |seed: u8, windows: usize| {
+        let mut blob = layout.blob_header(windows).unwrap();
+        blob.extend((0..windows * layout.window_bytes()).map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed)));
+        blob
+    };
+    let with = synthetic(vectors, 5000, None);
+    let without = synthetic(vectors, 5001, None);
+    let with_blob = blob(7, plan.len());
+    assert!(store.snapshot().local_layout().is_none());
+    let cut = blob(7, plan.len() - 1);
+    assert!(
+        add_with(store, with.indexed(&plan, None), Some(&with_blob)).await.is_err(),
+        "no layout set: features refused"
+    );
+    store.set_local_layout(&layout).await.unwrap();
+    store.set_local_layout(&layout).await.unwrap();
+    let other = LocalLayout { dim: 2, ..layout.clone() };
+    assert!(store.set_local_layout(&other).await.is_err(), "one layout for good");
+    assert!(add_with(store, with.indexed(&plan, None), Some(&cut)).await.is_err(), "a blob for fewer windows");
+    let id = add_with(store, with.indexed(&plan, None), Some(&with_blob)).await.unwrap().panorama_id();
+    let bare = add_with(store, without.indexed(&plan, None), None).await.unwrap().panorama_id();
+
+    let view = store.snapshot();
+    assert_eq!(view.local_layout(), Some(&layout));
+    let (p, q) = (view.panorama(id).unwrap().clone(), view.panorama(bare).unwrap().clone());
+    let last = plan.len() as u32 - 1;
+    let asked = [(&*p, 2), (&*q, 0), (&*p, last), (&*p, last + 1)];
+    let got = view.local_windows(&asked).unwrap();
+    let window = |i: u32| Some(panoloc::gallery::local_values(&with_blob[layout.window_range(i)]));
+    assert_eq!(got, vec![window(2), None, window(last), None]);
+    assert_eq!(view.local_blob(&p).unwrap().as_deref(), Some(&with_blob[..]));
+    assert_eq!(view.local_blob(&q).unwrap(), None);
+
+    // Added later to a panorama indexed without them (`gallery local-features`).
+    let late = blob(9, plan.len());
+    store.put_local_features(&q, &late).await.unwrap();
+    assert_eq!(store.snapshot().local_blob(&q).unwrap().as_deref(), Some(&late[..]));
+    assert!(store.put_local_features(&q, &late[..late.len() - 1]).await.is_err(), "a cut blob");
+
+    assert!(store.delete(id).await.unwrap());
+    assert!(store.snapshot().panorama(id).is_none());
+}
+
+async fn add_with<S: Store>(store: &S, p: IndexedPanorama<'_>, local: Option<&[u8]>) -> anyhow::Result<AddOutcome> {
+    store.add(IndexedPanorama { local_features: local, ..p }).await
 }
 
 const DIM: usize = 64;
@@ -227,7 +282,8 @@ async fn the_postgres_store_keeps_the_store_contract() {
 
     // Reopened: the same gallery; asked for another build, refused.
     let reopened = PgStore::open(&url, None, &PgOptions::default()).await.unwrap();
-    assert_eq!(reopened.snapshot().panorama_count(), 40);
+    assert_eq!(reopened.snapshot().panorama_count(), 41, "the contract's 40, and one of its two with local features");
+    assert!(reopened.snapshot().local_layout().is_some(), "the layout is kept");
     assert!(reopened.verify().await.unwrap().is_empty());
     // The GPS prior asked of the database (the indexed coordinates) finds what the view's grid finds.
     let view = reopened.snapshot();

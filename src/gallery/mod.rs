@@ -53,11 +53,11 @@ pub use disk::is_disk_full;
 pub use jobs::{EnqueueError, IngestJob, JobCancelled, JobState, Upload, queued_again};
 pub use live::LivePanoramas;
 pub(crate) use live::bounding_boxes;
+pub use local::{LocalLayout, values as local_values};
 pub use merge::{MergePolicy, MergeReport};
 pub use repair::{Damaged, Encoded, Reencode, RepairReport};
 pub use segment::Dtype;
 pub use snapshot::{GalleryConfig, PanoramaRecord, Snapshot, WindowSpan};
-pub use local::{LocalLayout, values as local_values};
 pub use store::{BBox, ImageSource, LocalFeatureView, SegmentView, Store, StoreView};
 pub use verify::{DiskBytes, GalleryStats};
 pub use write::{AddOutcome, IndexedPanorama, check_panorama};
@@ -190,16 +190,7 @@ impl Gallery {
         self.catalog.close().await;
         let dir = self.dir.clone();
         drop(self);
-        for name in [
-            CATALOG,
-            "catalog.sqlite-wal",
-            "catalog.sqlite-shm",
-            SEGMENTS,
-            IMAGES,
-            TABLES,
-            local::DIR,
-            LOCK,
-        ] {
+        for name in [CATALOG, "catalog.sqlite-wal", "catalog.sqlite-shm", SEGMENTS, IMAGES, TABLES, local::DIR, LOCK] {
             remove_quietly(&dir.join(name));
         }
         // Best effort: a mount point (a Docker volume) cannot be removed, and an empty directory

@@ -11,8 +11,8 @@ use serde::Serialize;
 
 use super::ann::AnnIndex;
 use super::live::LivePanoramas;
-use super::segment::{Segment, dot};
 use super::local::LocalLayout;
+use super::segment::{Segment, dot};
 use super::store::{BBox, LocalFeatureView, SegmentView, StoreView};
 use crate::windows::{Coverage, Window, WindowConfig};
 

@@ -18,8 +18,8 @@ use anyhow::Context;
 
 use super::Gallery;
 use super::compact::CompactReport;
-use super::local::LocalLayout;
 use super::jobs::{EnqueueError, IngestJob, JobState, Upload};
+use super::local::LocalLayout;
 use super::snapshot::{GalleryConfig, PanoramaRecord, Snapshot};
 use super::verify::GalleryStats;
 use super::write::{AddOutcome, IndexedPanorama};

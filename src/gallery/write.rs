@@ -9,8 +9,8 @@ use anyhow::{Context, ensure};
 use serde::Serialize;
 
 use super::catalog::{Inserted, NewPanorama, PanoramaMeta, PanoramaRow};
-use super::open::record_from_row;
 use super::local::{LocalFiles, LocalLayout};
+use super::open::record_from_row;
 use super::snapshot::{GalleryConfig, HeadEntry, PanoramaRecord, WindowSpan};
 use super::{Gallery, IMAGES, remove_quietly};
 use crate::durable;

@@ -13,8 +13,8 @@ use serde::Serialize;
 use sqlx::{PgPool, Postgres, Row, Transaction};
 
 use super::{
-    CALIBRATION, CONFIG, DIM, Inserted, LOCAL_LAYOUT, PgOptions, WINDOW_ENCODING, bump_generation, check_local, connect,
-    copy, fix_dimension, insert_panorama, redacted, store_local_features,
+    CALIBRATION, CONFIG, DIM, Inserted, LOCAL_LAYOUT, PgOptions, WINDOW_ENCODING, bump_generation, check_local,
+    connect, copy, fix_dimension, insert_panorama, redacted, store_local_features,
 };
 use crate::gallery::{GalleryConfig, IndexedPanorama, LocalLayout, check_panorama};
 
@@ -53,10 +53,12 @@ impl PgImport {
         // than the service's per-statement limit.
         sqlx::query("SET LOCAL statement_timeout = 0").execute(&mut *tx).await?;
         sqlx::query(&format!("SET LOCAL lock_timeout = '{LOCK_TIMEOUT}'")).execute(&mut *tx).await?;
-        sqlx::query("LOCK TABLE gallery_meta, panoramas, windows, images, ingest_jobs, local_features IN EXCLUSIVE MODE")
-            .execute(&mut *tx)
-            .await
-            .with_context(|| format!("locking the gallery tables of {} (another writer is busy?)", redacted(url)))?;
+        sqlx::query(
+            "LOCK TABLE gallery_meta, panoramas, windows, images, ingest_jobs, local_features IN EXCLUSIVE MODE",
+        )
+        .execute(&mut *tx)
+        .await
+        .with_context(|| format!("locking the gallery tables of {} (another writer is busy?)", redacted(url)))?;
         let stored: Option<String> = sqlx::query_scalar("SELECT value FROM gallery_meta WHERE key = $1")
             .bind(CONFIG)
             .fetch_optional(&mut *tx)

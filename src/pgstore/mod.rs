@@ -211,7 +211,8 @@ impl PgStore {
         let mut dim = view.dim;
         let mut checked = Vec::with_capacity(batch.len());
         for panorama in &batch {
-            let check = check_panorama(panorama, &config, dim).and_then(|()| check_local(panorama, view.local.as_ref()));
+            let check =
+                check_panorama(panorama, &config, dim).and_then(|()| check_local(panorama, view.local.as_ref()));
             if check.is_ok() {
                 dim = dim.or_else(|| panorama.descriptors.first().map(Vec::len));
             }
@@ -808,13 +809,14 @@ impl Store for PgStore {
     async fn set_local_layout(&self, layout: &LocalLayout) -> anyhow::Result<()> {
         let json = serde_json::to_string(layout)?;
         let mut tx = self.pool.begin().await?;
-        let inserted = sqlx::query("INSERT INTO gallery_meta (key, value) VALUES ($1, $2) ON CONFLICT (key) DO NOTHING")
-            .bind(LOCAL_LAYOUT)
-            .bind(&json)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected()
-            == 1;
+        let inserted =
+            sqlx::query("INSERT INTO gallery_meta (key, value) VALUES ($1, $2) ON CONFLICT (key) DO NOTHING")
+                .bind(LOCAL_LAYOUT)
+                .bind(&json)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected()
+                == 1;
         if !inserted {
             let stored: String = sqlx::query_scalar("SELECT value FROM gallery_meta WHERE key = $1")
                 .bind(LOCAL_LAYOUT)
@@ -831,7 +833,8 @@ impl Store for PgStore {
     }
 
     async fn put_local_features(&self, panorama: &PanoramaRecord, blob: &[u8]) -> anyhow::Result<()> {
-        let layout = self.snapshot().local.clone().context("the gallery keeps no local features (no layout was set)")?;
+        let layout =
+            self.snapshot().local.clone().context("the gallery keeps no local features (no layout was set)")?;
         layout.check_blob(blob, panorama.windows.count() as usize)?;
         let mut tx = self.pool.begin().await?;
         store_local_features(&mut tx, panorama.id, blob).await?;

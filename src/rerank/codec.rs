@@ -46,7 +46,10 @@ impl LocalCodec {
         let mut blob = layout.blob_header(windows.len())?;
         blob.reserve(windows.len() * layout.window_bytes());
         for patches in windows {
-            ensure!(patches.len() == layout.grid.0 * layout.grid.1 * layout.in_dim, "a window's patches do not fill the grid");
+            ensure!(
+                patches.len() == layout.grid.0 * layout.grid.1 * layout.in_dim,
+                "a window's patches do not fill the grid"
+            );
             let q = quantize(&self.projection.apply(patches, layout.grid));
             blob.extend(q.iter().map(|&b| b as u8));
         }
@@ -80,7 +83,9 @@ mod tests {
             assert!((a - b).abs() < 0.02, "{a} against {b}");
         }
         assert!(LocalCodec::for_layout(codec.layout(), &id).is_ok());
-        assert!(LocalCodec::for_layout(codec.layout(), &EncoderId("mobilenetv2/mean/224x224/bilinear".into())).is_err());
+        assert!(
+            LocalCodec::for_layout(codec.layout(), &EncoderId("mobilenetv2/mean/224x224/bilinear".into())).is_err()
+        );
         let unpinned = LocalLayout { projection: "rp64-s2".into(), ..codec.layout().clone() };
         assert!(LocalCodec::for_layout(&unpinned, &id).is_err());
     }
