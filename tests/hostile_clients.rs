@@ -101,8 +101,13 @@ fn honest_localizes(server: &Server, photo: &[u8], count: usize) -> Vec<u16> {
 
 /// The status of `request` sent on a new connection from 127.0.0.1 (0 when the connection fails).
 fn fresh_status(server: &Server, request: &[u8]) -> u16 {
+    status_from(server_addr(server), 1, request)
+}
+
+/// The status of `request` sent on a new connection from `127.0.0.{host}` (0 when it fails).
+fn status_from(server: SocketAddr, host: u8, request: &[u8]) -> u16 {
     let answer = || -> std::io::Result<u16> {
-        let mut stream = connect_from(server_addr(server), 1, None)?;
+        let mut stream = connect_from(server, host, None)?;
         stream.write_all(request)?;
         let mut answer = Vec::new();
         stream.read_to_end(&mut answer)?;
@@ -260,18 +265,11 @@ fn sixteen_bit_png(side: u32) -> Vec<u8> {
 
 /// The status of a photo posted raw from `127.0.0.{host}` (0 when the connection fails).
 fn post_photo_from(server: SocketAddr, host: u8, content_type: &str, photo: &[u8]) -> u16 {
-    let answer = || -> std::io::Result<u16> {
-        let mut stream = connect_from(server, host, None)?;
-        let head = format!(
-            "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: {content_type}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
-            photo.len()
-        );
-        stream.write_all(&[head.as_bytes(), photo].concat())?;
-        let mut answer = Vec::new();
-        stream.read_to_end(&mut answer)?;
-        Ok(String::from_utf8_lossy(answer.get(9..12).unwrap_or_default()).parse().unwrap_or(0))
-    };
-    answer().unwrap_or(0)
+    let head = format!(
+        "POST /v1/localize HTTP/1.1\r\nhost: x\r\ncontent-type: {content_type}\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        photo.len()
+    );
+    status_from(server, host, &[head.as_bytes(), photo].concat())
 }
 
 #[test]
@@ -304,4 +302,30 @@ fn photos_costly_to_decode_run_on_their_own_lane_and_never_shed_honest_photos() 
     assert!(seen.contains(&200), "no heavy photo was answered: {seen:?}");
     assert!(seen.contains(&503), "four clients never filled the heavy lane's two places: {seen:?}");
     assert!(seen.iter().all(|&s| s == 200 || s == 503), "{seen:?}");
+}
+
+/// The niceness of each of the server's threads named `name` (`/proc/PID/task/*/stat`, field 19).
+fn thread_niceness(server: &Server, name: &str) -> Vec<i64> {
+    let tasks = std::fs::read_dir(format!("/proc/{}/task", server.child.id())).unwrap();
+    tasks
+        .filter_map(|task| {
+            let dir = task.ok()?.path();
+            (std::fs::read_to_string(dir.join("comm")).ok()?.trim() == name).then_some(())?;
+            let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+            stat.rsplit_once(')')?.1.split_whitespace().nth(16)?.parse().ok()
+        })
+        .collect()
+}
+
+#[test]
+fn request_handling_runs_below_the_priority_of_admitted_photos() {
+    let (_dir, gallery) = base_gallery_copy();
+    let server = Server::start(&gallery, &[], None);
+    let encode = thread_niceness(&server, "panoloc-encode-");
+    let runtime = thread_niceness(&server, "tokio-rt-worker");
+    assert_eq!(encode.len(), 1, "one encode thread: {encode:?}");
+    assert!(runtime.len() >= 2, "the runtime's threads: {runtime:?}");
+    // Under a flood of cheap requests the photos already admitted keep most of the CPU.
+    let want = (encode[0] + 5).min(19);
+    assert!(runtime.iter().all(|&n| n == want), "runtime threads at {runtime:?}, the encode thread at {encode:?}");
 }

@@ -27,6 +27,12 @@ pub mod store;
 pub mod upload;
 pub mod web;
 
+/// OS niceness of the server's runtime threads (request handling and I/O): under a flood of cheap
+/// requests (cached images, bodies refused at once) the encode pool's threads, at 0, keep most of
+/// the CPU for the photos already admitted; idle CPU goes to requests all the same. Measured in
+/// docs/RELIABILITY.md ("Under attack").
+pub const RUNTIME_NICENESS: i32 = 5;
+
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -284,7 +284,7 @@ impl EncodePool {
 
 /// Sets the calling thread's niceness (Linux: `setpriority` on a thread id affects that thread
 /// alone); elsewhere, or when refused, the thread keeps its priority.
-fn lower_this_threads_priority(nice: i32) {
+pub fn lower_this_threads_priority(nice: i32) {
     #[cfg(target_os = "linux")]
     {
         // SAFETY: plain syscalls on the calling thread's own id.

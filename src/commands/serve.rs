@@ -220,7 +220,11 @@ impl ServeArgs {
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     // Before the runtime's threads exist: RSS then follows what the server holds (api::memory).
     api::memory::return_large_frees_to_the_os();
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .on_thread_start(|| api::pool::lower_this_threads_priority(api::RUNTIME_NICENESS))
+        .enable_all()
+        .build()?;
     let served = runtime.block_on(api::serve(args.config()?));
     // A merge's graph build abandoned at the stop may run for minutes on a blocking thread; it has
     // committed nothing, and its files are swept at the next open, so it is not waited for.
