@@ -328,4 +328,7 @@ fn request_handling_runs_below_the_priority_of_admitted_photos() {
     // Under a flood of cheap requests the photos already admitted keep most of the CPU.
     let want = (encode[0] + 5).min(19);
     assert!(runtime.iter().all(|&n| n == want), "runtime threads at {runtime:?}, the encode thread at {encode:?}");
+    // The compute pool the encoder fans out to has the encode thread's priority, not the runtime's.
+    let compute = thread_niceness(&server, "candle-bp-0");
+    assert!(compute.iter().all(|&n| n == encode[0]), "candle's pool at {compute:?}, the encode thread at {encode:?}");
 }

@@ -282,6 +282,15 @@ impl EncodePool {
     }
 }
 
+/// Starts the compute pools that encoding fans out to (candle's, rayon's global one) from the
+/// calling thread. Call it before the runtime starts: threads inherit their creator's niceness, and
+/// these must have the encode pool's, not the runtime's ([`super::RUNTIME_NICENESS`]).
+pub fn start_compute_pools() {
+    let _ = candle_core::utils::barrier_pool();
+    candle_core::utils::with_threadpool(|| ());
+    let _ = rayon::current_num_threads();
+}
+
 /// Sets the calling thread's niceness (Linux: `setpriority` on a thread id affects that thread
 /// alone); elsewhere, or when refused, the thread keeps its priority.
 pub fn lower_this_threads_priority(nice: i32) {

@@ -220,6 +220,7 @@ impl ServeArgs {
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     // Before the runtime's threads exist: RSS then follows what the server holds (api::memory).
     api::memory::return_large_frees_to_the_os();
+    api::pool::start_compute_pools();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .on_thread_start(|| api::pool::lower_this_threads_priority(api::RUNTIME_NICENESS))
