@@ -175,8 +175,8 @@ pub struct Service {
     pub calibration: Option<Calibration>,
     /// Re-ranking by local matches, when on and the gallery stores them.
     pub reranker: Option<crate::rerank::Reranker>,
-    /// The gallery's local-features sidecar, when it has one at start: uploads get theirs too
-    /// (a directory's only: it lives beside the gallery).
+    /// The codec of the gallery's local features, when it kept them at start (either store):
+    /// uploads get theirs too.
     pub local_features: Option<crate::rerank::codec::LocalCodec>,
     /// The gallery encodes band windows from one shared feature map.
     pub shared_map: bool,
