@@ -69,9 +69,7 @@ impl LocalLayout {
 
     /// Refuses a blob that is not `windows` windows of this layout.
     pub fn check_blob(&self, blob: &[u8], windows: usize) -> anyhow::Result<()> {
-        ensure!(blob.len() >= HEADER && &blob[..8] == MAGIC, "not a local-features blob");
-        let field = |i: usize| u32::from_le_bytes(blob[8 + 4 * i..12 + 4 * i].try_into().expect("4 bytes")) as usize;
-        let (count, rows, cols, dim) = (field(0), field(1), field(2), field(3));
+        let (count, rows, cols, dim) = header_fields(blob).context("not a local-features blob")?;
         ensure!(
             (rows, cols) == self.grid && dim == self.dim,
             "local features of a {rows}x{cols} grid of {dim}-d patches, the gallery's are {:?} of {}-d",
@@ -82,6 +80,15 @@ impl LocalLayout {
         ensure!(blob.len() == HEADER + count * self.window_bytes(), "a local-features blob of the wrong length");
         Ok(())
     }
+}
+
+/// A blob header's (windows, rows, cols, dim); None when `bytes` does not start with one.
+fn header_fields(bytes: &[u8]) -> Option<(usize, usize, usize, usize)> {
+    if bytes.len() < HEADER || &bytes[..8] != MAGIC {
+        return None;
+    }
+    let field = |i: usize| u32::from_le_bytes(bytes[8 + 4 * i..12 + 4 * i].try_into().expect("4 bytes")) as usize;
+    Some((field(0), field(1), field(2), field(3)))
 }
 
 /// One window's int8 values from a blob's bytes at [`LocalLayout::window_range`].
@@ -165,11 +172,9 @@ impl LocalFiles {
         };
         let mut header = [0u8; HEADER];
         file.read_exact_at(&mut header, 0).with_context(|| format!("reading {}", path.display()))?;
-        if &header[..8] != MAGIC {
+        let Some((windows, rows, cols, dim)) = header_fields(&header) else {
             bail!("{} is not a local-features file", path.display());
-        }
-        let field = |i: usize| u32::from_le_bytes(header[8 + 4 * i..12 + 4 * i].try_into().expect("4 bytes")) as usize;
-        let (windows, rows, cols, dim) = (field(0), field(1), field(2), field(3));
+        };
         ensure!((rows, cols) == self.layout.grid && dim == self.layout.dim, "{} has another layout", path.display());
         if index as usize >= windows {
             return Ok(None);
