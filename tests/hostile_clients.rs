@@ -326,7 +326,7 @@ fn request_handling_runs_below_the_priority_of_admitted_photos() {
     assert_eq!(encode.len(), 1, "one encode thread: {encode:?}");
     assert!(runtime.len() >= 2, "the runtime's threads: {runtime:?}");
     // Under a flood of cheap requests the photos already admitted keep most of the CPU.
-    let want = (encode[0] + 5).min(19);
+    let want = (encode[0] + panoloc::api::RUNTIME_NICENESS as i64).min(19);
     assert!(runtime.iter().all(|&n| n == want), "runtime threads at {runtime:?}, the encode thread at {encode:?}");
     // The compute pool the encoder fans out to has the encode thread's priority, not the runtime's.
     let compute = thread_niceness(&server, "candle-bp-0");

@@ -162,3 +162,55 @@ fn serving_postgres_answers_as_a_directory_does_and_nodes_share_uploads() {
     );
     assert_eq!(a.terminate().code(), Some(0), "SIGTERM ends a Postgres node cleanly");
 }
+
+/// Image reads over PostgreSQL hold at most a quarter of the pool's connections (issue 33): with
+/// every read of the `images` table stuck behind a lock, the reads past those places are refused
+/// with 503 after their second of waiting, and photos, whose re-ranking reads local features over
+/// the same pool, are answered meanwhile.
+#[test]
+fn stuck_image_reads_hold_a_quarter_of_the_pool_and_photos_are_still_answered() {
+    let Some(base) = common::server::BaseGallery::copy(common::server::StoreKind::Postgres, "stuck_image_reads") else {
+        return;
+    };
+    let common::server::BaseGallery::Database(url) = &base else { unreachable!("a Postgres copy") };
+    // The default pool: 8 connections, so 2 places for clients' image reads.
+    let server = base.serve(&[], None);
+    let (status, list) = server.json("/v1/panoramas");
+    assert_eq!(status, 200);
+    let id = list["panoramas"][0]["id"].as_i64().unwrap();
+    let photo = rendered_view(&common::geovisio_panoramas()[0], 40.0);
+
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let mut blocker = rt.block_on(sqlx::PgConnection::connect(url)).unwrap();
+    for sql in ["BEGIN", "LOCK TABLE images IN ACCESS EXCLUSIVE MODE"] {
+        rt.block_on(sqlx::query(sql).execute(&mut blocker)).unwrap();
+    }
+    let readers: Vec<_> = (0..10)
+        .map(|_| {
+            let (agent, url) = (server.agent.clone(), server.url(&format!("/v1/panoramas/{id}/image")));
+            std::thread::spawn(move || {
+                let mut r = agent.get(&url).call().unwrap();
+                let body = r.body_mut().with_config().limit(256 << 20).read_to_vec().unwrap();
+                (r.status().as_u16(), body)
+            })
+        })
+        .collect();
+    // Past the readers' second of waiting: those without a place have had their 503.
+    std::thread::sleep(Duration::from_millis(1500));
+    for _ in 0..3 {
+        let (status, answer) = localize(&server, &photo);
+        assert_eq!(status, 200, "a photo while image reads are stuck: {answer}");
+        assert!(answer["results"][0]["inliers"].as_u64().is_some(), "not re-ranked: {answer}");
+    }
+    let (status, _) = server.json("/readyz");
+    assert_eq!(status, 200, "ready while image reads are stuck");
+    rt.block_on(sqlx::query("COMMIT").execute(&mut blocker)).unwrap();
+
+    let answers: Vec<(u16, Vec<u8>)> = readers.into_iter().map(|r| r.join().unwrap()).collect();
+    let refused: Vec<_> = answers.iter().filter(|(status, _)| *status == 503).collect();
+    let served = answers.iter().filter(|(status, body)| *status == 200 && !body.is_empty()).count();
+    let statuses: Vec<u16> = answers.iter().map(|a| a.0).collect();
+    assert_eq!((served, refused.len()), (2, 8), "two places, the rest refused: {statuses:?}");
+    let body: Value = serde_json::from_slice(&refused[0].1).unwrap();
+    assert_eq!(error_code(&body), "overloaded", "{body}");
+}

@@ -31,7 +31,7 @@ pub mod web;
 /// requests (cached images, bodies refused at once) the encode pool's threads, at 0, keep most of
 /// the CPU for the photos already admitted; idle CPU goes to requests all the same. Measured in
 /// docs/RELIABILITY.md ("Under attack").
-pub const RUNTIME_NICENESS: i32 = 5;
+pub const RUNTIME_NICENESS: i32 = 10;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;

@@ -129,7 +129,8 @@ pub async fn get_one(State(state): State<SharedState>, Path(id): Path<String>) -
 
 /// The stored image as ingested; `?max_width=W` a downscaled JPEG (at most W wide, one of
 /// `renditions::WIDTHS`); `?window=K` window K's view as the encoder saw it. The stored file is
-/// streamed as it is read; renders are cached by ETag and run on the render pool, never the photos'.
+/// streamed as it is read; renders run on the render pool, never the photos',
+/// one per ETag at a time, and are cached.
 pub async fn image(
     State(state): State<SharedState>,
     Path(id): Path<String>,
@@ -169,11 +170,6 @@ pub async fn image(
     if revalidated {
         return Ok(with_validators(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
-    if !rendition.is_stored_file()
-        && let Some(jpeg) = state.rendered.get(&etag)
-    {
-        return Ok(image_response("image/jpeg", Body::from(jpeg), &etag));
-    }
     // Through the store: a file of a gallery directory, or the database's row that every node reads.
     let open = || async {
         service
@@ -186,39 +182,41 @@ pub async fn image(
     if rendition.is_stored_file() {
         return stored_file_response(open().await?, &etag).await;
     }
-    // The render's place first, then the image: at most the render pool's places hold one.
-    let admission = state.renders.admit().map_err(render_error)?;
-    let source = open().await?;
-    let limit = state.config.max_panorama_pixels;
-    let jpeg = state
-        .renders
-        .run_admitted(admission, move || -> ApiResult<Vec<u8>> {
-            let bytes = source.into_bytes_blocking().map_err(|e| ApiError::from(anyhow::Error::from(e)))?;
-            let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
-            drop(bytes);
-            let view = match rendition.window {
-                Some(k) => {
-                    windows
-                        .render_window(&panorama, coverage, k)
-                        .map_err(ApiError::from)?
-                        .ok_or_else(|| ApiError::not_found(format!("no window {k}")))?
-                        .1
-                }
-                None => panorama,
-            };
-            let view = match rendition.width {
-                Some(w) if w < view.width() => {
-                    let h = ((view.height() as f64 * w as f64 / view.width() as f64).round() as u32).max(1);
-                    imageops::resize(&view, w, h, ResizeFilter::Bilinear, None).map_err(ApiError::from)?
-                }
-                _ => view,
-            };
-            encode_jpeg(&view).map_err(ApiError::from)
-        })
-        .await
-        .map_err(render_error)??;
-    let jpeg = Bytes::from(jpeg);
-    state.rendered.insert(&etag, jpeg.clone());
+    let render = || async {
+        // The render's place first, then the image: at most the render pool's places hold one.
+        let admission = state.renders.admit().map_err(render_error)?;
+        let source = open().await?;
+        let limit = state.config.max_panorama_pixels;
+        let jpeg = state
+            .renders
+            .run_admitted(admission, move || -> ApiResult<Vec<u8>> {
+                let bytes = source.into_bytes_blocking().map_err(|e| ApiError::from(anyhow::Error::from(e)))?;
+                let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
+                drop(bytes);
+                let view = match rendition.window {
+                    Some(k) => {
+                        windows
+                            .render_window(&panorama, coverage, k)
+                            .map_err(ApiError::from)?
+                            .ok_or_else(|| ApiError::not_found(format!("no window {k}")))?
+                            .1
+                    }
+                    None => panorama,
+                };
+                let view = match rendition.width {
+                    Some(w) if w < view.width() => {
+                        let h = ((view.height() as f64 * w as f64 / view.width() as f64).round() as u32).max(1);
+                        imageops::resize(&view, w, h, ResizeFilter::Bilinear, None).map_err(ApiError::from)?
+                    }
+                    _ => view,
+                };
+                encode_jpeg(&view).map_err(ApiError::from)
+            })
+            .await
+            .map_err(render_error)??;
+        Ok::<_, ApiError>(Bytes::from(jpeg))
+    };
+    let jpeg = state.rendered.get_or_render(&etag, render).await?;
     Ok(image_response("image/jpeg", Body::from(jpeg), &etag))
 }
 

@@ -3,7 +3,8 @@
 //! JPEGs, and the validators (strong ETags) clients revalidate with.
 
 use std::collections::{BTreeMap, HashMap};
-use std::sync::Mutex;
+use std::future::Future;
+use std::sync::{Arc, Mutex, Weak};
 
 use axum::body::Bytes;
 
@@ -22,8 +23,9 @@ pub const CACHE_BYTES: usize = 64 << 20;
 /// PostgreSQL it holds the image's bytes, which is why the queue stays short.
 pub const RENDER_QUEUE: usize = 16;
 
-/// OS niceness of the render threads: a flood of renders leaves the CPU to photos.
-pub const RENDER_NICENESS: i32 = 10;
+/// OS niceness of the render threads: a flood of renders leaves the CPU to photos, and to the
+/// requests the runtime handles (at `api::RUNTIME_NICENESS`).
+pub const RENDER_NICENESS: i32 = 15;
 
 /// The largest width of [`WIDTHS`] that is at most `max_width` (the smallest below it).
 pub fn rounded_width(max_width: u32) -> u32 {
@@ -76,9 +78,13 @@ pub fn if_none_match_names(header: &str, etag: &str) -> bool {
 }
 
 /// Rendered JPEGs by ETag, the least recently used dropped first once `budget` bytes are held.
+/// One render of an ETag at a time: a flood of one window would otherwise fill the render queue
+/// with copies of one render, each decoding the whole panorama.
 pub struct RenderCache {
     budget: usize,
     inner: Mutex<Lru>,
+    /// ETag -> the turn its render holds; alive while a request renders or waits for it.
+    turns: Mutex<HashMap<String, Weak<tokio::sync::Mutex<()>>>>,
 }
 
 #[derive(Default)]
@@ -93,7 +99,40 @@ struct Lru {
 
 impl RenderCache {
     pub fn new(budget: usize) -> Self {
-        Self { budget, inner: Mutex::new(Lru::default()) }
+        Self { budget, inner: Mutex::new(Lru::default()), turns: Mutex::default() }
+    }
+
+    /// The cached JPEG of `etag`, or `render`'s, kept. Requests for an ETag being rendered wait for
+    /// that render and take its result from the cache; they render again only if it failed or was
+    /// too large to keep.
+    pub async fn get_or_render<E, F, Fut>(&self, etag: &str, render: F) -> Result<Bytes, E>
+    where
+        F: FnOnce() -> Fut,
+        Fut: Future<Output = Result<Bytes, E>>,
+    {
+        if let Some(jpeg) = self.get(etag) {
+            return Ok(jpeg);
+        }
+        let turn = self.turn(etag);
+        let _held = turn.lock().await;
+        if let Some(jpeg) = self.get(etag) {
+            return Ok(jpeg);
+        }
+        let jpeg = render().await?;
+        self.insert(etag, jpeg.clone());
+        Ok(jpeg)
+    }
+
+    fn turn(&self, etag: &str) -> Arc<tokio::sync::Mutex<()>> {
+        let mut turns = self.turns.lock().expect("render turns lock");
+        // Entries are as many as the renders requested and not yet done, so the sweep is short.
+        turns.retain(|_, turn| turn.strong_count() > 0);
+        if let Some(turn) = turns.get(etag).and_then(Weak::upgrade) {
+            return turn;
+        }
+        let turn = Arc::new(tokio::sync::Mutex::new(()));
+        turns.insert(etag.to_string(), Arc::downgrade(&turn));
+        turn
     }
 
     pub fn get(&self, etag: &str) -> Option<Bytes> {
@@ -193,5 +232,30 @@ mod tests {
         assert_eq!(cache.bytes(), 350, "a replaced, not counted twice");
         cache.insert("huge", jpeg(101));
         assert!(cache.get("huge").is_none(), "over a quarter of the budget: not kept");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn concurrent_requests_for_one_rendition_render_it_once() {
+        let cache = Arc::new(RenderCache::new(1 << 20));
+        let renders = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let request = |etag: &'static str| {
+            let (cache, renders) = (Arc::clone(&cache), Arc::clone(&renders));
+            tokio::spawn(async move {
+                cache
+                    .get_or_render(etag, || async {
+                        renders.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+                        Ok::<_, ()>(Bytes::from(etag.as_bytes().to_vec()))
+                    })
+                    .await
+            })
+        };
+        let asked: Vec<_> = (0..20).map(|i| request(if i % 2 == 0 { "a" } else { "b" })).collect();
+        for (i, answer) in asked.into_iter().enumerate() {
+            let want = if i % 2 == 0 { "a" } else { "b" };
+            assert_eq!(answer.await.unwrap().unwrap(), Bytes::from(want));
+        }
+        assert_eq!(renders.load(std::sync::atomic::Ordering::SeqCst), 2, "one render per ETag");
+        assert!(cache.turns.lock().unwrap().values().all(|t| t.strong_count() == 0), "turns are let go");
     }
 }

@@ -29,6 +29,9 @@ pub struct HostileRun<'a> {
     pub scale: usize,
     /// Only the attacks whose names contain one of these (all when empty).
     pub only: &'a [String],
+    /// The attacking threads' OS niceness: 0 lets them take CPU from the server as a local
+    /// process would; 19 leaves them only idle CPU, closer to attackers on other machines.
+    pub attacker_niceness: i32,
 }
 
 #[derive(Serialize)]
@@ -102,9 +105,10 @@ pub fn run(hostile: HostileRun<'_>) -> anyhow::Result<()> {
     let unloaded = honest(&url, hostile.photo, hostile.requests);
     let unloaded_p50 = percentile(&mut ok_ms(&unloaded), 0.5);
     println!(
-        "# honest client: {} photos of {} bytes one after another; unloaded p50 {unloaded_p50:.1} ms",
+        "# honest client: {} photos of {} bytes one after another; unloaded p50 {unloaded_p50:.1} ms; attackers at nice {}",
         hostile.requests,
-        hostile.photo.len()
+        hostile.photo.len(),
+        hostile.attacker_niceness
     );
     println!("{:<22} {:>9} {:>8} {:>9} {:>9} {:>7}", "attack", "attackers", "200 %", "p50 ms", "p99 ms", "p50 x");
     let selected = attacks(hostile.scale)
@@ -112,7 +116,7 @@ pub fn run(hostile: HostileRun<'_>) -> anyhow::Result<()> {
         .filter(|a| hostile.only.is_empty() || hostile.only.iter().any(|o| a.name.contains(o.as_str())));
     for attack in selected {
         target.attempts.store(0, Ordering::Relaxed);
-        let running = Running::start(&attack, &target);
+        let running = Running::start(&attack, &target, hostile.attacker_niceness);
         // Attackers take their places first.
         std::thread::sleep(Duration::from_secs(2));
         let samples = honest(&url, hostile.photo, hostile.requests);
@@ -182,12 +186,13 @@ struct Running {
 }
 
 impl Running {
-    fn start(attack: &Attack, target: &Arc<Target>) -> Self {
+    fn start(attack: &Attack, target: &Arc<Target>, niceness: i32) -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let threads = (0..attack.threads)
             .map(|i| {
                 let (stop, target, run) = (Arc::clone(&stop), Arc::clone(target), Arc::clone(&attack.run));
                 std::thread::spawn(move || {
+                    panoloc::api::pool::lower_this_threads_priority(niceness);
                     while !stop.load(Ordering::SeqCst) {
                         run(&target, i, &stop);
                     }
@@ -310,7 +315,9 @@ fn attacks(scale: usize) -> Vec<Attack> {
             run: Arc::new(|t, i, stop| {
                 let n = t.attempts.load(Ordering::Relaxed) as usize + i;
                 let (id, _) = t.panoramas[n % t.panoramas.len()];
-                get(t, i, &format!("/v1/panoramas/{id}/image?window={}", n % 16), stop);
+                // Every window and every width of each: a cache keyed on both meets each key once.
+                let width = 16 + (n * 37) % 8177;
+                get(t, i, &format!("/v1/panoramas/{id}/image?window={}&max_width={width}", n % 16), stop);
             }),
         },
         Attack {

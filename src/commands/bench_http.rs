@@ -59,6 +59,10 @@ pub struct HttpBenchArgs {
     /// With --hostile: only the attacks whose names contain one of these (comma-separated).
     #[arg(long, value_delimiter = ',')]
     attack: Vec<String>,
+    /// With --hostile: the attacking threads' niceness (0: they compete with the server for these
+    /// cores; 19: they get only idle CPU, as attackers on other machines would take none).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(i32).range(0..=19))]
+    attacker_niceness: i32,
 }
 
 /// One request's outcome.
@@ -156,6 +160,7 @@ pub fn run(args: HttpBenchArgs) -> anyhow::Result<()> {
             requests: args.hostile_requests.max(1),
             scale: args.hostile_scale.max(1),
             only: &args.attack,
+            attacker_niceness: args.attacker_niceness,
         });
     }
     let before = pid.and_then(proc_figures);
