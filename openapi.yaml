@@ -102,10 +102,13 @@ paths:
         panoramas within the radius and scores all of them exactly.
       operationId: localize
       parameters:
-        - {name: top_n, in: query, required: false, description: For raw bodies. Results to return., schema: {type: integer, minimum: 1, maximum: 50, default: 5}}
-        - {name: lat, in: query, required: false, description: For raw bodies. GPS prior latitude., schema: {type: number, minimum: -90, maximum: 90}}
-        - {name: lon, in: query, required: false, description: For raw bodies. GPS prior longitude., schema: {type: number, minimum: -180, maximum: 180}}
-        - {name: radius_m, in: query, required: false, description: For raw bodies. GPS prior radius in metres, at most 50 km., schema: {type: number, exclusiveMinimum: 0, maximum: 50000}}
+        - name: fields
+          in: query
+          required: false
+          description: "For raw bodies: the form's fields as query parameters (`?top_n=3&lat=48.85&lon=2.29&radius_m=500`). The GPS prior is all three of `lat`, `lon` and `radius_m` or none (400 invalid_field otherwise)."
+          style: form
+          explode: true
+          schema: {$ref: "#/components/schemas/LocalizeFields"}
       requestBody:
         required: true
         content:
@@ -115,10 +118,14 @@ paths:
               required: [image]
               properties:
                 image: {type: string, contentMediaType: image/jpeg, description: "The photo (JPEG, PNG or WebP; a file part under another name is answered 400 missing_image)."}
-                top_n: {type: integer, minimum: 1, maximum: 50, default: 5}
-                lat: {type: number, minimum: -90, maximum: 90}
-                lon: {type: number, minimum: -180, maximum: 180}
-                radius_m: {type: number, exclusiveMinimum: 0, maximum: 50000}
+                top_n: {$ref: "#/components/schemas/LocalizeFields/properties/top_n"}
+                lat: {$ref: "#/components/schemas/LocalizeFields/properties/lat"}
+                lon: {$ref: "#/components/schemas/LocalizeFields/properties/lon"}
+                radius_m: {$ref: "#/components/schemas/LocalizeFields/properties/radius_m"}
+              dependentRequired: {lat: [lon, radius_m], lon: [lat, radius_m], radius_m: [lat, lon]}
+              additionalProperties: false
+            encoding:
+              image: {contentType: "image/jpeg, image/png, image/webp"}
           image/jpeg:
             schema: {type: string, contentMediaType: image/jpeg}
           image/png:
@@ -170,7 +177,7 @@ paths:
       summary: List searchable panoramas, optionally inside a bounding box.
       operationId: listPanoramas
       parameters:
-        - {name: bbox, in: query, required: false, description: "minlon,minlat,maxlon,maxlat in degrees.", schema: {type: string, example: "2.29,48.85,2.30,48.86"}}
+        - {name: bbox, in: query, required: false, description: "minlon,minlat,maxlon,maxlat in degrees: longitudes in [-180, 180], latitudes in [-90, 90], each minimum at most its maximum (the pattern bounds each number; no schema keyword compares two), else 400 invalid_field.", schema: {type: string, pattern: "^[-+]?0*(180(\\.0*)?|(1[0-7][0-9]|[0-9]{1,2})(\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(90(\\.0*)?|[0-8]?[0-9](\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(180(\\.0*)?|(1[0-7][0-9]|[0-9]{1,2})(\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(90(\\.0*)?|[0-8]?[0-9](\\.[0-9]*)?|\\.[0-9]+)$", example: "2.29,48.85,2.30,48.86"}}
         - {name: limit, in: query, required: false, schema: {type: integer, minimum: 1, maximum: 1000, default: 100}}
       responses:
         "200":
@@ -197,6 +204,9 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Panorama"}
               example: {id: 3, external_id: null, lat: 48.8583, lon: 2.2945, heading_deg: null, captured_at: null, width: 2048, height: 1024, window_count: 16, image_url: /v1/panoramas/3/image, created_at: "2026-12-13T19:00:00.000Z"}
+          links:
+            GetPanoramaImage: {operationId: getPanoramaImage, parameters: {id: "$response.body#/id"}}
+            DeletePanorama: {operationId: deletePanorama, parameters: {id: "$response.body#/id"}}
         "400": {$ref: "#/components/responses/BadRequest"}
         "404": {$ref: "#/components/responses/NotFound"}
         "503": {$ref: "#/components/responses/Unavailable"}
@@ -215,7 +225,7 @@ paths:
       operationId: getPanoramaImage
       parameters:
         - {$ref: "#/components/parameters/PanoramaId"}
-        - {name: window, in: query, required: false, schema: {type: integer, minimum: 0}}
+        - {name: window, in: query, required: false, description: "A window index (0 to 2^32 - 1, else 400 invalid_field); one the panorama does not have is 404.", schema: {type: integer, minimum: 0, maximum: 4294967295}}
         - {name: max_width, in: query, required: false, schema: {type: integer, minimum: 16, maximum: 8192}}
         - {name: If-None-Match, in: header, required: false, schema: {type: string}, description: "An ETag this route gave (or a list, or `*`): 304 when it names this rendition."}
       responses:
@@ -253,7 +263,7 @@ paths:
       operationId: ingestPanorama
       security: [{adminToken: []}]
       parameters:
-        - {name: wait, in: query, required: false, schema: {type: boolean, default: false}}
+        - {name: wait, in: query, required: false, description: "`true` or `1` waits for indexing; any other value (`false`), or none, does not: other values are not refused.", schema: {type: string, default: "false", example: "true"}}
       requestBody:
         required: true
         content:
@@ -266,10 +276,14 @@ paths:
                 lat: {type: number, minimum: -90, maximum: 90}
                 lon: {type: number, minimum: -180, maximum: 180}
                 heading_deg: {type: number, description: Compass bearing of the centre column (yaw 180°).}
-                captured_at: {type: string, description: "RFC 3339 (2021-07-29T11:16:42Z), EXIF (2021:07:29 11:16:42) or a date (2021-07-29); stored as ISO 8601 (YYYY-MM-DD[THH:MM:SS[.fff][Z|±HH:MM]]), anything else is 400 invalid_field."}
+                captured_at: {type: string, pattern: "^(|[0-9]{4}|[0-9]{4}-(0[1-9]|1[0-2])|([0-9]{4}-((0[13578]|1[02])-(0[1-9]|[12][0-9]|3[01])|(0[469]|11)-(0[1-9]|[12][0-9]|30)|02-(0[1-9]|1[0-9]|2[0-8]))|([0-9]{2}(0[48]|[2468][048]|[13579][26])|([02468][048]|[13579][26])00)-02-29)([Tt ]([01][0-9]|2[0-3]):[0-5][0-9]:([0-5][0-9]|60)(\\.[0-9]+)?[ \\t]*([Zz]|[+-]([01][0-9]|2[0-3]):?[0-5][0-9])?)?|([0-9]{4}:((0[13578]|1[02]):(0[1-9]|[12][0-9]|3[01])|(0[469]|11):(0[1-9]|[12][0-9]|30)|02:(0[1-9]|1[0-9]|2[0-8]))|([0-9]{2}(0[48]|[2468][048]|[13579][26])|([02468][048]|[13579][26])00):02:29)[Tt ]([01][0-9]|2[0-3]):[0-5][0-9]:([0-5][0-9]|60)(\\.[0-9]+)?[ \\t]*([Zz]|[+-]([01][0-9]|2[0-3]):?[0-5][0-9])?)$", description: "RFC 3339 (2021-07-29T11:16:42Z), EXIF (2021:07:29 11:16:42), a date (2021-07-29), a month (2021-07) or a year; stored as ISO 8601 (YYYY-MM-DD[THH:MM:SS[.fff][Z|±HH:MM]]) at the precision given. The pattern is the server's check (real days, leap years included); surrounding whitespace is trimmed and an empty value is no date. Anything else is 400 invalid_field."}
                 external_id: {type: string}
-                h_coverage_deg: {type: number, exclusiveMinimum: 0, maximum: 360, description: "For a partial panorama, with v_coverage_deg: the degrees of yaw the image spans from its left edge (column 0 is yaw 0). Both or neither; without them the image must be 2:1 (400 invalid_panorama otherwise). Windows are planned only where they fit (360 wraps at the seam); heading_deg is then the bearing of the centre column, yaw h_coverage_deg / 2. Out of range or alone: 400 invalid_field."}
+                h_coverage_deg: {type: number, minimum: 90, maximum: 360, description: "For a partial panorama, with v_coverage_deg: the degrees of yaw the image spans from its left edge (column 0 is yaw 0). Both or neither; without them the image must be 2:1 (400 invalid_panorama otherwise). Windows are planned only where they fit (360 wraps at the seam); heading_deg is then the bearing of the centre column, yaw h_coverage_deg / 2. Out of (0, 360] or alone: 400 invalid_field; narrower than the widest window of the gallery's plan (90° for the default plan, whose banks are 45°, 60° and 90° wide): 400 invalid_panorama."}
                 v_coverage_deg: {type: number, exclusiveMinimum: 0, maximum: 180, description: "For a partial panorama, with h_coverage_deg: the degrees of latitude the image spans, centred on the horizon."}
+              dependentRequired: {h_coverage_deg: [v_coverage_deg], v_coverage_deg: [h_coverage_deg]}
+              additionalProperties: false
+            encoding:
+              image: {contentType: "image/jpeg, image/png, image/webp"}
       responses:
         "200":
           description: Already indexed (a repeat of an earlier upload, or `wait=true` and done).
@@ -279,6 +293,10 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Job"}
               example: {job_id: 1, panorama_id: 6, state: done, error: null, image_sha256: 9f2c5b1e0d8a7c6b5a4f3e2d1c0b9a8f7e6d5c4b3a2f1e0d9c8b7a6f5e4d3c2b, job_url: /v1/admin/jobs/1, panorama_url: /v1/panoramas/6, created_at: "2026-12-13T19:00:00.000Z", updated_at: "2026-12-13T19:00:01.000Z"}
+          links:
+            GetJob: {$ref: "#/components/links/GetJob"}
+            GetPanorama: {$ref: "#/components/links/GetUploadedPanorama"}
+            DeletePanorama: {$ref: "#/components/links/DeleteUploadedPanorama"}
         "202":
           description: Stored; indexing in the background.
           headers:
@@ -287,6 +305,10 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Job"}
               example: {job_id: 1, panorama_id: 6, state: queued, error: null, image_sha256: 9f2c5b1e0d8a7c6b5a4f3e2d1c0b9a8f7e6d5c4b3a2f1e0d9c8b7a6f5e4d3c2b, job_url: /v1/admin/jobs/1, panorama_url: /v1/panoramas/6, created_at: "2026-12-13T19:00:00.000Z", updated_at: "2026-12-13T19:00:00.000Z"}
+          links:
+            GetJob: {$ref: "#/components/links/GetJob"}
+            GetPanorama: {$ref: "#/components/links/GetUploadedPanorama"}
+            DeletePanorama: {$ref: "#/components/links/DeleteUploadedPanorama"}
         "400": {$ref: "#/components/responses/BadRequest"}
         "401": {$ref: "#/components/responses/Unauthorized"}
         "403": {$ref: "#/components/responses/Forbidden"}
@@ -317,6 +339,8 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Deleted"}
               example: {panorama_id: 6, deleted: true}
+          links:
+            GetPanorama: {operationId: getPanorama, parameters: {id: "$response.body#/panorama_id"}, description: A deleted panorama is 404.}
         "400": {$ref: "#/components/responses/BadRequest"}
         "401": {$ref: "#/components/responses/Unauthorized"}
         "403": {$ref: "#/components/responses/Forbidden"}
@@ -328,7 +352,7 @@ paths:
       operationId: getJob
       security: [{adminToken: []}]
       parameters:
-        - {name: id, in: path, required: true, schema: {type: integer}}
+        - {name: id, in: path, required: true, description: A 64-bit id (another is 400 invalid_id)., schema: {type: integer, format: int64, minimum: -9223372036854775808, maximum: 9223372036854775807}}
       responses:
         "200":
           description: The job.
@@ -336,12 +360,18 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Job"}
               example: {job_id: 2, panorama_id: 7, state: failed, error: "decoding image: ...", image_sha256: 0b9a8f7e6d5c4b3a2f1e0d9c8b7a6f5e4d3c2b9f2c5b1e0d8a7c6b5a4f3e2d1c, job_url: /v1/admin/jobs/2, panorama_url: /v1/panoramas/7, created_at: "2026-12-13T19:00:00.000Z", updated_at: "2026-12-13T19:00:01.000Z"}
+          links:
+            GetPanorama: {operationId: getPanorama, parameters: {id: "$response.body#/panorama_id"}}
         "400": {$ref: "#/components/responses/BadRequest"}
         "401": {$ref: "#/components/responses/Unauthorized"}
         "403": {$ref: "#/components/responses/Forbidden"}
         "404": {$ref: "#/components/responses/NotFound"}
         "503": {$ref: "#/components/responses/Unavailable"}
 components:
+  links:
+    GetJob: {operationId: getJob, parameters: {id: "$response.body#/job_id"}, description: The upload's job.}
+    GetUploadedPanorama: {operationId: getPanorama, parameters: {id: "$response.body#/panorama_id"}, description: The uploaded panorama (404 until its job is done).}
+    DeleteUploadedPanorama: {operationId: deletePanorama, parameters: {id: "$response.body#/panorama_id"}, description: Deletes the uploaded panorama, or cancels its job.}
   securitySchemes:
     adminToken:
       type: http
@@ -352,7 +382,8 @@ components:
       name: id
       in: path
       required: true
-      schema: {type: integer}
+      description: A 64-bit id (another is 400 invalid_id; one that names no panorama is 404).
+      schema: {type: integer, format: int64, minimum: -9223372036854775808, maximum: 9223372036854775807}
   responses:
     BadRequest:
       description: "Malformed input: invalid_image, image_too_small (a photo under 32x32, a panorama under 512x256), invalid_field, missing_field, missing_image, invalid_multipart, invalid_body, invalid_id, invalid_panorama, bad_request."
@@ -443,6 +474,15 @@ components:
           schema: {$ref: "#/components/schemas/Error"}
           example: {error: {code: insufficient_storage, message: "the server's disk is full; nothing was stored, retry later"}}
   schemas:
+    LocalizeFields:
+      type: object
+      description: "The search's fields: the form's text parts, or a raw body's query parameters. A GPS prior is all three of `lat`, `lon` and `radius_m`, or none."
+      properties:
+        top_n: {type: integer, minimum: 1, maximum: 50, default: 5, description: Results to return.}
+        lat: {type: number, minimum: -90, maximum: 90, description: GPS prior latitude.}
+        lon: {type: number, minimum: -180, maximum: 180, description: GPS prior longitude.}
+        radius_m: {type: number, exclusiveMinimum: 0, maximum: 50000, description: GPS prior radius in metres, at most 50 km.}
+      dependentRequired: {lat: [lon, radius_m], lon: [lat, radius_m], radius_m: [lat, lon]}
     Error:
       type: object
       required: [error]

@@ -22,6 +22,7 @@ const KEYWORDS: &[&str] = &[
     "const",
     "properties",
     "required",
+    "dependentRequired",
     "additionalProperties",
     "patternProperties",
     "propertyNames",
