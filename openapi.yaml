@@ -371,7 +371,7 @@ components:
   links:
     GetJob: {operationId: getJob, parameters: {id: "$response.body#/job_id"}, description: The upload's job.}
     GetUploadedPanorama: {operationId: getPanorama, parameters: {id: "$response.body#/panorama_id"}, description: The uploaded panorama (404 until its job is done).}
-    DeleteUploadedPanorama: {operationId: deletePanorama, parameters: {id: "$response.body#/panorama_id"}, description: Deletes the uploaded panorama, or cancels its job.}
+    DeleteUploadedPanorama: {operationId: deletePanorama, parameters: {id: "$response.body#/panorama_id"}, description: "Deletes the uploaded panorama, or cancels its job."}
   securitySchemes:
     adminToken:
       type: http
@@ -481,7 +481,7 @@ components:
         top_n: {type: integer, minimum: 1, maximum: 50, default: 5, description: Results to return.}
         lat: {type: number, minimum: -90, maximum: 90, description: GPS prior latitude.}
         lon: {type: number, minimum: -180, maximum: 180, description: GPS prior longitude.}
-        radius_m: {type: number, exclusiveMinimum: 0, maximum: 50000, description: GPS prior radius in metres, at most 50 km.}
+        radius_m: {type: number, exclusiveMinimum: 0, maximum: 50000, description: "GPS prior radius in metres, at most 50 km."}
       dependentRequired: {lat: [lon, radius_m], lon: [lat, radius_m], radius_m: [lat, lon]}
     Error:
       type: object

@@ -15,22 +15,29 @@ BIN=$(realpath "${1:-$ROOT/target/debug/panoloc}")
 shift || true
 SCHEMATHESIS=4.32.5
 PILLOW=13.0.0
-# Fixed, so a failure replays; EXAMPLES per operation (13 operations, each phase draws its own).
+SPEC_VALIDATOR=0.9.0
+# Fixed, so a failure replays. EXAMPLES per operation and phase: about 1200 requests in all.
 SEED=20261225
-EXAMPLES=40
+EXAMPLES=80
 CACHE=${PANOLOC_HOME:-$HOME/.cache/panoloc}
-VENV=$CACHE/venv-schemathesis-$SCHEMATHESIS
+VENV=$CACHE/venv-schemathesis
 
 log() { echo "schemathesis.sh: $*" >&2; }
 
 [ -x "$BIN" ] || { log "no panoloc binary at $BIN (cargo build first)"; exit 1; }
 
-if [ ! -x "$VENV/bin/schemathesis" ]; then
-  log "installing schemathesis==$SCHEMATHESIS into $VENV"
+# Written last, so a venv that has it is complete and has these pins.
+PINS="schemathesis==$SCHEMATHESIS pillow==$PILLOW openapi-spec-validator==$SPEC_VALIDATOR"
+if [ "$(cat "$VENV/pins" 2>/dev/null)" != "$PINS" ]; then
+  log "installing $PINS into $VENV"
   rm -rf "$VENV"
   python3 -m venv "$VENV"
-  "$VENV/bin/pip" install -q --disable-pip-version-check "schemathesis==$SCHEMATHESIS" "pillow==$PILLOW" >&2
+  # shellcheck disable=SC2086 # one argument a pin
+  "$VENV/bin/pip" install -q --disable-pip-version-check $PINS >&2
+  echo "$PINS" >"$VENV/pins"
 fi
+# First the document itself: a stray comma in a YAML flow mapping makes a key that tools ignore.
+"$VENV/bin/openapi-spec-validator" "$ROOT/openapi.yaml" >&2
 
 run=$(mktemp -d "${TMPDIR:-/tmp}/panoloc-schemathesis.XXXXXX")
 server=
@@ -54,8 +61,10 @@ fi
   || { cat "$run/index.log" >&2; exit 1; }
 
 token=$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')
-# Port 0: the server picks a free one and prints it.
-PANOLOC_ADMIN_TOKEN=$token "$BIN" serve --gallery "$run/gallery" --addr 127.0.0.1:0 \
+# Port 0: the server picks a free one and prints it. A 10 s request timeout bounds an upload's
+# `wait=true` (8 s) while uploads queue for indexing; the client waits twice that, and the
+# max_response_time check holds every answer to the server's own bound.
+NO_COLOR=1 PANOLOC_ADMIN_TOKEN=$token "$BIN" serve --gallery "$run/gallery" --addr 127.0.0.1:0 --request-timeout-s 10 \
   >"$run/serve.out" 2>"$run/serve.log" &
 server=$!
 url=
@@ -68,16 +77,17 @@ done
 curl -sf "$url/readyz" >/dev/null || { log "the server did not turn ready"; cat "$run/serve.log" >&2; exit 1; }
 log "serving $run/gallery at $url"
 
-# In the temporary directory: schemathesis reads a schemathesis.toml from its working directory
-# and writes nothing into the tree. No example database, so a run depends on the seed alone.
+# In the temporary directory: schemathesis would read a schemathesis.toml from its working
+# directory and leave its files there. No example database, so a run depends on the seed alone.
 cd "$run"
 status=0
 PANOLOC_FUZZ_PANORAMAS="$data/1.jpg:$data/2.jpg" SCHEMATHESIS_HOOKS="$ROOT/scripts/schemathesis_hooks.py" \
-  "$VENV/bin/schemathesis" --config-file "$ROOT/scripts/schemathesis.toml" run "$ROOT/openapi.yaml" --url "$url" -H "Authorization: Bearer $token" \
-  --checks all --seed "$SEED" --max-examples "$EXAMPLES" --workers 1 --generation-database none \
-  --no-color "$@" || status=$?
+  "$VENV/bin/schemathesis" --config-file "$ROOT/scripts/schemathesis.toml" run "$ROOT/openapi.yaml" \
+  --url "$url" -H "Authorization: Bearer $token" --checks all --max-response-time 15 --request-timeout 20 \
+  --seed "$SEED" --max-examples "$EXAMPLES" --workers 1 --generation-database none --no-color "$@" \
+  || status=$?
 if [ "$status" -ne 0 ]; then
-  log "failed (exit $status); the server's log:"
-  grep -E ' (WARN|ERROR) ' "$run/serve.log" | tail -n 20 >&2 || true
+  log "failed (exit $status); the server's warnings and errors:"
+  grep -E 'WARN|ERROR' "$run/serve.log" | tail -n 20 >&2 || true
 fi
 exit "$status"
