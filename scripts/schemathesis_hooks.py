@@ -4,6 +4,10 @@
   32x32 and, for an upload, a 2:1 panorama of at least 512x256. A schema can name the media type but
   cannot say what decodes, so the fuzzer is given real files: the demo panoramas named in
   $PANOLOC_FUZZ_PANORAMAS (colon-separated), downscaled to 512x256, in each of the three formats.
+- A localize request's query fields are for raw bodies: with a form, the form's fields are the
+  request's, so a generated form request is sent without them. (The server reads them beside a
+  form too, as defaults the form's fields override, unchecked where overridden; openapi.yaml says
+  "for raw bodies", and OpenAPI cannot tie a parameter to one media type.)
 - `bbox`'s minimum is at most its maximum on each axis: its pattern bounds each number, but no
   schema keyword compares two of them, so a generated box with a minimum past its maximum has the
   two swapped. A box that breaks the pattern (negative tests) is left as it is.
@@ -59,6 +63,14 @@ def map_query(context, query):
     if operation is not None and operation.path == "/v1/panoramas" and query and "bbox" in query:
         query["bbox"] = _ordered(query["bbox"])
     return query
+
+
+@schemathesis.hook
+def before_call(context, case, kwargs):
+    # Edits here are re-validated: a case left valid without the query is judged as one.
+    if case.operation.path == "/v1/localize" and case.media_type == "multipart/form-data" and case.query:
+        for name in ("top_n", "lat", "lon", "radius_m"):
+            case.query.pop(name, None)
 
 
 # schemathesis 4.32.5's coverage phase builds a form with a custom-encoded part (the image) from
