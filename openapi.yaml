@@ -115,6 +115,7 @@ paths:
           multipart/form-data:
             schema:
               type: object
+              description: Other parts are ignored, but for a part whose name has control characters (400 invalid_multipart).
               required: [image]
               properties:
                 image: {type: string, contentMediaType: image/jpeg, description: "The photo (JPEG, PNG or WebP; a file part under another name is answered 400 missing_image)."}
@@ -177,7 +178,7 @@ paths:
       summary: List searchable panoramas, optionally inside a bounding box.
       operationId: listPanoramas
       parameters:
-        - {name: bbox, in: query, required: false, description: "minlon,minlat,maxlon,maxlat in degrees: longitudes in [-180, 180], latitudes in [-90, 90], each minimum at most its maximum (the pattern bounds each number; no schema keyword compares two), else 400 invalid_field.", schema: {type: string, pattern: "^[-+]?0*(180(\\.0*)?|(1[0-7][0-9]|[0-9]{1,2})(\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(90(\\.0*)?|[0-8]?[0-9](\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(180(\\.0*)?|(1[0-7][0-9]|[0-9]{1,2})(\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(90(\\.0*)?|[0-8]?[0-9](\\.[0-9]*)?|\\.[0-9]+)$", example: "2.29,48.85,2.30,48.86"}}
+        - {name: bbox, in: query, required: false, description: "minlon,minlat,maxlon,maxlat in degrees: longitudes in [-180, 180], latitudes in [-90, 90], each minimum at most its maximum, else 400 invalid_field. The pattern bounds each number, written as a plain decimal (the server reads exponents too); no schema keyword can compare the minimum with the maximum.", schema: {type: string, pattern: "^[-+]?0*(180(\\.0*)?|(1[0-7][0-9]|[0-9]{1,2})(\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(90(\\.0*)?|[0-8]?[0-9](\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(180(\\.0*)?|(1[0-7][0-9]|[0-9]{1,2})(\\.[0-9]*)?|\\.[0-9]+),[-+]?0*(90(\\.0*)?|[0-8]?[0-9](\\.[0-9]*)?|\\.[0-9]+)$", example: "2.29,48.85,2.30,48.86"}}
         - {name: limit, in: query, required: false, schema: {type: integer, minimum: 1, maximum: 1000, default: 100}}
       responses:
         "200":
@@ -270,6 +271,7 @@ paths:
           multipart/form-data:
             schema:
               type: object
+              description: Other parts are ignored, but for a part whose name has control characters (400 invalid_multipart).
               required: [image, lat, lon]
               properties:
                 image: {type: string, contentMediaType: image/jpeg, description: "An equirectangular panorama (JPEG, PNG or WebP): a full 360° x 180° one, 2:1, or a partial one that declares its coverage below."}

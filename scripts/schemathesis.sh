@@ -5,8 +5,9 @@
 #   scripts/schemathesis.sh [PANOLOC_BINARY [SCHEMATHESIS_ARGS...]]   default target/debug/panoloc
 #
 # The venv is cached under $PANOLOC_HOME (default ~/.cache/panoloc); the gallery and the server's
-# files live in a temporary directory, removed with the server on any exit. What JSON Schema cannot
-# say (a decodable image, a bbox's order) scripts/schemathesis_hooks.py tells the fuzzer. Extra
+# files live in a temporary directory, removed with the server on any exit. What OpenAPI cannot say
+# (a decodable image, a bbox's order, query fields for raw bodies only) scripts/schemathesis_hooks.py
+# tells the fuzzer; scripts/schemathesis.toml says which links stateful tests follow. Extra
 # arguments go to `schemathesis run` (e.g. --include-operation-id localize to replay one route).
 # Exits non-zero on any failure.
 set -euo pipefail
@@ -16,7 +17,7 @@ shift || true
 SCHEMATHESIS=4.32.5
 PILLOW=13.0.0
 SPEC_VALIDATOR=0.9.0
-# Fixed, so a failure replays. EXAMPLES per operation and phase: about 1200 requests in all.
+# Fixed, so a failure replays. EXAMPLES per operation and phase: about 900 requests in all.
 SEED=20261225
 EXAMPLES=80
 CACHE=${PANOLOC_HOME:-$HOME/.cache/panoloc}
