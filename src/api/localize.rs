@@ -21,8 +21,8 @@ use crate::search::{GpsPrior, SearchParams};
 /// Decoded bytes past which a photo is heavy: 48 MiB, 16 Mpx of RGB8 (a 12 Mpx phone photo is
 /// 36 MB; a 16-bit RGBA photo counts 8 bytes a pixel). Its decode alone takes many photos' time.
 pub const HEAVY_PHOTO_BYTES: u64 = 48 << 20;
-/// The heavy lane: one thread at nice 15 (below the runtime's requests), one photo running and one waiting; past that, 503 for
-/// heavy photos alone (at most two decoded heavy photos in memory).
+/// The heavy lane: one thread at nice 15 (below the runtime's requests), one photo running and one
+/// waiting; past that, 503 for heavy photos alone (at most two decoded heavy photos in memory).
 pub const HEAVY_WORKERS: usize = 1;
 pub const HEAVY_QUEUE: usize = 1;
 pub const HEAVY_NICENESS: i32 = 15;

@@ -170,26 +170,20 @@ pub async fn image(
     if revalidated {
         return Ok(with_validators(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
-    // Through the store: a file of a gallery directory, or the database's row that every node reads.
-    let open = || async {
-        service
-            .store
-            .open_image(&record.image_path, &record.image_sha256)
-            .await
-            .map_err(store_error)?
-            .ok_or_else(|| ApiError::not_found(format!("panorama {}'s image is no longer stored", record.id)))
-    };
     if rendition.is_stored_file() {
-        return stored_file_response(open().await?, &etag).await;
+        return stored_file_response(open_image(&service, &record).await?, &etag).await;
     }
     let render = || async {
-        // The render's place first, then the image: at most the render pool's places hold one.
         let admission = state.renders.admit().map_err(render_error)?;
-        let source = open().await?;
         let limit = state.config.max_panorama_pixels;
+        let runtime = tokio::runtime::Handle::current();
+        let (service, record) = (service.clone(), record.clone());
         let jpeg = state
             .renders
             .run_admitted(admission, move || -> ApiResult<Vec<u8>> {
+                // Read once the render runs, not while it waits: a queued render holds no image (over
+                // PostgreSQL the image is its bytes), so only the running renders' images are in memory.
+                let source = runtime.block_on(open_image(&service, &record))?;
                 let bytes = source.into_bytes_blocking().map_err(|e| ApiError::from(anyhow::Error::from(e)))?;
                 let panorama = preprocess::decode_image(&bytes, limit).map_err(image_error)?;
                 drop(bytes);
@@ -218,6 +212,17 @@ pub async fn image(
     };
     let jpeg = state.rendered.get_or_render(&etag, render).await?;
     Ok(image_response("image/jpeg", Body::from(jpeg), &etag))
+}
+
+/// A panorama's stored image, through the store: a file of a gallery directory, or the database's
+/// row that every node reads.
+async fn open_image(service: &super::Service, record: &PanoramaRecord) -> ApiResult<ImageSource> {
+    service
+        .store
+        .open_image(&record.image_path, &record.image_sha256)
+        .await
+        .map_err(store_error)?
+        .ok_or_else(|| ApiError::not_found(format!("panorama {}'s image is no longer stored", record.id)))
 }
 
 /// The read size of a streamed image: what a slow reader's response holds at a time.

@@ -19,8 +19,7 @@ pub const CACHE_BYTES: usize = 64 << 20;
 
 /// Renders that may wait for a render thread; past them the image route answers 503 (the web page
 /// asks again). A result page asks for ten at once (thumbnails and window views), so the queue
-/// holds more than a page. A waiting render holds an open file, not a decoded image; over
-/// PostgreSQL it holds the image's bytes, which is why the queue stays short.
+/// holds more than a page. A waiting render holds no image: it reads the image once it runs.
 pub const RENDER_QUEUE: usize = 16;
 
 /// OS niceness of the render threads: a flood of renders leaves the CPU to photos, and to the
