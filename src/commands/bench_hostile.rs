@@ -304,9 +304,7 @@ fn attacks(scale: usize) -> Vec<Attack> {
             run: Arc::new(|t, i, stop| {
                 let n = t.attempts.load(Ordering::Relaxed) as usize + i;
                 let (id, _) = t.panoramas[n % t.panoramas.len()];
-                // Every width a cache could be keyed on.
-                let width = 16 + (n * 37) % 8177;
-                get(t, i, &format!("/v1/panoramas/{id}/image?max_width={width}"), stop);
+                get(t, i, &format!("/v1/panoramas/{id}/image?max_width={}", any_width(n)), stop);
             }),
         },
         Attack {
@@ -316,8 +314,8 @@ fn attacks(scale: usize) -> Vec<Attack> {
                 let n = t.attempts.load(Ordering::Relaxed) as usize + i;
                 let (id, _) = t.panoramas[n % t.panoramas.len()];
                 // Every window and every width of each: a cache keyed on both meets each key once.
-                let width = 16 + (n * 37) % 8177;
-                get(t, i, &format!("/v1/panoramas/{id}/image?window={}&max_width={width}", n % 16), stop);
+                let path = format!("/v1/panoramas/{id}/image?window={}&max_width={}", n % 16, any_width(n));
+                get(t, i, &path, stop);
             }),
         },
         Attack {
@@ -358,6 +356,11 @@ fn attacks(scale: usize) -> Vec<Attack> {
         }),
     });
     out
+}
+
+/// The `n`th attack's `max_width`: every width in 16..=8192 a cache could be keyed on, in turn.
+fn any_width(n: usize) -> usize {
+    16 + (n * 37) % 8177
 }
 
 /// A flat 16-bit RGBA PNG of `width` x `height` (small on the wire, large decoded).
